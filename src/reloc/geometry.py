@@ -78,9 +78,21 @@ def pose_errors(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, tor
     pos = (pred[..., :3] - gt[..., :3]).norm(dim=-1)
     q1 = canonical_quaternion(pred[..., 3:])
     q2 = canonical_quaternion(gt[..., 3:])
-    dot = (q1 * q2).sum(dim=-1).abs().clamp(max=1.0)
-    ang = torch.rad2deg(2.0 * torch.acos(dot))
-    return pos, ang
+    return pos, _angle_between(q1, q2)
+
+
+def _angle_between(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
+    """``2·acos(|<q1, q2>|)`` in degrees for unit quaternions, computed stably.
+
+    The relative rotation ``conj(q1)·q2`` has scalar part ``<q1, q2>``; taking the angle as
+    ``2·atan2(|vec|, |w|)`` gives the same value as ``2·acos(|w|)`` without acos's loss of
+    precision near 0° (float32 acos alone is off by ~0.04° for identical rotations).
+    """
+    w1, v1 = q1[..., :1], q1[..., 1:]
+    w2, v2 = q2[..., :1], q2[..., 1:]
+    w = (q1 * q2).sum(dim=-1)
+    vec = w1 * v2 - w2 * v1 - torch.linalg.cross(v1, v2, dim=-1)
+    return torch.rad2deg(2.0 * torch.atan2(vec.norm(dim=-1), w.abs()))
 
 
 def mean_pose(poses: torch.Tensor, dim: int = -2) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -104,8 +116,7 @@ def mean_pose(poses: torch.Tensor, dim: int = -2) -> tuple[torch.Tensor, torch.T
     t_mean = t.mean(dim=-2)
     mean = torch.cat([t_mean, q_mean], dim=-1)
     pos_std = ((t - t_mean.unsqueeze(-2)) ** 2).sum(-1).mean(-1).sqrt()
-    dot = (q * q_mean.unsqueeze(-2)).sum(-1).abs().clamp(max=1.0)
-    ang_std = torch.rad2deg(2 * torch.acos(dot)).pow(2).mean(-1).sqrt()
+    ang_std = _angle_between(q, q_mean.unsqueeze(-2).expand_as(q)).pow(2).mean(-1).sqrt()
     return mean, pos_std, ang_std
 
 

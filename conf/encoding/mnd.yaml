@@ -1,0 +1,2 @@
+method: mnd        # depth encoding of the depth stream: single|triple|normals|jet|mnd (paper Table I)
+max_depth: 10.0    # metres mapped to 1.0 in the depth channels

@@ -1,0 +1,43 @@
+# reloc training: python -m reloc.train [+stage=separate|finetune_fc|finetune_all|all|single] [overrides]
+# Without +stage, a dual-stream model runs all three stages and a PoseNet model its single stage.
+defaults:
+  - _self_
+  - data: rendered
+  - encoding: mnd
+  - model: dual_stream
+  - loss: euclidean
+  - optimizer: adam
+  - scheduler: step
+  - trainer: default
+  - logger: csv
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - experiment: null
+
+name: default        # experiment name; its stages write to ${paths.output_root}/${name}/<stage>/
+seed: 0              # global seed (Python, NumPy, torch, DataLoader workers)
+crop: 112            # square crop taken on the device from the cached images (paper: 224 of 256-short-side)
+fail_on_nonfinite: true  # NaN/Inf loss: true stops naming the step and batch; false skips the batch and counts it
+evaluate_at_end: true    # evaluate each stage on the test split (per condition) when it finishes
+
+# Iteration budgets and learning-rate factors of each stage (the CPU default; experiment=paper sets the paper's)
+stages:
+  separate:
+    max_steps: 600          # optimiser steps of stage one (both streams at once)
+    lr_scale: 1.0           # multiplies optimizer.lr
+    val_every: 150          # validate every N steps
+  finetune_fc:
+    max_steps: 1500         # steps on precomputed stream features (cheap); paper: 10-15k
+    lr_scale: 1.0
+    val_every: 500
+    feature_crops: 4        # random crops per training frame whose frozen features are computed once
+    feature_batch_size: 512 # batch size of the feature-space training
+  finetune_all:
+    max_steps: 200          # paper: ~20k
+    lr_scale: 0.8           # the paper's 0.8x base learning rate in stage three
+    val_every: 100
+  single:
+    max_steps: 600          # PoseNet baselines (one network, one stage)
+    lr_scale: 1.0
+    val_every: 150

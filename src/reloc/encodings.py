@@ -1,0 +1,170 @@
+"""Depth-image encodings for the depth stream (Li et al., section III-C and Table I).
+
+``encode_depth(depth, K, method)`` turns a metric depth map ``(B, 1, H, W)`` (metres, ``0`` = invalid)
+into a ``(B, C, H, W)`` image with values in ``[0, 1]`` that a CNN pretrained on colour images can take:
+
+========== === ==========================================================================================
+method      C   channels
+========== === ==========================================================================================
+``single``  1   ``d / max_depth`` (the paper's "single layer scaled depth", 0–10000 mm → 0–255)
+``triple``  3   three copies of ``single`` (ImageNet-pretrained first layers want three channels)
+``normals`` 3   ``(n + 1) / 2`` of the unit surface normal ``n = (n_x, n_y, n_z)`` facing the camera
+``jet``     3   the jet colormap of ``d / max_depth`` (0 → dark blue, 1 → dark red), 256 colours
+``mnd``     3   ``((n_x + 1) / 2, (n_y + 1) / 2, d / max_depth)``: the paper's minimised normal + depth
+========== === ==========================================================================================
+
+Conventions:
+
+- Camera axes are OpenCV's (x right, y down, z forward), as everywhere in reloc. Normals come from
+  :func:`kornia.geometry.depth.depth_to_normals` (Sobel tangents of the back-projected points), which
+  returns them pointing *away* from the camera; here they are flipped to face it, ``n · ray < 0``, so a
+  fronto-parallel wall is ``n = (0, 0, -1)`` → ``(0.5, 0.5, 0)`` in ``normals`` and
+  ``(0.5, 0.5, d / max_depth)`` in ``mnd``. A pixel whose normal still points away after the flip (a
+  depth discontinuity, noise) is flipped individually, so every encoded normal faces the camera.
+- Invalid depth (``0``, negative, NaN or inf) encodes as ``0`` in every channel, for every method. Note that
+  a *valid* depth near 0 m is dark blue in ``jet`` and ~0 in ``single``: the network cannot tell a very near
+  surface from a hole there, as in the paper.
+- A normal is only trusted where the whole 3x3 neighbourhood its Sobel tangents read is valid (the valid
+  mask eroded by a 3x3 square, the image border not counting as invalid); Kornia's normals on the rim of
+  a hole are wrong, not NaN. ``normals`` and ``mnd`` are ``0`` in every channel on that rim (an ``mnd``
+  pixel is either fully valid or fully zero).
+- Depth beyond ``max_depth`` stays valid: its depth channel (``single``, ``triple``, ``jet``, ``mnd``) is
+  clamped to ``1`` (jet: dark red), and its normal is computed from the true depth.
+- Every method works on any device and floating dtype (the result has ``depth``'s dtype; ``K`` is cast to
+  it), and treats the batch in one go, each sample with its own ``K``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from kornia.color import ColorMap, apply_colormap
+from kornia.geometry.depth import depth_to_normals
+from kornia.morphology import erosion
+from torch import nn
+
+__all__ = ["CHANNELS", "METHODS", "channels", "check_method", "encode_depth", "valid_depth_mask", "DepthEncoder"]
+
+#: output channels of each encoding method
+CHANNELS: dict[str, int] = {"single": 1, "triple": 3, "normals": 3, "jet": 3, "mnd": 3}
+METHODS: tuple[str, ...] = tuple(CHANNELS)
+
+#: palette size of the ``jet`` encoding (the paper colours 8-bit intensities)
+JET_COLORS = 256
+
+
+def check_method(method: str) -> str:
+    """Return ``method`` if it is a known encoding, else raise ``ValueError`` listing the valid ones."""
+    if method not in CHANNELS:
+        raise ValueError(f"unknown depth encoding {method!r}; expected one of {', '.join(METHODS)}")
+    return method
+
+
+def channels(method: str) -> int:
+    """Number of channels ``encode_depth(..., method)`` returns."""
+    return CHANNELS[check_method(method)]
+
+
+def _check_inputs(depth: torch.Tensor, K: torch.Tensor, max_depth: float) -> None:
+    if not isinstance(depth, torch.Tensor):
+        raise TypeError(f"expected depth to be a torch.Tensor, got {type(depth).__name__}")
+    if not isinstance(K, torch.Tensor):
+        raise TypeError(f"expected K to be a torch.Tensor, got {type(K).__name__}")
+    if depth.dim() != 4 or depth.shape[1] != 1:
+        raise ValueError(f"expected depth (B, 1, H, W), got {tuple(depth.shape)}")
+    if K.dim() != 3 or K.shape[1:] != (3, 3) or K.shape[0] != depth.shape[0]:
+        raise ValueError(f"expected K (B, 3, 3) with B = {depth.shape[0]} (depth's batch), got {tuple(K.shape)}")
+    if not depth.is_floating_point():
+        raise TypeError(
+            f"expected depth as a floating tensor in metres, got {depth.dtype} "
+            "(raw sensor units? divide by the depth scale first, e.g. 1000 for millimetres)"
+        )
+    if depth.shape[-2] < 3 or depth.shape[-1] < 3:
+        raise ValueError(f"expected depth (B, 1, H, W) with H, W >= 3, got {tuple(depth.shape)}")
+    if not max_depth > 0:
+        raise ValueError(f"expected max_depth > 0, got {max_depth}")
+
+
+def valid_depth_mask(depth: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: depth that is finite and positive."""
+    return torch.isfinite(depth) & (depth > 0)
+
+
+@functools.lru_cache(maxsize=16)
+def _jet_palette(device: torch.device, dtype: torch.dtype) -> ColorMap:
+    return ColorMap("jet", num_colors=JET_COLORS, device=device, dtype=dtype)
+
+
+def _unit_normals(depth: torch.Tensor, K: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit normals ``(B, 3, H, W)`` facing the camera, and where they are trustworthy ``(B, 1, H, W)`` bool."""
+    n = -depth_to_normals(depth, K).to(depth.dtype)  # Kornia's point away from the camera: flip
+    # Rays through the pixels (z = 1), to orient every normal towards the camera: n · ray < 0.
+    u = torch.arange(depth.shape[-1], device=depth.device, dtype=depth.dtype)
+    v = torch.arange(depth.shape[-2], device=depth.device, dtype=depth.dtype)
+    fx, fy = K[:, 0, 0].view(-1, 1, 1), K[:, 1, 1].view(-1, 1, 1)
+    cx, cy = K[:, 0, 2].view(-1, 1, 1), K[:, 1, 2].view(-1, 1, 1)
+    rx = (u.view(1, 1, -1) - cx) / fx  # (B, 1, W)
+    ry = (v.view(1, -1, 1) - cy) / fy  # (B, H, 1)
+    dot = n[:, 0] * rx + n[:, 1] * ry + n[:, 2]  # (B, H, W)
+    n = torch.where((dot > 0).unsqueeze(1), -n, n)
+    # Sobel reads the 3x3 neighbourhood: only trust normals whose neighbourhood is all valid. Kornia's
+    # geodesic border ignores pixels outside the image, so the image border is not treated as a hole.
+    kernel = torch.ones(3, 3, device=depth.device, dtype=depth.dtype)
+    trusted = erosion(valid.to(depth.dtype), kernel) > 0.5
+    return n, trusted
+
+
+def encode_depth(depth: torch.Tensor, K: torch.Tensor, method: str, max_depth: float = 10.0) -> torch.Tensor:
+    """Encode metric depth ``(B, 1, H, W)`` with intrinsics ``K`` ``(B, 3, 3)`` as ``(B, C, H, W)`` in ``[0, 1]``.
+
+    See the module docstring for the methods, the normal convention and the handling of invalid depth and of
+    depth beyond ``max_depth``.
+    """
+    check_method(method)
+    _check_inputs(depth, K, max_depth)
+    valid = valid_depth_mask(depth)
+    depth = torch.where(valid, depth, torch.zeros_like(depth))  # NaN/inf/negative → 0 before any arithmetic
+    K = K.to(device=depth.device, dtype=depth.dtype)
+    scaled = (depth / max_depth).clamp(0.0, 1.0)  # 0 already where invalid
+
+    if method == "single":
+        return scaled
+    if method == "triple":
+        return scaled.expand(-1, 3, -1, -1).contiguous()
+    if method == "jet":
+        # apply_colormap reads a float channel as [0, 1] only when all its values are <= 1, which `scaled`
+        # (clamped) always is, so a near-only depth map is not read as [0, 255].
+        palette = _jet_palette(depth.device, depth.dtype)
+        jet = apply_colormap(scaled, palette).to(depth.dtype)
+        return torch.where(valid, jet, torch.zeros_like(jet))
+
+    # normals / mnd
+    n, trusted = _unit_normals(depth, K, valid)
+    mapped = (n + 1.0) * 0.5
+    if method == "normals":
+        out = mapped
+    else:  # mnd
+        out = torch.cat([mapped[:, :2], scaled], dim=1)
+    return torch.where(trusted, out, torch.zeros_like(out)).clamp(0.0, 1.0)
+
+
+class DepthEncoder(nn.Module):
+    """Module form of :func:`encode_depth`, for configs: ``DepthEncoder("mnd", max_depth=10.0)(depth, K)``."""
+
+    def __init__(self, method: str = "mnd", max_depth: float = 10.0):
+        super().__init__()
+        self.method = check_method(method)
+        if not max_depth > 0:
+            raise ValueError(f"expected max_depth > 0, got {max_depth}")
+        self.max_depth = float(max_depth)
+
+    @property
+    def out_channels(self) -> int:
+        return CHANNELS[self.method]
+
+    def forward(self, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        return encode_depth(depth, K, self.method, self.max_depth)
+
+    def extra_repr(self) -> str:
+        return f"method={self.method!r}, max_depth={self.max_depth}"

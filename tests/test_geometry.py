@@ -1,0 +1,127 @@
+import math
+
+import pytest
+import torch
+
+from reloc.geometry import (
+    canonical_quaternion,
+    check_rigid,
+    matrix_to_pose,
+    mean_pose,
+    pose_errors,
+    pose_to_matrix,
+)
+
+
+def rot_z(deg: float) -> torch.Tensor:
+    a = math.radians(deg)
+    return torch.tensor(
+        [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64
+    )
+
+
+def test_pose_errors_hand_computed():
+    # identity vs (3, 4, 0) m and a 90 deg turn about z: q = (cos45, 0, 0, sin45)
+    gt = torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [1.0, 1, 1, 1, 0, 0, 0]])
+    s = math.sqrt(0.5)
+    pred = torch.tensor([[3.0, 4, 0, s, 0, 0, s], [1.0, 1, 2, 1, 0, 0, 0]])
+    pos, ang = pose_errors(pred, gt)
+    assert pos.tolist() == pytest.approx([5.0, 1.0])
+    assert ang.tolist() == pytest.approx([90.0, 0.0], abs=1e-4)
+
+
+def test_pose_errors_sign_and_scale_invariant():
+    gt = torch.tensor([[0.0, 0, 0, 0.9, 0.1, -0.3, 0.2]])
+    # -q, scaled by 3, is the same rotation
+    pred = torch.cat([gt[:, :3], -3.0 * gt[:, 3:]], dim=1)
+    pos, ang = pose_errors(pred, gt)
+    assert pos.item() == 0.0
+    assert ang.item() == pytest.approx(0.0, abs=1e-4)
+
+
+def test_orientation_error_has_factor_two():
+    # 10 degrees about x: q = (cos 5, sin 5, 0, 0) -> error must be 10, not 5
+    a = math.radians(5)
+    pred = torch.tensor([[0.0, 0, 0, math.cos(a), math.sin(a), 0, 0]], dtype=torch.float64)
+    gt = torch.tensor([[0.0, 0, 0, 1, 0, 0, 0]], dtype=torch.float64)
+    assert pose_errors(pred, gt)[1].item() == pytest.approx(10.0, abs=1e-6)
+
+
+def test_matrix_roundtrip_and_hemisphere():
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = rot_z(200.0)  # a rotation whose kornia quaternion may have w < 0
+    T[:3, 3] = torch.tensor([1.0, -2.0, 0.5])
+    p = matrix_to_pose(T)
+    assert p.shape == (7,)
+    assert p[3] >= 0
+    assert torch.allclose(pose_to_matrix(p), T, atol=1e-9)
+    # 90 deg about z, by hand
+    T2 = torch.eye(4, dtype=torch.float64)
+    T2[:3, :3] = rot_z(90.0)
+    s = math.sqrt(0.5)
+    assert torch.allclose(matrix_to_pose(T2), torch.tensor([0, 0, 0, s, 0, 0, s], dtype=torch.float64), atol=1e-9)
+
+
+def test_batched_conversions():
+    Ts = torch.eye(4, dtype=torch.float64).repeat(5, 1, 1)
+    for i in range(5):
+        Ts[i, :3, :3] = rot_z(40.0 * i)
+        Ts[i, :3, 3] = i
+    assert matrix_to_pose(Ts).shape == (5, 7)
+    assert torch.allclose(pose_to_matrix(matrix_to_pose(Ts)), Ts, atol=1e-9)
+
+
+def test_canonical_quaternion():
+    q = torch.tensor([[-2.0, 0, 0, 0], [0.0, 0, 3, 4]])
+    assert torch.allclose(canonical_quaternion(q), torch.tensor([[1.0, 0, 0, 0], [0.0, 0, 0.6, 0.8]]))
+
+
+def test_mean_pose_sign_aligned():
+    # the same rotation given as q and -q must average to q, not cancel out
+    s = math.sqrt(0.5)
+    q = torch.tensor([s, 0, 0, s])
+    samples = torch.stack(
+        [
+            torch.cat([torch.tensor([1.0, 0, 0]), q]),
+            torch.cat([torch.tensor([3.0, 0, 0]), -q]),
+        ]
+    )
+    mean, pos_std, ang_std = mean_pose(samples)
+    assert torch.allclose(mean, torch.tensor([2.0, 0, 0, s, 0, 0, s]), atol=1e-6)
+    assert pos_std.item() == pytest.approx(1.0)
+    assert ang_std.item() == pytest.approx(0.0, abs=1e-3)
+
+
+def test_mean_pose_of_two_rotations_is_midway():
+    # rotations of +10 and -10 deg about z average to identity with 10 deg angular spread
+    a = math.radians(5)
+    samples = torch.tensor(
+        [[0, 0, 0, math.cos(a), 0, 0, math.sin(a)], [0, 0, 0, -math.cos(a), 0, 0, math.sin(a)]], dtype=torch.float64
+    )
+    # second sample is -(cos a, 0, 0, -sin a): rotation of -10 deg, written on the other hemisphere
+    mean, _, ang_std = mean_pose(samples.unsqueeze(0))
+    assert torch.allclose(mean[0], torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=torch.float64), atol=1e-9)
+    assert ang_std.item() == pytest.approx(10.0, abs=1e-6)
+
+
+def test_check_rigid():
+    assert check_rigid(torch.eye(4)) is None
+    bad = torch.eye(4)
+    bad[0, 0] = 2.0
+    assert "orthonormal" in check_rigid(bad)
+    refl = torch.eye(4)
+    refl[2, 2] = -1
+    assert "determinant" in check_rigid(refl)
+    inf = torch.eye(4)
+    inf[0, 3] = float("inf")
+    assert "INF" in check_rigid(inf)
+    row = torch.eye(4)
+    row[3, 0] = 1
+    assert "last row" in check_rigid(row)
+
+
+def test_shape_errors():
+    with pytest.raises(ValueError, match=r"\(\.\.\., 7\)"):
+        pose_errors(torch.zeros(3, 6), torch.zeros(3, 6))
+    with pytest.raises(ValueError, match="differ"):
+        pose_errors(torch.zeros(3, 7), torch.zeros(2, 7))
