@@ -28,6 +28,10 @@ Conventions:
   mask eroded by a 3x3 square, the image border not counting as invalid); Kornia's normals on the rim of
   a hole are wrong, not NaN. ``normals`` and ``mnd`` are ``0`` in every channel on that rim (an ``mnd``
   pixel is either fully valid or fully zero).
+- ``normal_sigma > 0`` (default ``0``: Kornia's normals of the raw depth) smooths the depth used for the
+  normals only, by a validity-weighted Gaussian (``blur(d·valid) / blur(valid)``, so holes do not bleed
+  in). Kinect depth is quantised (about 8 mm steps at 1.6 m, 2.5 cm at 3 m), which makes 3x3 normals
+  grainy; a sigma of 1–2 pixels gives uniform walls and floors. The depth channels are never smoothed.
 - Depth beyond ``max_depth`` stays valid: its depth channel (``single``, ``triple``, ``jet``, ``mnd``) is
   clamped to ``1`` (jet: dark red), and its normal is computed from the true depth.
 - Every method works on any device and floating dtype (the result has ``depth``'s dtype; ``K`` is cast to
@@ -37,14 +41,25 @@ Conventions:
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 from kornia.color import ColorMap, apply_colormap
+from kornia.filters import gaussian_blur2d
 from kornia.geometry.depth import depth_to_normals
 from kornia.morphology import erosion
 from torch import nn
 
-__all__ = ["CHANNELS", "METHODS", "channels", "check_method", "encode_depth", "valid_depth_mask", "DepthEncoder"]
+__all__ = [
+    "CHANNELS",
+    "METHODS",
+    "DepthEncoder",
+    "channels",
+    "check_method",
+    "encode_depth",
+    "smooth_valid_depth",
+    "valid_depth_mask",
+]
 
 #: output channels of each encoding method
 CHANNELS: dict[str, int] = {"single": 1, "triple": 3, "normals": 3, "jet": 3, "mnd": 3}
@@ -96,8 +111,24 @@ def _jet_palette(device: torch.device, dtype: torch.dtype) -> ColorMap:
     return ColorMap("jet", num_colors=JET_COLORS, device=device, dtype=dtype)
 
 
-def _unit_normals(depth: torch.Tensor, K: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def smooth_valid_depth(depth: torch.Tensor, valid: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Validity-weighted Gaussian smoothing of ``depth`` (invalid pixels neither contribute nor change)."""
+    work = depth.float() if depth.dtype in (torch.float16, torch.bfloat16) else depth
+    v = valid.to(work.dtype)
+    k = 2 * math.ceil(3 * sigma) + 1
+    k = min(k, 2 * ((min(depth.shape[-2:]) - 1) // 2) + 1)  # reflect padding needs k // 2 < H, W
+    num = gaussian_blur2d(work * v, (k, k), (sigma, sigma))
+    den = gaussian_blur2d(v, (k, k), (sigma, sigma))
+    out = torch.where(valid, num / den.clamp_min(1e-6), torch.zeros_like(work))
+    return out.to(depth.dtype)
+
+
+def _unit_normals(
+    depth: torch.Tensor, K: torch.Tensor, valid: torch.Tensor, sigma: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit normals ``(B, 3, H, W)`` facing the camera, and where they are trustworthy ``(B, 1, H, W)`` bool."""
+    if sigma > 0:
+        depth = smooth_valid_depth(depth, valid, sigma)
     n = -depth_to_normals(depth, K).to(depth.dtype)  # Kornia's point away from the camera: flip
     # Rays through the pixels (z = 1), to orient every normal towards the camera: n · ray < 0.
     u = torch.arange(depth.shape[-1], device=depth.device, dtype=depth.dtype)
@@ -115,7 +146,9 @@ def _unit_normals(depth: torch.Tensor, K: torch.Tensor, valid: torch.Tensor) -> 
     return n, trusted
 
 
-def encode_depth(depth: torch.Tensor, K: torch.Tensor, method: str, max_depth: float = 10.0) -> torch.Tensor:
+def encode_depth(
+    depth: torch.Tensor, K: torch.Tensor, method: str, max_depth: float = 10.0, normal_sigma: float = 0.0
+) -> torch.Tensor:
     """Encode metric depth ``(B, 1, H, W)`` with intrinsics ``K`` ``(B, 3, 3)`` as ``(B, C, H, W)`` in ``[0, 1]``.
 
     See the module docstring for the methods, the normal convention and the handling of invalid depth and of
@@ -123,6 +156,8 @@ def encode_depth(depth: torch.Tensor, K: torch.Tensor, method: str, max_depth: f
     """
     check_method(method)
     _check_inputs(depth, K, max_depth)
+    if not normal_sigma >= 0:
+        raise ValueError(f"expected normal_sigma >= 0, got {normal_sigma}")
     valid = valid_depth_mask(depth)
     depth = torch.where(valid, depth, torch.zeros_like(depth))  # NaN/inf/negative → 0 before any arithmetic
     K = K.to(device=depth.device, dtype=depth.dtype)
@@ -133,14 +168,15 @@ def encode_depth(depth: torch.Tensor, K: torch.Tensor, method: str, max_depth: f
     if method == "triple":
         return scaled.expand(-1, 3, -1, -1).contiguous()
     if method == "jet":
-        # apply_colormap reads a float channel as [0, 1] only when all its values are <= 1, which `scaled`
-        # (clamped) always is, so a near-only depth map is not read as [0, 255].
+        # apply_colormap reads a float channel as [0, 1] when all its values are <= 1 and as [0, 255] otherwise
+        # (kornia 0.9.2, per sample and channel). Feeding it raw metres would switch scale with the map's
+        # maximum (a room under 1 m vs one beyond); `scaled` is clamped to [0, 1], so it is always read as [0, 1].
         palette = _jet_palette(depth.device, depth.dtype)
         jet = apply_colormap(scaled, palette).to(depth.dtype)
         return torch.where(valid, jet, torch.zeros_like(jet))
 
     # normals / mnd
-    n, trusted = _unit_normals(depth, K, valid)
+    n, trusted = _unit_normals(depth, K, valid, normal_sigma)
     mapped = (n + 1.0) * 0.5
     if method == "normals":
         out = mapped
@@ -152,19 +188,22 @@ def encode_depth(depth: torch.Tensor, K: torch.Tensor, method: str, max_depth: f
 class DepthEncoder(nn.Module):
     """Module form of :func:`encode_depth`, for configs: ``DepthEncoder("mnd", max_depth=10.0)(depth, K)``."""
 
-    def __init__(self, method: str = "mnd", max_depth: float = 10.0):
+    def __init__(self, method: str = "mnd", max_depth: float = 10.0, normal_sigma: float = 0.0):
         super().__init__()
         self.method = check_method(method)
         if not max_depth > 0:
             raise ValueError(f"expected max_depth > 0, got {max_depth}")
+        if not normal_sigma >= 0:
+            raise ValueError(f"expected normal_sigma >= 0, got {normal_sigma}")
         self.max_depth = float(max_depth)
+        self.normal_sigma = float(normal_sigma)
 
     @property
     def out_channels(self) -> int:
         return CHANNELS[self.method]
 
     def forward(self, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-        return encode_depth(depth, K, self.method, self.max_depth)
+        return encode_depth(depth, K, self.method, self.max_depth, self.normal_sigma)
 
     def extra_repr(self) -> str:
-        return f"method={self.method!r}, max_depth={self.max_depth}"
+        return f"method={self.method!r}, max_depth={self.max_depth}, normal_sigma={self.normal_sigma}"

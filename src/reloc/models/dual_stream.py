@@ -1,0 +1,154 @@
+"""The dual-stream CNN of Li et al. (Fig. 1): a colour PoseNet and a depth PoseNet, fused.
+
+Each stream is a full :class:`~reloc.models.posenet.PoseNet` (its own three pose heads, used by
+training stage one). The fusion point selects which stream features are concatenated:
+
+- ``"final"`` (the paper's network): the two 2048-d place feature vectors → concat (4096)
+  → FC 4096 + ReLU → dropout → FC 3 + FC 4.
+- ``"regression1"``: the 1024-d FC features of auxiliary head 1 (after inception4a, "Icp-3")
+  of both streams → concat (2048) → the same fusion head.
+- ``"regression2"``: likewise with auxiliary head 2 (after inception4d, "Icp-6").
+
+Submodules: ``color_stream``, ``depth_stream`` (PoseNets) and ``fusion``
+(:class:`~reloc.models.heads.FusionHead`: everything after the concatenation, including its
+pose layers ``fusion.pose.xyz`` / ``fusion.pose.wpqr``), so a training stage can freeze them.
+
+``forward(color, depth)`` returns a dict:
+
+- ``"pose"``: ``(B, 7)`` fused pose, raw quaternion
+- ``"color"``, ``"depth"``: each stream's own PoseNet output dict (``pose``, ``feat``, ``aux`` ...)
+- ``"concat"``: ``(B, D_color + D_depth)`` the concatenated stream features (4096 for ``final``)
+- ``"fused_feat"``: ``(B, fusion_dim)`` the features after the fusion FC + ReLU (before dropout)
+
+``forward`` is literally :meth:`DualStream.stream_features`'s computation followed by
+:meth:`DualStream.fusion_forward`, so features precomputed with frozen streams (in eval mode)
+give the same fused pose.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .heads import FusionHead
+from .posenet import PoseNet, predict_pose
+
+__all__ = ["DualStream", "FUSION_POINTS"]
+
+#: fusion point → the stream output key that is concatenated
+FUSION_POINTS = {"final": "feat", "regression1": "reg1_feat", "regression2": "reg2_feat"}
+
+
+class DualStream(nn.Module):
+    """Colour stream + depth stream + fusion head (see the module docstring).
+
+    Args:
+        color, depth: the two streams (PoseNets, any backbones / channel counts).
+        fusion: ``"final"``, ``"regression1"`` or ``"regression2"``.
+        fusion_dim: size of the fusion FC (4096).
+        dropout: dropout after the fusion FC (0.5).
+        concat_dropout: dropout on the concatenated features before the fusion FC (default 0:
+            off; set it for a Bayesian dual-stream network whose samples should also vary
+            with the streams' features).
+    """
+
+    def __init__(
+        self,
+        color: PoseNet,
+        depth: PoseNet,
+        fusion: str = "final",
+        fusion_dim: int = 4096,
+        dropout: float = 0.5,
+        concat_dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        if fusion not in FUSION_POINTS:
+            raise ValueError(f"fusion must be one of {sorted(FUSION_POINTS)}, got {fusion!r}")
+        for name, stream in (("color", color), ("depth", depth)):
+            if not isinstance(stream, PoseNet):
+                raise TypeError(f"{name} stream must be a PoseNet, got {type(stream).__name__}")
+            if fusion != "final" and not stream.has_aux_heads:
+                raise ValueError(f"fusion={fusion!r} needs the {name} stream's auxiliary heads (aux_heads=True)")
+        self.color_stream = color
+        self.depth_stream = depth
+        self.fusion_point = fusion
+        self._feat_key = FUSION_POINTS[fusion]
+        dims = [s.feat_dim if fusion == "final" else s.aux_fc_dim for s in (color, depth)]
+        self.concat_dim = sum(dims)
+        self.fusion = FusionHead(self.concat_dim, fusion_dim, dropout, concat_dropout)
+        self.fusion_dim = int(fusion_dim)
+        self._streams_frozen = False
+        #: ``reloc.models.build_model(model.hparams_dict)`` rebuilds the model
+        self.hparams_dict: dict[str, Any] = {
+            "name": "dual_stream",
+            "color": dict(color.hparams_dict),
+            "depth": dict(depth.hparams_dict),
+            "fusion": fusion,
+            "fusion_dim": self.fusion_dim,
+            "fusion_dropout": float(dropout),
+            "concat_dropout": float(concat_dropout),
+        }
+
+    # -- the two halves ------------------------------------------------------------------------
+
+    def _run_streams(self, color: Tensor, depth: Tensor, aux: bool | None) -> tuple[dict, dict]:
+        features = self.fusion_point != "final"
+        return (
+            self.color_stream(color, aux=aux, features=features),
+            self.depth_stream(depth, aux=aux, features=features),
+        )
+
+    def _concat(self, out_color: dict, out_depth: dict) -> Tensor:
+        return torch.cat([out_color[self._feat_key], out_depth[self._feat_key]], dim=1)
+
+    def stream_features(self, color: Tensor, depth: Tensor) -> Tensor:
+        """The concatenated stream features at the fusion point, ``(B, concat_dim)``."""
+        return self._concat(*self._run_streams(color, depth, aux=False))
+
+    def fusion_forward(self, concat: Tensor, return_features: bool = False):
+        """Fused ``(B, 7)`` pose from concatenated features (and the fused features if asked)."""
+        if concat.ndim != 2 or concat.shape[1] != self.concat_dim:
+            raise ValueError(f"expected concatenated features (B, {self.concat_dim}), got {tuple(concat.shape)}")
+        pose, fused = self.fusion(concat)
+        return (pose, fused) if return_features else pose
+
+    def forward(self, color: Tensor, depth: Tensor, *, aux: bool | None = None) -> dict[str, Any]:
+        """See the module docstring; ``aux`` (stream auxiliary poses) defaults to ``self.training``."""
+        out_color, out_depth = self._run_streams(color, depth, aux)
+        concat = self._concat(out_color, out_depth)
+        pose, fused = self.fusion_forward(concat, return_features=True)
+        return {"pose": pose, "color": out_color, "depth": out_depth, "concat": concat, "fused_feat": fused}
+
+    @torch.no_grad()
+    def predict(self, color: Tensor, depth: Tensor) -> Tensor:
+        """Normalised fused ``(B, 7)`` poses (no gradient; train/eval mode left as it is)."""
+        return predict_pose(self.forward(color, depth, aux=False))
+
+    # -- freezing ------------------------------------------------------------------------------
+
+    def freeze_streams(self, frozen: bool = True) -> DualStream:
+        """Freeze (or unfreeze) both streams: no gradients, and kept in eval mode by ``train()``.
+
+        Frozen streams stay in eval mode (BatchNorm statistics and dropout fixed) even when the
+        model is put in training mode, as in stage two where only ``fusion`` is trained.
+        Returns ``self``.
+        """
+        self._streams_frozen = bool(frozen)
+        for stream in (self.color_stream, self.depth_stream):
+            for p in stream.parameters():
+                p.requires_grad_(not frozen)
+        self.train(self.training)
+        return self
+
+    @property
+    def streams_frozen(self) -> bool:
+        return self._streams_frozen
+
+    def train(self, mode: bool = True) -> DualStream:
+        super().train(mode)
+        if self._streams_frozen:
+            self.color_stream.eval()
+            self.depth_stream.eval()
+        return self

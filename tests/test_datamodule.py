@@ -1,0 +1,99 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from fakedata import write_seven_scenes, write_depth_png, fake_depth
+from reloc.data.cache import CachedFrames, resized_shape
+from reloc.data.datamodule import RelocDataModule
+from reloc.data.readers import SevenScenes
+
+
+@pytest.fixture()
+def scene(tmp_path):
+    return write_seven_scenes(tmp_path / "data", sequences={"seq-01": 4, "seq-02": 3}, train=(1,), test=(2,),
+                              size=(64, 48), conditions={"seq-02": "night"})
+
+
+def test_resized_shape():
+    assert resized_shape(480, 640, 256) == (256, 341)
+    assert resized_shape(640, 480, 256) == (341, 256)
+    assert resized_shape(48, 64, None) == (48, 64)
+
+
+def test_cache_matches_reader_and_is_reused(scene, tmp_path):
+    ds = SevenScenes(scene, "train")
+    cache = CachedFrames(ds, tmp_path / "cache", short_side=24)
+    assert len(cache) == 4
+    s, raw = cache[1], ds[1]
+    assert s["color"].dtype == torch.uint8 and s["color"].shape == (3, 24, 32)
+    assert s["depth"].dtype == torch.float32 and s["depth"].shape == (1, 24, 32)
+    # nearest-neighbour depth: every cached depth value exists in the source frame (0 stays 0)
+    assert set(np.unique(s["depth"].numpy())) <= set(np.unique(raw["depth"].numpy()))
+    # half-size: fx halves, cx follows the pixel-centre rule (cx + 0.5) / 2 - 0.5
+    K0 = raw["K"]
+    assert s["K"][0, 0].item() == pytest.approx(K0[0, 0].item() / 2)
+    assert s["K"][0, 2].item() == pytest.approx((K0[0, 2].item() + 0.5) / 2 - 0.5)
+    assert torch.equal(s["pose"], raw["pose"]) and s["path"] == raw["path"]
+    # the second construction maps the same files instead of decoding again
+    (folder,) = [p for p in (tmp_path / "cache").iterdir()]
+    mtime = (folder / "color.u8").stat().st_mtime_ns
+    again = CachedFrames(SevenScenes(scene, "train"), tmp_path / "cache", short_side=24)
+    assert (folder / "color.u8").stat().st_mtime_ns == mtime
+    assert torch.equal(again[2]["color"], cache[2]["color"])
+    meta = json.loads((folder / "meta.json").read_text())
+    assert meta["n"] == 4 and meta["h"] == 24 and meta["w"] == 32
+
+
+def test_cache_rebuilds_when_a_file_changes(scene, tmp_path):
+    ds = SevenScenes(scene, "train")
+    CachedFrames(ds, tmp_path / "cache", short_side=24)
+    f = ds.frames[0].depth_path
+    write_depth_png(f, fake_depth((64, 48), seed=99))
+    os.utime(f, ns=(1, 1))
+    CachedFrames(SevenScenes(scene, "train"), tmp_path / "cache", short_side=24)
+    assert len([p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]) == 2
+
+
+def test_failed_build_leaves_no_cache(scene, tmp_path, monkeypatch):
+    ds = SevenScenes(scene, "train")
+    calls = {"n": 0}
+    real = type(ds).__getitem__
+
+    def boom(self, i):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("disk on fire")
+        return real(self, i)
+
+    monkeypatch.setattr(type(ds), "__getitem__", boom)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        CachedFrames(ds, tmp_path / "cache", short_side=24)
+    assert list((tmp_path / "cache").iterdir()) == []
+
+
+def test_datamodule_splits_and_batches(scene, tmp_path):
+    dm = RelocDataModule(source="7scenes", root=str(scene), short_side=24, batch_size=2, eval_batch_size=3,
+                         cache_dir=str(tmp_path / "cache"))
+    dm.setup("fit")
+    assert len(dm.dataset("train")) == 4
+    assert len(dm.dataset("val")) == 3  # no ValSplit.txt: the test split
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["color"].shape == (2, 3, 24, 32) and batch["K"].shape == (2, 3, 3)
+    test = next(iter(dm.test_dataloader()))
+    assert test["condition"] == ["night"] * 3
+    assert dm.has_depth
+
+
+def test_datamodule_uses_val_split_when_present(tmp_path):
+    root = write_seven_scenes(tmp_path / "d", sequences={"seq-01": 2, "seq-02": 2, "seq-03": 3},
+                              train=(1,), test=(2,), val=(3,))
+    dm = RelocDataModule(source="7scenes", root=str(root), short_side=None, cache=False)
+    assert len(dm.dataset("val")) == 3
+
+
+def test_datamodule_requires_root(tmp_path):
+    with pytest.raises(ValueError, match="data.root is required"):
+        RelocDataModule(source="7scenes").scene_root
