@@ -1,0 +1,19 @@
+# @package _global_
+# Checks an install end to end in well under a minute on a CPU: all three stages with a tiny network
+# on tiny images. Runs on a small rendered benchmark, or on any 7-Scenes-layout folder: data.root=...
+name: smoke
+crop: 48
+model:
+  backbone: tiny
+  fusion_dim: 512
+data:
+  short_side: 56
+  batch_size: 8
+  eval_batch_size: 32
+stages:
+  separate: {max_steps: 16, val_every: 8}
+  finetune_fc: {max_steps: 24, val_every: 12, feature_crops: 2, feature_batch_size: 32}
+  finetune_all: {max_steps: 8, val_every: 8}
+  single: {max_steps: 16, val_every: 8}
+trainer:
+  log_every_n_steps: 4

@@ -1,0 +1,2 @@
+# One network trained on its own: the PoseNet baselines (model=posenet_*)
+name: single

@@ -1,0 +1,91 @@
+"""Checkpoints of the stages: atomic saving, our metadata, and checked loading across stages."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+
+import torch
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, not ours, or of another model/encoding."""
+
+
+def atomic_save(obj, path: str | Path) -> None:
+    """``torch.save`` into a temporary file next to ``path``, then rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated or not a torch file
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or "reloc" not in ckpt or "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: not a reloc checkpoint (no 'reloc' metadata); it was not written by reloc.train")
+    return ckpt
+
+
+#: model keys that must agree between a checkpoint and the model it is loaded into
+_ARCH_KEYS = ("name", "backbone", "fusion_dim")
+
+
+def check_compatible(ckpt: dict, path, model_cfg: dict, inputs: dict, allow_fusion_change: bool) -> None:
+    """Raise a CheckpointError naming the first difference between a checkpoint and the target model."""
+    meta = ckpt["reloc"]
+    src_model, src_inputs = meta["model"], meta["inputs"]
+    for k in _ARCH_KEYS:
+        if src_model.get(k) != model_cfg.get(k):
+            raise CheckpointError(
+                f"{path}: holds a model with {k}={src_model.get(k)!r}, but this run builds {k}={model_cfg.get(k)!r} "
+                f"(stage {meta['stage']!r} checkpoint); use the same model config or another checkpoint"
+            )
+    if src_inputs != inputs:
+        raise CheckpointError(
+            f"{path}: was trained with inputs {src_inputs} (depth encoding {src_inputs.get('encoding')!r}), "
+            f"but this run uses {inputs}; use encoding={src_inputs.get('encoding')} or another checkpoint"
+        )
+    if not allow_fusion_change and src_model.get("fusion") != model_cfg.get("fusion"):
+        raise CheckpointError(
+            f"{path}: fusion point {src_model.get('fusion')!r} differs from this run's {model_cfg.get('fusion')!r}"
+        )
+
+
+def load_weights(module, path: str | Path, from_stages: tuple[str, ...]) -> dict:
+    """Load a previous stage's weights into ``module`` (a stage LightningModule), after checking them.
+
+    The fusion layers are taken from the checkpoint only when it came from a stage that trained them
+    (stage one leaves them untrained, and its checkpoint may be reused with another fusion point).
+    """
+    ckpt = read_checkpoint(path)
+    meta = ckpt["reloc"]
+    if meta["stage"] not in from_stages:
+        raise CheckpointError(
+            f"{path}: is a {meta['stage']!r} checkpoint; stage {module.stage_name!r} starts from one of {list(from_stages)}"
+        )
+    trained_fusion = meta["stage"] != "separate"
+    check_compatible(ckpt, path, module.hparams.model, module.inputs, allow_fusion_change=not trained_fusion)
+    state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    if not trained_fusion:
+        state = {k: v for k, v in state.items() if not k.startswith("fusion.")}
+    missing, unexpected = module.model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if trained_fusion or not k.startswith("fusion.")]
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
+    crit = {k[len("criterion."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("criterion.")}
+    if crit and hasattr(module, "criterion"):
+        module.criterion.load_state_dict(crit, strict=False)
+    return meta

@@ -1,0 +1,203 @@
+"""Decode-and-resize-once cache for any reader.
+
+The first use of a dataset at a given resolution decodes every frame, resizes it so that its
+shorter side is ``short_side`` pixels (colour: antialiased bilinear; depth: nearest neighbour,
+so no depth value is invented across edges), and stores the result as memory-mapped arrays:
+
+    <cache_dir>/<key>/color.u8     (N, 3, h, w) uint8
+    <cache_dir>/<key>/depth.f32    (N, 1, h, w) float32 metres, 0 = invalid
+    <cache_dir>/<key>/meta.json    shapes, frame paths, the key's inputs
+
+``key`` hashes the reader's frame list (paths, file sizes, modification times, depth scale)
+and ``short_side``, so a changed dataset or resolution builds a new cache. The folder is built
+under a temporary name and renamed into place when complete: an interrupted build is never
+mistaken for a cache. Later epochs and runs read uint8/float32 straight from the page cache;
+DataLoader workers only index arrays.
+
+Intrinsics are scaled with the image: ``fx' = fx·s_x``, ``cx' = (cx + 0.5)·s_x − 0.5`` (pixel
+centres at integer coordinates, the convention of Kornia and OpenCV).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+
+from reloc.data.schema import FrameDataset, make_sample
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+
+
+def resized_shape(h: int, w: int, short_side: int | None) -> tuple[int, int]:
+    """Output ``(h, w)`` when the shorter side becomes ``short_side`` (aspect kept, rounded)."""
+    if not short_side:
+        return h, w
+    s = short_side / min(h, w)
+    return (short_side, round(w * s)) if h <= w else (round(h * s), short_side)
+
+
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
+    """Intrinsics of an image resized by ``(sx, sy)``; ``K`` is ``(..., 3, 3)``."""
+    K = K.clone()
+    K[..., 0, 0] *= sx
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 1] *= sy
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def resize_frame(color: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, short_side: int | None):
+    """Resize one decoded frame (``color`` uint8 (3,H,W), ``depth`` (1,H,W)) and its intrinsics."""
+    H, W = color.shape[-2:]
+    h, w = resized_shape(H, W, short_side)
+    if (h, w) == (H, W):
+        return color, depth, K
+    c = F.interpolate(color[None].float(), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+    c = c.round().clamp(0, 255).to(torch.uint8)[0]
+    d = F.interpolate(depth[None], size=(h, w), mode="nearest-exact")[0]
+    return c, d, scale_intrinsics(K, w / W, h / H)
+
+
+class _Resized(Dataset):
+    """Decodes and resizes frames of a reader (used by workers while building the cache)."""
+
+    def __init__(self, ds: FrameDataset, short_side: int | None):
+        self.ds, self.short_side = ds, short_side
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        s = self.ds[i]
+        c, d, K = resize_frame(s["color"], s["depth"], s["K"], self.short_side)
+        return {"i": i, "color": c, "depth": d, "K": K}
+
+
+def cache_key(ds: FrameDataset, short_side: int | None) -> str:
+    h = hashlib.sha1()
+    h.update(f"v{CACHE_VERSION}|{type(ds).__name__}|{short_side}|{ds.has_depth}".encode())
+    for f in ds.frames:
+        for p in (f.color_path, f.depth_path):
+            if p is None:
+                h.update(b"-")
+                continue
+            st = os.stat(p)
+            h.update(f"{os.path.abspath(p)}|{st.st_size}|{st.st_mtime_ns}|".encode())
+        h.update(f"{f.depth_scale}".encode())
+    return h.hexdigest()[:16]
+
+
+class CachedFrames(Dataset):
+    """A reader's frames, decoded and resized once into memory-mapped arrays.
+
+    Returns the same sample schema as the reader (see ``reloc.data.schema``), at the cached
+    resolution, plus ``index`` (the frame's position in the reader).
+    """
+
+    def __init__(self, ds: FrameDataset, cache_dir: str | Path, short_side: int | None = 256, num_workers: int = 0):
+        if len(ds) == 0:
+            raise ValueError(f"dataset {ds.name!r} has no frames to cache")
+        self.ds = ds
+        self.short_side = short_side
+        self.dir = Path(cache_dir) / cache_key(ds, short_side)
+        if not (self.dir / "meta.json").is_file():
+            self._build(num_workers)
+        meta = json.loads((self.dir / "meta.json").read_text())
+        n, h, w = meta["n"], meta["h"], meta["w"]
+        self.color = np.memmap(self.dir / "color.u8", np.uint8, "r", shape=(n, 3, h, w))
+        self.depth = np.memmap(self.dir / "depth.f32", np.float32, "r", shape=(n, 1, h, w))
+        self.K = torch.tensor(meta["K"], dtype=torch.float32)
+        self.has_depth = ds.has_depth
+
+    # -- building -------------------------------------------------------------------------
+    def _build(self, num_workers: int) -> None:
+        t0 = time.perf_counter()
+        ds = self.ds
+        H0, W0 = _first_size(ds)
+        h, w = resized_shape(H0, W0, self.short_side)
+        n = len(ds)
+        self.dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.dir.parent / f".{self.dir.name}.{uuid.uuid4().hex[:8]}.tmp"
+        tmp.mkdir()
+        try:
+            cmap = np.memmap(tmp / "color.u8", np.uint8, "w+", shape=(n, 3, h, w))
+            dmap = np.memmap(tmp / "depth.f32", np.float32, "w+", shape=(n, 1, h, w))
+            Ks = np.zeros((n, 3, 3), np.float64)
+            loader = DataLoader(_Resized(ds, self.short_side), batch_size=None, num_workers=num_workers)
+            for s in loader:
+                i = s["i"]
+                if tuple(s["color"].shape[-2:]) != (h, w):
+                    f = ds.frames[i]
+                    raise ValueError(
+                        f"{f.color_path}: resized to {tuple(s['color'].shape[-2:])}, expected {(h, w)}; "
+                        f"all frames of {ds.name!r} must have the same size (the first is {W0}x{H0})"
+                    )
+                cmap[i] = s["color"].numpy()
+                dmap[i] = s["depth"].numpy()
+                Ks[i] = s["K"].numpy()
+            cmap.flush()
+            dmap.flush()
+            del cmap, dmap
+            meta = {
+                "version": CACHE_VERSION,
+                "n": n,
+                "h": h,
+                "w": w,
+                "short_side": self.short_side,
+                "source_size": [H0, W0],
+                "dataset": ds.name,
+                "reader": type(ds).__name__,
+                "K": Ks.tolist(),
+                "frames": [str(f.color_path) for f in ds.frames],
+            }
+            (tmp / "meta.json").write_text(json.dumps(meta))
+            try:
+                os.replace(tmp, self.dir)
+            except OSError:  # another process finished the same cache first
+                if not (self.dir / "meta.json").is_file():
+                    raise
+                shutil.rmtree(tmp, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        log.info("cached %d frames of %s at %dx%d in %.1fs -> %s", n, ds.name, w, h, time.perf_counter() - t0, self.dir)
+
+    # -- access ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> dict:
+        f = self.ds.frames[i]
+        s = make_sample(np.array(self.color[i]), np.array(self.depth[i]), f)
+        s["K"] = self.K[i]
+        s["index"] = i
+        return s
+
+    @property
+    def frames(self):
+        return self.ds.frames
+
+    @property
+    def name(self) -> str:
+        return self.ds.name
+
+    def require_depth(self, who: str) -> None:
+        self.ds.require_depth(who)
+
+
+def _first_size(ds: FrameDataset) -> tuple[int, int]:
+    s = ds[0]
+    return tuple(s["color"].shape[-2:])

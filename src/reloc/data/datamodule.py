@@ -1,0 +1,155 @@
+"""LightningDataModule over any reader, with the decode-once cache.
+
+Splits (documented choice):
+
+- ``train``: the dataset's training split (7-Scenes ``TrainSplit.txt``, PoseNet ``dataset_train.txt``).
+- ``val``: ``val_split: auto`` takes the dataset's validation split when it has one (the rendered
+  benchmark writes ``ValSplit.txt``, a separate normal-condition sequence) and otherwise the test
+  split, as 7-Scenes and the PoseNet repositories do (they have no validation set). Set
+  ``val_split`` to a split name to choose explicitly.
+- ``test``: the test split, all conditions; each sample carries its ``condition`` so metrics are
+  reported per condition.
+
+TUM RGB-D sequences are one split each: give ``root`` (train) and ``test_root`` (and optionally
+``val_root``) as separate sequence folders.
+
+The loaders carry raw uint8 colour and metric depth at the cached resolution; the depth
+encoding and the crops run on the batch on the device (``reloc.data.transforms``).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from torch.utils.data import DataLoader
+
+from reloc.data.cache import CachedFrames
+from reloc.paths import cache_root
+
+log = logging.getLogger(__name__)
+
+
+class RelocDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        source: str = "rendered",
+        root: str | None = None,
+        test_root: str | None = None,
+        val_root: str | None = None,
+        synth: Any = None,
+        reader_kwargs: dict | None = None,
+        train_split: str = "train",
+        val_split: str = "auto",
+        test_split: str = "test",
+        short_side: int | None = 256,
+        batch_size: int = 32,
+        eval_batch_size: int | None = None,
+        num_workers: int = 0,
+        cache: bool = True,
+        cache_dir: str | None = None,
+        pin_memory: bool = False,
+    ):
+        super().__init__()
+        self.source = source
+        self.root = root
+        self.test_root = test_root
+        self.val_root = val_root
+        self.synth = synth
+        self.reader_kwargs = dict(reader_kwargs or {})
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.short_side = short_side
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.num_workers = num_workers
+        self.cache = cache
+        self.cache_dir = Path(cache_dir) if cache_dir else cache_root() / "frames"
+        self.pin_memory = pin_memory
+        self.datasets: dict[str, Any] = {}
+        self._scene_root: Path | None = None
+
+    # -- datasets ---------------------------------------------------------------------------
+    @property
+    def scene_root(self) -> Path:
+        """The dataset folder (for the rendered benchmark: generated on first use)."""
+        if self._scene_root is None:
+            if self.source == "rendered":
+                from reloc.data.synth import ensure_benchmark
+
+                if self.synth is None:
+                    raise ValueError("data.source=rendered needs a data.synth config (see conf/synth/default.yaml)")
+                self._scene_root = Path(ensure_benchmark(self.synth, Path(self.root) if self.root else None))
+            else:
+                if not self.root:
+                    raise ValueError(f"data.root is required for data.source={self.source!r} (the dataset folder)")
+                self._scene_root = Path(self.root).expanduser()
+        return self._scene_root
+
+    @property
+    def reader_kind(self) -> str:
+        return "7scenes" if self.source == "rendered" else self.source
+
+    def _split_name(self, stage: str) -> str:
+        split = self.splits[stage]
+        if stage == "val" and split == "auto":
+            root = self.val_root or self.scene_root
+            return "val" if self.reader_kind == "7scenes" and (Path(root) / "ValSplit.txt").is_file() else "test"
+        return split
+
+    def dataset(self, stage: str):
+        """The (cached) dataset of ``stage`` in ``train``, ``val``, ``test``."""
+        if stage not in self.datasets:
+            from reloc.data.readers import build_dataset
+
+            root = {"train": self.scene_root, "val": self.val_root or self.test_root, "test": self.test_root}[stage]
+            root = Path(root) if root else self.scene_root
+            split = self._split_name(stage)
+            if self.reader_kind == "tum":
+                split = "all"
+            ds = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
+            if len(ds) == 0:
+                raise ValueError(f"{root}: split {split!r} of the {self.reader_kind} reader has no frames")
+            if self.cache:
+                ds = CachedFrames(ds, self.cache_dir, self.short_side, num_workers=self.num_workers)
+            log.info("%s: %d frames (%s split %r of %s)", stage, len(ds), self.reader_kind, split, root)
+            self.datasets[stage] = ds
+        return self.datasets[stage]
+
+    @property
+    def has_depth(self) -> bool:
+        return bool(self.dataset("train").has_depth)
+
+    def setup(self, stage: str | None = None) -> None:
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+        for s in wanted.get(stage, ("train", "val", "test")):
+            self.dataset(s)
+
+    # -- loaders ----------------------------------------------------------------------------
+    def _loader(self, stage: str, shuffle: bool, batch_size: int) -> DataLoader:
+        return DataLoader(
+            self.dataset(stage),
+            batch_size=batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+            pin_memory=self.pin_memory,
+            drop_last=False,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", True, self.batch_size)
+
+    def train_eval_dataloader(self) -> DataLoader:
+        """Training frames in order, for computing features once (stage two)."""
+        return self._loader("train", False, self.eval_batch_size)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", False, self.eval_batch_size)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", False, self.eval_batch_size)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self.test_dataloader()

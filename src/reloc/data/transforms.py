@@ -1,0 +1,336 @@
+"""On-device batch preprocessing: resize, depth encoding, crops, colour normalisation.
+
+This runs *after* a collated batch (see :mod:`reloc.data.schema`) has reached the training device, so the
+crops and the depth encoding run on the GPU when there is one::
+
+    pre = BatchPreprocessor(crop_size=224, encoding="mnd", max_depth=10.0)
+    out = pre(batch, train=True)            # random crop per sample
+    out = pre(batch, train=False)           # centre crop
+    out = pre(batch, train=False, n_crops=32)  # 32 random crops per frame (Bayesian test-time sampling)
+
+Pipeline, per batch:
+
+1. check the raw inputs: ``color`` uint8 ``(B, 3, H, W)``, ``depth`` floating ``(B, 1, H, W)`` in metres
+   (``0`` = invalid; non-finite values are treated as invalid too), ``K`` ``(B, 3, 3)``. Integer depth,
+   negative depth, or depth beyond ``max_plausible_depth`` (millimetres passed as metres) raise.
+2. optional resize so that the short side is ``resize_short_side``, the long side rounded (the paper resizes
+   640x480 to 341x256 before cropping 224x224; :mod:`reloc.data.cache` usually did this already, with the
+   same size rule, depth resampling and ``K`` convention): colour bilinear with Kornia's antialiasing,
+   depth nearest (``nearest-exact``, no new depth values), ``K`` scaled on the half-pixel grid of that
+   resampling:
+   ``fx' = sx·fx``, ``cx' = sx·(cx + 0.5) - 0.5`` (likewise ``y``), ``sx = W'/W``, ``sy = H'/H``.
+3. encode the depth of the **full** (resized) frame with the full-frame ``K``
+   (:func:`reloc.encodings.encode_depth`), *then* crop the encoded map. Encoding before cropping means the
+   normals at the crop border see their real neighbours (no Sobel border artefacts, and the hole-rim mask
+   is right there too), and with ``n_crops > 1`` each frame is encoded once rather than once per crop.
+4. crop with Kornia: a :class:`kornia.augmentation.AugmentationSequential` of ``RandomCrop`` (training, or
+   ``n_crops > 1``) or ``CenterCrop`` (evaluation), with the colour as ``input`` and the metric depth and the
+   encoded depth concatenated as one ``mask``. Masks are cut by the same window as the colour (integer
+   slicing, so nothing is interpolated) and are never touched by intensity augmentations, so an enabled
+   colour jitter (training only, applied after the crop) changes the colour only. Each sample of a batch
+   gets its own random window.
+5. ``K`` is updated for the crop, ``cx -= x0``, ``cy -= y0``, so it describes the output pixels.
+6. colour to float, ``/255``, then normalised with ``mean``/``std`` (ImageNet by default).
+
+Output dict (``N = n_crops``; rows are ordered frame-major: frame 0's N crops, then frame 1's, ...):
+
+- ``color``: float32 ``(B·N, 3, h, w)``, normalised
+- ``depth``: float32 ``(B·N, 1, h, w)``, metres, cropped (only if the batch has ``depth``)
+- ``depth_enc``: float32 ``(B·N, C, h, w)`` in ``[0, 1]`` (only when ``encoding`` is set)
+- ``K``: float32 ``(B·N, 3, 3)``, intrinsics of the output pixels
+- ``pose``: ``(B·N, 7)``, passed through (repeated per crop)
+- ``crop_box``: int64 ``(B·N, 4)`` = ``(x0, y0, x1, y1)``, ``x1``/``y1`` exclusive, in pixels of the
+  (resized) frame
+- ``frame_index``: int64 ``(B·N,)``, the row of the input batch each output row came from
+- every other key (``path``, ``sequence``, ``condition``, ...): a tensor or list with one entry per frame is
+  repeated per crop; anything else is passed through unchanged.
+
+Randomness comes from torch's global RNG (Kornia samples the crop windows and jitter factors with it), so
+``torch.manual_seed`` makes runs reproducible.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import kornia.augmentation as KA
+import torch
+from kornia.enhance import normalize
+from kornia.geometry.transform import resize
+from torch import nn
+
+from reloc.encodings import CHANNELS, check_method, encode_depth
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "BatchPreprocessor",
+    "crop_intrinsics",
+    "resized_shape",
+    "scale_intrinsics",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
+    """Intrinsics ``(..., 3, 3)`` of an image resampled by ``(sx, sy)`` on the half-pixel grid.
+
+    A pixel centre ``u`` of the source lands on ``sx·(u + 0.5) - 0.5`` in the resized image (the grid of
+    ``F.interpolate`` with ``align_corners=False``), so ``fx' = sx·fx`` and ``cx' = sx·(cx + 0.5) - 0.5``.
+    """
+    K = K.clone()
+    K[..., 0, 0] = K[..., 0, 0] * sx
+    K[..., 0, 1] = K[..., 0, 1] * sx
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 1] = K[..., 1, 1] * sy
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def crop_intrinsics(K: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor) -> torch.Tensor:
+    """Intrinsics ``(B, 3, 3)`` of crops whose top-left corners are ``(x0, y0)`` (each ``(B,)``)."""
+    K = K.clone()
+    K[:, 0, 2] = K[:, 0, 2] - x0.to(K)
+    K[:, 1, 2] = K[:, 1, 2] - y0.to(K)
+    return K
+
+
+def resized_shape(h: int, w: int, short_side: int) -> tuple[int, int]:
+    """``(h, w)`` once the shorter side is ``short_side``, the other side rounded (as the data cache does)."""
+    s = short_side / min(h, w)
+    return (short_side, max(1, round(w * s))) if h <= w else (max(1, round(h * s)), short_side)
+
+
+def _pair(size: int | Sequence[int], name: str) -> tuple[int, int]:
+    if isinstance(size, int):
+        size = (size, size)
+    size = tuple(int(s) for s in size)
+    if len(size) != 2 or min(size) < 1:
+        raise ValueError(f"expected {name} as an int or (h, w) of positive ints, got {size}")
+    return size  # type: ignore[return-value]
+
+
+def _jitter_args(color_jitter) -> tuple[float, float, float, float] | None:
+    if color_jitter is None or color_jitter is False:
+        return None
+    if isinstance(color_jitter, (int, float)):
+        v = float(color_jitter)
+        return (v, v, v, min(v, 0.5) / 4)
+    vals = tuple(float(v) for v in color_jitter)
+    if len(vals) != 4:
+        raise ValueError(f"expected color_jitter as (brightness, contrast, saturation, hue), got {vals}")
+    return vals  # type: ignore[return-value]
+
+
+class BatchPreprocessor(nn.Module):
+    """Turn a raw collated batch into network inputs on the batch's device (see the module docstring).
+
+    Args:
+        crop_size: output size, ``int`` (square) or ``(h, w)``; the paper uses 224.
+        encoding: depth encoding method (``single``, ``triple``, ``normals``, ``jet``, ``mnd``), or ``None``
+            for RGB-only models (no ``depth_enc`` in the output).
+        max_depth: metres mapped to 1 in the depth channels of the encodings.
+        mean, std: colour normalisation after scaling to ``[0, 1]``.
+        color_jitter: ``None`` (default: off), a strength ``s`` (brightness, contrast, saturation ``s``, hue
+            ``min(s, 0.5)/4``) or ``(brightness, contrast, saturation, hue)`` for
+            :class:`kornia.augmentation.ColorJitter`; training only, colour only.
+        color_jitter_p: probability of jittering each sample.
+        resize_short_side: resize raw frames so that their short side has this length before cropping
+            (``None``: the batch is already at its working size, e.g. from the cached data module).
+        max_plausible_depth: raise if a finite depth exceeds this many metres (depth in millimetres passed
+            as metres); ``None`` skips the check (it costs one device sync per batch).
+        normal_sigma: Gaussian smoothing (pixels) of the depth used for normals (``normals``, ``mnd``);
+            see :func:`reloc.encodings.encode_depth`. ``0`` (default) uses the raw depth.
+    """
+
+    def __init__(
+        self,
+        crop_size: int | Sequence[int] = 224,
+        encoding: str | None = "mnd",
+        max_depth: float = 10.0,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+        color_jitter: float | Sequence[float] | None = None,
+        color_jitter_p: float = 1.0,
+        resize_short_side: int | None = None,
+        max_plausible_depth: float | None = 100.0,
+        normal_sigma: float = 0.0,
+    ):
+        super().__init__()
+        self.crop_size = _pair(crop_size, "crop_size")
+        self.encoding = None if encoding is None else check_method(encoding)
+        if not max_depth > 0:
+            raise ValueError(f"expected max_depth > 0, got {max_depth}")
+        self.max_depth = float(max_depth)
+        if len(mean) != 3 or len(std) != 3:
+            raise ValueError(f"expected 3 values each for mean and std, got {list(mean)} and {list(std)}")
+        if min(std) <= 0:
+            raise ValueError(f"expected std > 0, got {list(std)}")
+        self.register_buffer("mean", torch.tensor([float(m) for m in mean]), persistent=False)
+        self.register_buffer("std", torch.tensor([float(s) for s in std]), persistent=False)
+        self.resize_short_side = None if resize_short_side is None else int(resize_short_side)
+        if self.resize_short_side is not None and self.resize_short_side < 1:
+            raise ValueError(f"expected resize_short_side >= 1 or None, got {resize_short_side}")
+        self.max_plausible_depth = max_plausible_depth
+        if not normal_sigma >= 0:
+            raise ValueError(f"expected normal_sigma >= 0, got {normal_sigma}")
+        self.normal_sigma = float(normal_sigma)
+
+        jitter = _jitter_args(color_jitter)
+        self.color_jitter = jitter
+        train_ops: list[nn.Module] = [KA.RandomCrop(self.crop_size)]
+        if jitter is not None:
+            train_ops.append(KA.ColorJitter(*jitter, p=color_jitter_p))
+        self.train_aug = KA.AugmentationSequential(*train_ops, data_keys=["input", "mask"])
+        self.sample_aug = KA.AugmentationSequential(KA.RandomCrop(self.crop_size), data_keys=["input", "mask"])
+        self.eval_aug = KA.AugmentationSequential(KA.CenterCrop(self.crop_size), data_keys=["input", "mask"])
+
+    @property
+    def depth_channels(self) -> int:
+        """Channels of ``depth_enc`` (0 for RGB-only)."""
+        return 0 if self.encoding is None else CHANNELS[self.encoding]
+
+    def extra_repr(self) -> str:
+        return (
+            f"crop_size={self.crop_size}, encoding={self.encoding!r}, max_depth={self.max_depth}, "
+            f"color_jitter={self.color_jitter}, resize_short_side={self.resize_short_side}, "
+            f"normal_sigma={self.normal_sigma}"
+        )
+
+    # ------------------------------------------------------------------ checks
+    def _check(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        if not isinstance(batch, dict):
+            raise TypeError(f"expected a batch dict, got {type(batch).__name__}")
+        for key in ("color", "K"):
+            if key not in batch:
+                raise KeyError(f"batch has no {key!r} (keys: {sorted(batch)})")
+        color, K = batch["color"], batch["K"]
+        if not isinstance(color, torch.Tensor) or color.dim() != 4 or color.shape[1] != 3:
+            raise ValueError(f"expected color (B, 3, H, W), got {_desc(color)}")
+        if color.dtype != torch.uint8:
+            raise TypeError(f"expected raw color as uint8 (B, 3, H, W), got {color.dtype}")
+        B, _, H, W = color.shape
+        if B == 0:
+            raise ValueError("expected a non-empty batch, got B = 0")
+        if not isinstance(K, torch.Tensor) or tuple(K.shape) != (B, 3, 3):
+            raise ValueError(f"expected K ({B}, 3, 3), got {_desc(K)}")
+        if not K.is_floating_point():
+            raise TypeError(f"expected floating K, got {K.dtype}")
+        depth = batch.get("depth")
+        if depth is None:
+            if self.encoding is not None:
+                raise KeyError(f"encoding={self.encoding!r} needs batch['depth'], which is missing")
+            return color, None, K
+        if not isinstance(depth, torch.Tensor) or tuple(depth.shape) != (B, 1, H, W):
+            raise ValueError(f"expected depth ({B}, 1, {H}, {W}) (like color), got {_desc(depth)}")
+        if not depth.is_floating_point():
+            raise TypeError(
+                f"expected metric depth as a floating tensor (metres, 0 = invalid), got {depth.dtype}; "
+                "raw sensor units must be divided by the depth scale (e.g. 1000 for millimetres) first"
+            )
+        if self.max_plausible_depth is not None:
+            finite = torch.isfinite(depth)
+            lo = torch.where(finite, depth, torch.zeros_like(depth)).amin()
+            hi = torch.where(finite, depth, torch.zeros_like(depth)).amax()
+            lo, hi = torch.stack([lo, hi]).tolist()  # one sync
+            if lo < 0:
+                raise ValueError(f"expected depth >= 0 (metres, 0 = invalid), got a minimum of {lo:g}")
+            if hi > self.max_plausible_depth:
+                raise ValueError(
+                    f"depth reaches {hi:g}, beyond max_plausible_depth={self.max_plausible_depth:g} m: "
+                    "is it in millimetres (or other sensor units) rather than metres?"
+                )
+        return color, depth, K
+
+    # ----------------------------------------------------------------- forward
+    def forward(self, batch: dict, train: bool | None = None, n_crops: int = 1) -> dict:
+        """Preprocess ``batch``; ``train=None`` follows ``self.training``. See the module docstring."""
+        if train is None:
+            train = self.training
+        if not isinstance(n_crops, int) or n_crops < 1:
+            raise ValueError(f"expected n_crops >= 1, got {n_crops!r}")
+        color, depth, K = self._check(batch)
+        B = color.shape[0]
+        K = K.float()
+        color = color.float() / 255.0
+        if depth is not None:
+            depth = depth.float()
+
+        if self.resize_short_side is not None:
+            H, W = color.shape[-2:]
+            h2, w2 = resized_shape(H, W, self.resize_short_side)
+            color = resize(color, (h2, w2), interpolation="bilinear", antialias=True).clamp(0.0, 1.0)
+            if depth is not None:
+                depth = resize(depth, (h2, w2), interpolation="nearest-exact")
+            K = scale_intrinsics(K, w2 / W, h2 / H)
+
+        H, W = color.shape[-2:]
+        ch, cw = self.crop_size
+        if ch > H or cw > W:
+            raise ValueError(f"crop_size {self.crop_size} does not fit in the {H}x{W} frame")
+
+        # Encode the full frame, then crop (see the module docstring).
+        masks = None
+        if depth is not None:
+            parts = [depth]
+            if self.encoding is not None:
+                parts.append(encode_depth(depth, K, self.encoding, self.max_depth, self.normal_sigma))
+            masks = torch.cat(parts, dim=1)
+
+        frame_index = torch.arange(B, device=color.device)
+        if n_crops > 1:
+            frame_index = frame_index.repeat_interleave(n_crops)
+            color = color.repeat_interleave(n_crops, dim=0)
+            K = K.repeat_interleave(n_crops, dim=0)
+            if masks is not None:
+                masks = masks.repeat_interleave(n_crops, dim=0)
+
+        if train:
+            aug = self.train_aug
+        elif n_crops > 1:
+            aug = self.sample_aug
+        else:
+            aug = self.eval_aug
+        params = aug.forward_parameters(color.shape)
+        if masks is not None:
+            color, masks = aug(color, masks, params=params, data_keys=["input", "mask"])
+        else:
+            color = aug(color, params=params, data_keys=["input"])
+        src = next(p.data["src"] for p in params if p.name.startswith(("RandomCrop", "CenterCrop")))
+        x0 = src[:, 0, 0].round().long().to(color.device)
+        y0 = src[:, 0, 1].round().long().to(color.device)
+        crop_box = torch.stack([x0, y0, x0 + cw, y0 + ch], dim=1)
+
+        out: dict = {}
+        for key, value in batch.items():  # pass-through keys first; the processed ones overwrite them
+            if key in ("color", "depth", "K"):
+                continue
+            out[key] = _repeat_rows(value, B, n_crops)
+        out["color"] = normalize(color.clamp(0.0, 1.0), self.mean.to(color), self.std.to(color))
+        if masks is not None:
+            out["depth"] = masks[:, :1]
+            if self.encoding is not None:
+                out["depth_enc"] = masks[:, 1:]
+        out["K"] = crop_intrinsics(K, x0, y0)
+        out["crop_box"] = crop_box
+        out["frame_index"] = frame_index
+        return out
+
+
+def _repeat_rows(value, B: int, n: int):
+    """Repeat a per-frame tensor or list ``n`` times per frame (frame-major); pass anything else through."""
+    if n == 1:
+        return value
+    if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape[0] == B:
+        return value.repeat_interleave(n, dim=0)
+    if isinstance(value, (list, tuple)) and len(value) == B:
+        return [v for v in value for _ in range(n)]
+    return value
+
+
+def _desc(x) -> str:
+    if isinstance(x, torch.Tensor):
+        return f"{tuple(x.shape)} {x.dtype}"
+    return type(x).__name__

@@ -1,0 +1,254 @@
+"""Machinery shared by the training stages: on-device preprocessing, metrics, optimisers.
+
+Every stage is its own LightningModule (``separate``, ``finetune_fc``, ``finetune_all``, and
+``single`` for the PoseNet baselines) built from the same constructor arguments, so a stage's
+checkpoint records exactly which model, encoding and loss it holds (``hparams``) and the next
+stage can check it before loading.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from reloc.data.transforms import BatchPreprocessor
+from reloc.encodings import CHANNELS
+from reloc.geometry import normalize_pose, pose_errors
+from reloc.metrics import summarize_by_condition
+
+log = logging.getLogger(__name__)
+
+#: the stream heads whose poses a dual-stream stage reports
+HEADS_DUAL = ("color", "depth", "fused")
+
+
+def to_container(cfg: Any) -> Any:
+    """Plain Python containers for configs (checkpoints store these, not OmegaConf objects)."""
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return cfg
+
+
+def model_inputs(model_cfg: dict, encoding: dict) -> dict:
+    """Resolve what a model consumes: the depth encoding it uses and its input channel counts.
+
+    ``model_cfg["input"]`` for a PoseNet is ``rgb`` (3 channels), ``depth`` (the encoding's channels) or
+    ``rgbd`` (early fusion: 3 + the encoding's channels; ``depth_encoding`` picks e.g. ``single`` → 4).
+    A dual-stream model takes RGB in its colour stream and the encoding in its depth stream.
+    """
+    method = model_cfg.get("depth_encoding") or encoding["method"]
+    kind = model_cfg["name"]
+    if kind == "dual_stream":
+        return {"encoding": method, "color_channels": 3, "depth_channels": CHANNELS[method]}
+    if kind == "posenet":
+        inp = model_cfg.get("input", "rgb")
+        if inp == "rgb":
+            return {"encoding": None, "in_channels": 3}
+        if inp == "depth":
+            return {"encoding": method, "in_channels": CHANNELS[method]}
+        if inp == "rgbd":
+            return {"encoding": method, "in_channels": 3 + CHANNELS[method]}
+        raise ValueError(f"model.input: expected rgb, depth or rgbd, got {inp!r}")
+    raise ValueError(f"model.name: expected posenet or dual_stream, got {kind!r}")
+
+
+def stream_loss_config(loss: dict, stream: str) -> dict:
+    """The single-stream loss config of ``stream`` (``color``, ``depth`` or ``fused``) from ``conf/loss``."""
+    kind = loss.get("kind", "euclidean")
+    out = {"kind": kind, "aux_weights": loss.get("aux_weights", [0.3, 0.3, 1.0])}
+    if kind == "learned":
+        out.update({k: loss[k] for k in ("distance", "s_x_init", "s_q_init") if k in loss})
+    else:
+        out.update(loss.get(stream) or {})
+    return out
+
+
+def depth_input(depth_enc: torch.Tensor) -> torch.Tensor:
+    """Centre encoded depth ([0, 1]) for the network like normalised colour (invalid 0 → -2)."""
+    return (depth_enc - 0.5) / 0.25
+
+
+class PoseStage(L.LightningModule):
+    """Base LightningModule of the stages.
+
+    Args:
+        model: the model config (``conf/model/*.yaml``).
+        encoding: ``{method, max_depth}`` (``conf/encoding``).
+        loss: the loss config (``conf/loss``).
+        optimizer: a partial optimiser (``conf/optimizer``, ``_partial_: true``) or its config.
+        scheduler: a partial LR scheduler or ``None``.
+        crop: crop size taken on the device.
+        lr_scale: multiplies the optimiser's learning rate (stage three: 0.8).
+        fail_on_nonfinite: NaN/Inf loss stops the run (True) or skips the batch (False, counted).
+    """
+
+    stage_name = "base"
+
+    def __init__(
+        self,
+        model: dict,
+        encoding: dict,
+        loss: dict,
+        optimizer: Any = None,
+        scheduler: Any = None,
+        crop: int = 224,
+        lr_scale: float = 1.0,
+        fail_on_nonfinite: bool = True,
+    ):
+        super().__init__()
+        model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
+        self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
+                                   "lr_scale": lr_scale, "stage": self.stage_name})
+        self.inputs = model_inputs(model, encoding)
+        self.preprocess = BatchPreprocessor(
+            crop_size=crop,
+            encoding=self.inputs["encoding"],
+            max_depth=encoding.get("max_depth", 10.0),
+            normal_sigma=encoding.get("normal_sigma", 0.0),
+        )
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.lr_scale = float(lr_scale)
+        self.fail_on_nonfinite = fail_on_nonfinite
+        self.skipped_nonfinite = 0
+        self._eval_rows: list[dict] = []
+        self.test_results: dict | None = None
+
+    # -- data on the device ---------------------------------------------------------------
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        if not isinstance(batch, dict) or "color" not in batch:
+            return batch  # e.g. precomputed features of stage two
+        train = bool(self.trainer.training) if self._trainer is not None else self.training
+        return self.preprocess(batch, train=train)
+
+    def net_inputs(self, b: dict) -> tuple:
+        """The model's positional inputs from a preprocessed batch."""
+        if self.inputs.get("encoding") and "depth_enc" not in b:
+            raise ValueError("the batch has no encoded depth; is the dataset RGB-only?")
+        if self.hparams.model["name"] == "dual_stream":
+            return (b["color"], depth_input(b["depth_enc"]))
+        inp = self.hparams.model.get("input", "rgb")
+        if inp == "rgb":
+            return (b["color"],)
+        if inp == "depth":
+            return (depth_input(b["depth_enc"]),)
+        return (torch.cat([b["color"], depth_input(b["depth_enc"])], dim=1),)
+
+    # -- poses of the heads a stage reports ------------------------------------------------
+    def head_poses(self, out: dict) -> dict[str, torch.Tensor]:
+        """``{head: (B, 7) pose}`` for evaluation; overridden per stage."""
+        return {"pose": out["pose"]}
+
+    # -- training step --------------------------------------------------------------------
+    def check_loss(self, loss: torch.Tensor, batch: dict, batch_idx: int) -> bool:
+        """True if finite; otherwise stop or count-and-skip according to ``fail_on_nonfinite``."""
+        if torch.isfinite(loss):
+            return True
+        where = f"step {self.global_step}, batch {batch_idx}"
+        paths = batch.get("path") if isinstance(batch, dict) else None
+        if paths:
+            where += f" (first frame: {paths[0]})"
+        if self.fail_on_nonfinite:
+            raise FloatingPointError(
+                f"non-finite training loss ({loss.item()}) at {where}; set fail_on_nonfinite=false to skip such batches"
+            )
+        self.skipped_nonfinite += 1
+        log.warning("skipping batch with non-finite loss at %s (%d skipped so far)", where, self.skipped_nonfinite)
+        self.log("train/skipped_nonfinite", float(self.skipped_nonfinite))
+        return False
+
+    # -- evaluation -------------------------------------------------------------------------
+    def _eval_step(self, batch: dict) -> None:
+        out = self.model(*self.net_inputs(batch))
+        gt = batch["pose"].float()
+        row = {"condition": list(batch["condition"]), "path": list(batch["path"]), "gt": gt.detach()}
+        for head, pose in self.head_poses(out).items():
+            pose = normalize_pose(pose.float())
+            pos, ori = pose_errors(pose, gt)
+            row[head] = (pose.detach(), pos.detach(), ori.detach())
+        self._eval_rows.append(row)
+
+    def _gather_eval(self) -> dict:
+        rows, self._eval_rows = self._eval_rows, []
+        if not rows:
+            return {}
+        heads = [k for k in rows[0] if k not in ("condition", "path", "gt")]
+        res = {
+            "condition": [c for r in rows for c in r["condition"]],
+            "path": [p for r in rows for p in r["path"]],
+            "gt": torch.cat([r["gt"] for r in rows]),
+        }
+        for h in heads:
+            res[h] = {
+                "pose": torch.cat([r[h][0] for r in rows]),
+                "position_error_m": torch.cat([r[h][1] for r in rows]),
+                "orientation_error_deg": torch.cat([r[h][2] for r in rows]),
+            }
+        return res
+
+    def primary_head(self) -> str:
+        return "pose"
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch)
+
+    def on_validation_epoch_end(self) -> None:
+        res = self._gather_eval()
+        if not res:
+            return
+        primary = self.primary_head()
+        for head in [k for k in res if isinstance(res[k], dict)]:
+            s = summarize_by_condition(res[head]["position_error_m"], res[head]["orientation_error_deg"], ["all"] * len(res["path"]))["all"]
+            prefix = "val" if head == primary else f"val/{head}"
+            self.log(f"{prefix}/median_position_m", s["median_position_m"])
+            self.log(f"{prefix}/median_orientation_deg", s["median_orientation_deg"])
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch)
+
+    def on_test_epoch_end(self) -> None:
+        res = self._gather_eval()
+        metrics = {}
+        for head in [k for k in res if isinstance(res[k], dict)]:
+            metrics[head] = summarize_by_condition(
+                res[head]["position_error_m"], res[head]["orientation_error_deg"], res["condition"]
+            )
+            for cond, s in metrics[head].items():
+                self.log(f"test/{head}/{cond}/median_position_m", s["median_position_m"])
+                self.log(f"test/{head}/{cond}/median_orientation_deg", s["median_orientation_deg"])
+        self.test_results = {"frames": res, "metrics": metrics}
+
+    # -- optimisation ---------------------------------------------------------------------
+    def trainable_parameters(self):
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def configure_optimizers(self):
+        params = self.trainable_parameters()
+        if not params:
+            raise RuntimeError(f"stage {self.stage_name}: no trainable parameters")
+        factory = self.optimizer_factory
+        if factory is None:
+            opt = torch.optim.Adam(params, lr=1e-4 * self.lr_scale)
+        else:
+            opt = factory(params)
+            for g in opt.param_groups:
+                g["lr"] = g["lr"] * self.lr_scale
+                g["initial_lr"] = g["lr"]
+        if self.scheduler_factory is None:
+            return opt
+        sched = self.scheduler_factory(opt)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # -- checkpoint metadata --------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["reloc"] = {
+            "format": 1,
+            "stage": self.stage_name,
+            "model": self.hparams.model,
+            "encoding": self.hparams.encoding,
+            "inputs": self.inputs,
+        }

@@ -1,0 +1,188 @@
+"""The training stages of the paper (section IV), one LightningModule each.
+
+- :class:`SeparateStage` (stage one): the colour and the depth stream trained at once, each with its
+  own pose output and loss; the fusion layers exist but are frozen (they are not used).
+- :class:`FinetuneFCStage` (stage two): the concatenation + fully connected fusion layers are trained
+  on top of frozen streams (no gradient, batch-norm statistics frozen: the stream weights saved in its
+  checkpoint are bit-identical to stage one's). Because the streams are frozen their features are
+  computed once (``feature_crops`` random crops per training frame) and the fusion layers train on those.
+- :class:`FinetuneAllStage` (stage three): everything trainable again at ``lr_scale`` (0.8) times the
+  base learning rate.
+- :class:`SingleStage`: one network (the PoseNet baselines: RGB, early-fusion RGB-D, depth only).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from torch import nn
+
+from reloc.losses import build_loss
+from reloc.models import build_model
+from reloc.stages.base import HEADS_DUAL, PoseStage, stream_loss_config
+
+log = logging.getLogger(__name__)
+
+
+def _dual_model_cfg(model: dict, inputs: dict) -> dict:
+    cfg = dict(model)
+    for k in ("depth_encoding", "input", "same_init"):
+        cfg.pop(k, None)
+    cfg.update(color_channels=inputs["color_channels"], depth_channels=inputs["depth_channels"])
+    return cfg
+
+
+class _DualStage(PoseStage):
+    """A stage holding the dual-stream network."""
+
+    #: which loss terms train in this stage (DualStreamLoss terms)
+    loss_terms: tuple[str, ...] = ("fused",)
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.hparams.model["name"] != "dual_stream":
+            raise ValueError(f"stage {self.stage_name} trains the dual-stream model; got model.name={self.hparams.model['name']!r} "
+                             "(PoseNet baselines use +stage=single)")
+        self.model = build_model(_dual_model_cfg(self.hparams.model, self.inputs))
+        loss = self.hparams.loss
+        self.criterion = build_loss({"kind": "dual_stream", "terms": list(self.loss_terms),
+                                     **{s: stream_loss_config(loss, s) for s in ("color", "depth", "fused")}})
+
+    def head_poses(self, out: dict) -> dict[str, torch.Tensor]:
+        heads = {"color": out["color"]["pose"], "depth": out["depth"]["pose"]}
+        if "fused" in self.report_heads:
+            heads["fused"] = out["pose"]
+        return heads
+
+    report_heads: tuple[str, ...] = HEADS_DUAL
+
+    def primary_head(self) -> str:
+        return "fused"
+
+    def training_step(self, batch: dict, batch_idx: int):
+        out = self.model(*self.net_inputs(batch))
+        loss, parts = self.criterion(out, batch["pose"])
+        if not self.check_loss(loss, batch, batch_idx):
+            return None
+        self.log("train/loss", loss, prog_bar=True)
+        for k, v in parts.items():
+            self.log(f"train/{k}", v)
+        return loss
+
+
+class SeparateStage(_DualStage):
+    stage_name = "separate"
+    loss_terms = ("color", "depth")
+    report_heads = ("color", "depth")
+
+    def __init__(self, *args, same_init: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.model.fusion.requires_grad_(False)  # not part of stage one
+        if same_init:
+            copy_matching(self.model.color_stream, self.model.depth_stream)
+
+    def primary_head(self) -> str:
+        return "mean"
+
+    def on_validation_epoch_end(self) -> None:
+        super().on_validation_epoch_end()
+        m = self.trainer.callback_metrics
+        if "val/color/median_position_m" in m and "val/depth/median_position_m" in m:
+            # the checkpoint monitor of stage one: the mean of the two streams' median errors
+            self.log("val/median_position_m", (m["val/color/median_position_m"] + m["val/depth/median_position_m"]) / 2)
+            self.log("val/median_orientation_deg",
+                     (m["val/color/median_orientation_deg"] + m["val/depth/median_orientation_deg"]) / 2)
+
+
+class FinetuneFCStage(_DualStage):
+    stage_name = "finetune_fc"
+    loss_terms = ("fused",)
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # no gradients, and kept in eval mode by train(): dropout off, batch-norm statistics not updated
+        self.model.freeze_streams(True)
+
+    def training_step(self, batch, batch_idx: int):
+        if isinstance(batch, dict) and "color" in batch:  # images (features not precomputed)
+            with torch.no_grad():
+                feats = self.model.stream_features(*self.net_inputs(batch))
+            gt = batch["pose"]
+        else:  # precomputed (features, pose) pairs
+            feats, gt = batch
+        out = {"pose": self.model.fusion_forward(feats)}
+        loss, parts = self.criterion(out, gt)
+        if not self.check_loss(loss, batch if isinstance(batch, dict) else {}, batch_idx):
+            return None
+        self.log("train/loss", loss, prog_bar=True)
+        for k, v in parts.items():
+            self.log(f"train/{k}", v)
+        return loss
+
+    @torch.no_grad()
+    def compute_features(self, loader, crops: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stream features of ``crops`` random crops of every frame of ``loader`` (on this module's device)."""
+        was_training = self.training
+        self.eval()
+        feats, poses = [], []
+        for batch in loader:
+            batch = {k: (v.to(self.device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+            b = self.preprocess(batch, train=crops > 1, n_crops=crops) if crops > 1 else self.preprocess(batch, train=False)
+            feats.append(self.model.stream_features(*self.net_inputs(b)).cpu())
+            poses.append(b["pose"].cpu())
+        self.train(was_training)
+        return torch.cat(feats), torch.cat(poses)
+
+
+class FinetuneAllStage(_DualStage):
+    stage_name = "finetune_all"
+    loss_terms = ("fused",)
+
+
+class SingleStage(PoseStage):
+    """A single network trained on its own (PoseNet RGB, RGB+depth early fusion, depth only)."""
+
+    stage_name = "single"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.hparams.model["name"] != "posenet":
+            raise ValueError(f"+stage=single trains a PoseNet model; got model.name={self.hparams.model['name']!r}")
+        cfg = dict(self.hparams.model)
+        cfg.pop("depth_encoding", None)
+        cfg.pop("input", None)
+        cfg["in_channels"] = self.inputs["in_channels"]
+        self.model = build_model(cfg)
+        stream = "depth" if self.hparams.model.get("input") == "depth" else "color"
+        self.criterion = build_loss(stream_loss_config(self.hparams.loss, stream))
+
+    def training_step(self, batch: dict, batch_idx: int):
+        out = self.model(*self.net_inputs(batch))
+        loss, parts = self.criterion(out, batch["pose"])
+        if not self.check_loss(loss, batch, batch_idx):
+            return None
+        self.log("train/loss", loss, prog_bar=True)
+        for k, v in parts.items():
+            self.log(f"train/{k}", v)
+        return loss
+
+
+def copy_matching(src: nn.Module, dst: nn.Module) -> int:
+    """Copy every tensor of ``src``'s state dict into ``dst`` where name and shape match; returns the count.
+
+    Used so that both streams start from the same initial weights (the paper initialises both from
+    the same pretrained network); a first convolution with another channel count keeps its own init.
+    """
+    dst_state = dst.state_dict()
+    same = {k: v for k, v in src.state_dict().items() if k in dst_state and dst_state[k].shape == v.shape}
+    dst.load_state_dict(same, strict=False)
+    return len(same)
+
+
+STAGES: dict[str, type[PoseStage]] = {
+    "separate": SeparateStage,
+    "finetune_fc": FinetuneFCStage,
+    "finetune_all": FinetuneAllStage,
+    "single": SingleStage,
+}
