@@ -1,0 +1,17 @@
+# Settings shared by every dataset (each data/*.yaml starts from these)
+_target_: reloc.data.datamodule.RelocDataModule
+source: rendered      # rendered|7scenes|tum|posenet
+root: null            # the dataset folder (rendered: the benchmark cache folder)
+test_root: null       # a separate folder for the test split (TUM: another sequence)
+val_root: null        # a separate folder for validation (default: the dataset's val or test split)
+reader_kwargs: {}     # extra reader arguments (intrinsics=..., max_dt=... for TUM)
+train_split: train
+val_split: auto       # auto: ValSplit.txt when present, else the test split
+test_split: test
+short_side: 128       # images are decoded and resized once to this shorter side (paper: 256)
+batch_size: 32
+eval_batch_size: 64
+num_workers: 0        # DataLoader workers (the cache makes loading cheap; 0 is fastest on 2 cores)
+cache: true           # decode-once memory-mapped cache (false: decode every epoch)
+cache_dir: null       # null: $RELOC_CACHE/frames
+pin_memory: false

@@ -1,0 +1,7 @@
+# One Microsoft 7-Scenes scene folder (seq-XX/, TrainSplit.txt, TestSplit.txt), or a flat frame folder
+defaults:
+  - base
+  - _self_
+source: 7scenes
+root: ???             # e.g. /data/7scenes/chess
+short_side: 256
