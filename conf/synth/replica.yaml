@@ -1,0 +1,19 @@
+# A scanned mesh rendered along a recorded trajectory (e.g. Replica office0 as shipped by nvblox).
+# python -m reloc.data.synth synth=replica synth.mesh=/path/office0_mesh.ply synth.trajectory=/path/traj.txt
+# Keys not set here come from synth/default.yaml.
+defaults:
+  - default
+  - _self_
+
+scene: mesh                   # render a PLY mesh along a trajectory file
+name: replica                 # scene folder name prefix
+mesh: ???                     # required: PLY triangle mesh with vertex colours (metres), e.g. office0_mesh.ply
+trajectory: ???               # required: one row-major 4x4 camera-to-world matrix per line, OpenCV axes, e.g. traj.txt
+mesh_gamma: 2.5               # the decimated scan's vertex colours are washed out: restore contrast (fit to Replica's renders)
+sensor:
+  exposure: 0.2               # Replica's own renders of office0 are much darker than its vertex colours (fit to frame000000.jpg)
+blocks:
+  size: 100                   # poses per block of traj.txt (2000 poses: 20 blocks)
+  holdout_every: 4            # blocks 3, 7, 11, 15, 19 are held out: 1 validation + 4 test (one per condition)
+  gap: 10                     # training skips 10 poses (~9 cm of this path) on either side of a held-out block
+  stride: 1                   # every pose of a block
