@@ -25,7 +25,7 @@ import hydra
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import DataLoader, TensorDataset
@@ -161,6 +161,8 @@ class Runner:
         cfg = self.cfg
         scfg = cfg.stages[name]
         callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+        if not cfg.trainer.get("enable_progress_bar", True):
+            callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
         callbacks += [
             ModelCheckpoint(dirpath=stage_dir, filename="last", every_n_train_steps=scfg.val_every,
                             save_top_k=1, enable_version_counter=False),

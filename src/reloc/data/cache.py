@@ -31,43 +31,33 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+from PIL import Image
 from torch.utils.data import DataLoader, Dataset
 
 from reloc.data.schema import FrameDataset, make_sample
+from reloc.data.transforms import resized_shape, scale_intrinsics
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
 
 
-def resized_shape(h: int, w: int, short_side: int | None) -> tuple[int, int]:
-    """Output ``(h, w)`` when the shorter side becomes ``short_side`` (aspect kept, rounded)."""
-    if not short_side:
-        return h, w
-    s = short_side / min(h, w)
-    return (short_side, round(w * s)) if h <= w else (round(h * s), short_side)
-
-
-def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
-    """Intrinsics of an image resized by ``(sx, sy)``; ``K`` is ``(..., 3, 3)``."""
-    K = K.clone()
-    K[..., 0, 0] *= sx
-    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
-    K[..., 1, 1] *= sy
-    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
-    return K
-
-
 def resize_frame(color: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, short_side: int | None):
-    """Resize one decoded frame (``color`` uint8 (3,H,W), ``depth`` (1,H,W)) and its intrinsics."""
+    """Resize one decoded frame (``color`` uint8 (3,H,W), ``depth`` (1,H,W)) and its intrinsics.
+
+    Colour: PIL's bilinear filter, which widens its support when shrinking (antialiased). Depth:
+    nearest neighbour on pixel centres (PyTorch's ``nearest-exact``), so every output depth is a
+    measured one. Done once per frame when a cache is built, on the CPU.
+    """
     H, W = color.shape[-2:]
     h, w = resized_shape(H, W, short_side)
     if (h, w) == (H, W):
         return color, depth, K
-    c = F.interpolate(color[None].float(), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
-    c = c.round().clamp(0, 255).to(torch.uint8)[0]
-    d = F.interpolate(depth[None], size=(h, w), mode="nearest-exact")[0]
+    img = Image.fromarray(color.permute(1, 2, 0).numpy())
+    c = torch.from_numpy(np.array(img.resize((w, h), Image.BILINEAR))).permute(2, 0, 1).contiguous()
+    rows = np.minimum(((np.arange(h) + 0.5) * H / h).astype(np.int64), H - 1)
+    cols = np.minimum(((np.arange(w) + 0.5) * W / w).astype(np.int64), W - 1)
+    d = depth[:, torch.from_numpy(rows)][:, :, torch.from_numpy(cols)]
     return c, d, scale_intrinsics(K, w / W, h / H)
 
 
@@ -136,7 +126,9 @@ class CachedFrames(Dataset):
             cmap = np.memmap(tmp / "color.u8", np.uint8, "w+", shape=(n, 3, h, w))
             dmap = np.memmap(tmp / "depth.f32", np.float32, "w+", shape=(n, 1, h, w))
             Ks = np.zeros((n, 3, 3), np.float64)
-            loader = DataLoader(_Resized(ds, self.short_side), batch_size=None, num_workers=num_workers)
+            # its own generator: building a cache must not advance the global RNG (seeded runs stay identical)
+            loader = DataLoader(_Resized(ds, self.short_side), batch_size=None, num_workers=num_workers,
+                                generator=torch.Generator())
             for s in loader:
                 i = s["i"]
                 if tuple(s["color"].shape[-2:]) != (h, w):

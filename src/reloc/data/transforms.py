@@ -97,8 +97,10 @@ def crop_intrinsics(K: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor) -> torc
     return K
 
 
-def resized_shape(h: int, w: int, short_side: int) -> tuple[int, int]:
-    """``(h, w)`` once the shorter side is ``short_side``, the other side rounded (as the data cache does)."""
+def resized_shape(h: int, w: int, short_side: int | None) -> tuple[int, int]:
+    """``(h, w)`` once the shorter side is ``short_side`` (``None``: unchanged), the other side rounded."""
+    if not short_side:
+        return h, w
     s = short_side / min(h, w)
     return (short_side, max(1, round(w * s))) if h <= w else (max(1, round(h * s)), short_side)
 

@@ -118,6 +118,16 @@ class PoseStage(L.LightningModule):
         self._eval_rows: list[dict] = []
         self.test_results: dict | None = None
 
+    def match_input_norm(self) -> None:
+        """With pretrained weights, normalise colour as those weights expect (GoogLeNet: (x-0.5)/0.5)."""
+        if not self.hparams.model.get("pretrained"):
+            return
+        net = self.model.color_stream if hasattr(self.model, "color_stream") else self.model
+        norm = getattr(net.backbone, "imagenet_input_norm", None)
+        if norm:
+            self.preprocess.mean.copy_(torch.tensor(norm["mean"]))
+            self.preprocess.std.copy_(torch.tensor(norm["std"]))
+
     # -- data on the device ---------------------------------------------------------------
     def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
         if not isinstance(batch, dict) or "color" not in batch:

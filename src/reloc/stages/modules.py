@@ -25,6 +25,10 @@ from reloc.stages.base import HEADS_DUAL, PoseStage, stream_loss_config
 log = logging.getLogger(__name__)
 
 
+#: model keys that only the dual-stream network has
+DUAL_ONLY_KEYS = ("fusion", "fusion_dim", "fusion_dropout", "concat_dropout", "same_init")
+
+
 def _dual_model_cfg(model: dict, inputs: dict) -> dict:
     cfg = dict(model)
     for k in ("depth_encoding", "input", "same_init"):
@@ -45,6 +49,7 @@ class _DualStage(PoseStage):
             raise ValueError(f"stage {self.stage_name} trains the dual-stream model; got model.name={self.hparams.model['name']!r} "
                              "(PoseNet baselines use +stage=single)")
         self.model = build_model(_dual_model_cfg(self.hparams.model, self.inputs))
+        self.match_input_norm()
         loss = self.hparams.loss
         self.criterion = build_loss({"kind": "dual_stream", "terms": list(self.loss_terms),
                                      **{s: stream_loss_config(loss, s) for s in ("color", "depth", "fused")}})
@@ -150,10 +155,13 @@ class SingleStage(PoseStage):
         if self.hparams.model["name"] != "posenet":
             raise ValueError(f"+stage=single trains a PoseNet model; got model.name={self.hparams.model['name']!r}")
         cfg = dict(self.hparams.model)
-        cfg.pop("depth_encoding", None)
-        cfg.pop("input", None)
+        # input selection is the stage's business; dual-stream-only keys (an experiment such as smoke
+        # may set them for both kinds of model) do not apply to a single network
+        for k in ("depth_encoding", "input", *DUAL_ONLY_KEYS):
+            cfg.pop(k, None)
         cfg["in_channels"] = self.inputs["in_channels"]
         self.model = build_model(cfg)
+        self.match_input_norm()
         stream = "depth" if self.hparams.model.get("input") == "depth" else "color"
         self.criterion = build_loss(stream_loss_config(self.hparams.loss, stream))
 

@@ -1,0 +1,159 @@
+"""The training stages end to end on a tiny fake 7-Scenes scene (tiny backbone, few steps)."""
+
+import json
+import logging
+
+import pytest
+import torch
+from hydra.errors import ConfigCompositionException
+
+from conftest import compose_train
+from fakedata import write_posenet_txt, write_seven_scenes
+from reloc.checkpoints import CheckpointError, load_weights
+from reloc.train import Runner, train
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    return write_seven_scenes(root, sequences={"seq-01": 12, "seq-02": 6, "seq-03": 6}, train=(1,), test=(2, 3),
+                              size=(64, 48), conditions={"seq-03": "night"})
+
+
+def cfg_for(scene, out, *extra):
+    return compose_train(["data=sevenscenes", f"data.root={scene}", *extra], out)
+
+
+def model_state(path):
+    return torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
+
+
+def test_stages_chain_across_invocations(scene, tmp_path):
+    train(cfg_for(scene, tmp_path, "+stage=separate"))
+    exp = tmp_path / "smoke"
+    assert (exp / "separate" / "final.ckpt").is_file() and (exp / "separate" / "last.ckpt").is_file()
+    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+    s1 = model_state(exp / "separate" / "final.ckpt")
+    s2 = model_state(exp / "finetune_fc" / "final.ckpt")
+    streams = [k for k in s1 if k.startswith(("model.color_stream.", "model.depth_stream."))]
+    assert any("running_mean" in k for k in streams)  # batch-norm buffers are among the compared tensors
+    for k in streams:
+        assert torch.equal(s1[k], s2[k]), f"stage two changed the frozen stream tensor {k}"
+    fusion = [k for k in s2 if k.startswith("model.fusion.") and k.endswith("weight")]
+    assert fusion and any(not torch.equal(s1[k], s2[k]) for k in fusion), "stage two did not train the fusion layers"
+
+    train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
+    ckpt = torch.load(exp / "finetune_all" / "final.ckpt", map_location="cpu", weights_only=False)
+    base_lr = 1.0e-4
+    assert ckpt["optimizer_states"][0]["param_groups"][0]["initial_lr"] == pytest.approx(0.8 * base_lr)
+    s3 = ckpt["state_dict"]
+    assert any(not torch.equal(s2[k], s3[k]) for k in streams), "stage three must train the streams again"
+    metrics = json.loads((exp / "finetune_all" / "metrics.json").read_text())
+    assert set(metrics["test"]) == {"color", "depth", "fused"}
+    assert set(metrics["test"]["fused"]) == {"all", "normal", "night"}
+    assert metrics["test"]["fused"]["all"]["n"] == 12
+
+
+def test_stage_three_starts_from_stage_two_weights(scene, tmp_path):
+    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))  # runs stage one first
+    runner = Runner(cfg_for(scene, tmp_path, "+stage=finetune_all"))
+    module = runner.build_module("finetune_all")
+    load_weights(module, tmp_path / "smoke" / "finetune_fc" / "final.ckpt", from_stages=("finetune_fc",))
+    s2 = model_state(tmp_path / "smoke" / "finetune_fc" / "final.ckpt")
+    for k, v in module.state_dict().items():
+        if k.startswith("model."):
+            assert torch.equal(v, s2[k]), k
+    opt = module.configure_optimizers()
+    opt = opt["optimizer"] if isinstance(opt, dict) else opt
+    assert opt.param_groups[0]["lr"] == pytest.approx(0.8e-4)
+
+
+def test_missing_previous_stage_is_trained_first(scene, tmp_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="reloc.train"):
+        train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+    assert "training stage separate first" in caplog.text
+    assert (tmp_path / "smoke" / "separate" / "final.ckpt").is_file()
+
+
+def test_explicit_missing_checkpoint_names_the_command(scene, tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"\+stage=separate"):
+        train(cfg_for(scene, tmp_path, "+stage=finetune_fc", f"stage.init_from={tmp_path}/nope.ckpt"))
+
+
+def test_wrong_encoding_checkpoint_is_refused(scene, tmp_path):
+    train(cfg_for(scene, tmp_path, "+stage=separate", "encoding=mnd"))
+    ckpt = tmp_path / "smoke" / "separate" / "final.ckpt"
+    with pytest.raises(CheckpointError, match="encoding 'mnd'"):
+        train(cfg_for(scene, tmp_path, "+stage=finetune_fc", "encoding=single", f"stage.init_from={ckpt}"))
+
+
+def test_foreign_checkpoint_is_refused(scene, tmp_path):
+    bad = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(1)}}, bad)
+    with pytest.raises(CheckpointError, match="not a reloc checkpoint"):
+        train(cfg_for(scene, tmp_path, "+stage=finetune_fc", f"stage.init_from={bad}"))
+
+
+def test_same_seed_same_metrics(scene, tmp_path):
+    a = cfg_for(scene, tmp_path / "a", "+stage=single", "model=posenet_rgb", "model.backbone=tiny")
+    b = cfg_for(scene, tmp_path / "b", "+stage=single", "model=posenet_rgb", "model.backbone=tiny")
+    train(a)
+    train(b)
+    ma = json.loads((tmp_path / "a" / "smoke" / "single" / "metrics.json").read_text())
+    mb = json.loads((tmp_path / "b" / "smoke" / "single" / "metrics.json").read_text())
+    assert ma["test"] == mb["test"] and ma["val"] == mb["val"]
+
+
+def test_resume_after_interruption(scene, tmp_path, caplog):
+    over = ["+stage=single", "model=posenet_rgb", "model.backbone=tiny", "stages.single.val_every=8"]
+    train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=8"))
+    stage = tmp_path / "smoke" / "single"
+    # a killed run leaves last.ckpt but no final.ckpt
+    (stage / "final.ckpt").unlink()
+    (stage / "metrics.json").unlink()
+    with caplog.at_level(logging.INFO, logger="reloc.train"):
+        train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=16"))
+    assert "resuming the interrupted run" in caplog.text
+    result = json.loads((stage / "metrics.json").read_text())
+    assert result["steps"] == 16
+
+
+def test_nonfinite_loss_stops_or_skips(scene, tmp_path, monkeypatch):
+    from reloc import losses
+
+    real = losses.PoseLoss.forward
+
+    def nan_loss(self, out, gt):
+        total, parts = real(self, out, gt)
+        return total * float("nan"), parts
+
+    monkeypatch.setattr(losses.PoseLoss, "forward", nan_loss)
+    over = ["+stage=single", "model=posenet_rgb", "model.backbone=tiny"]
+    with pytest.raises(FloatingPointError, match=r"step 0, batch 0 \(first frame: .*frame-0000"):
+        train(cfg_for(scene, tmp_path, *over))
+    train(cfg_for(scene, tmp_path / "skip", *over, "fail_on_nonfinite=false"))
+    result = json.loads((tmp_path / "skip" / "smoke" / "single" / "metrics.json").read_text())
+    assert result["skipped_nonfinite_batches"] == 16
+
+
+def test_unwritable_output_folder(scene, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(PermissionError, match="not writable.*paths.output_root"):
+        train(cfg_for(scene, blocker, "+stage=separate"))
+
+
+def test_unknown_config_key():
+    with pytest.raises(ConfigCompositionException, match="model.nonsense"):
+        compose_train(["model.nonsense=1"], "/tmp")
+
+
+def test_depth_model_on_rgb_only_dataset(tmp_path):
+    root = write_posenet_txt(tmp_path / "cam", train={"seq1": 4}, test={"seq2": 2}, size=(64, 48))
+    with pytest.raises(ValueError, match="needs depth images.*RGB only"):
+        train(compose_train(["data=posenet", f"data.root={root}", "+stage=separate"], tmp_path))
+
+
+def test_stage_and_model_must_agree(scene, tmp_path):
+    with pytest.raises(ValueError, match=r"\+stage=single"):
+        train(cfg_for(scene, tmp_path, "+stage=separate", "model=posenet_rgb"))
