@@ -32,8 +32,8 @@ STD = np.array([0.229, 0.224, 0.225], np.float32)[:, None, None]
 class DecodeEveryTime(Dataset):
     """The usual per-sample pipeline: PIL decode + resize, NumPy normals/MND, NumPy random crop."""
 
-    def __init__(self, ds: SevenScenes, short_side: int, crop: int, max_depth: float = 10.0):
-        self.ds, self.short_side, self.crop, self.max_depth = ds, short_side, crop, max_depth
+    def __init__(self, ds: SevenScenes, short_side: int, crop: int, max_depth: float = 10.0, encode: bool = True):
+        self.ds, self.short_side, self.crop, self.max_depth, self.encode = ds, short_side, crop, max_depth, encode
 
     def __len__(self):
         return len(self.ds)
@@ -52,6 +52,8 @@ class DecodeEveryTime(Dataset):
         K = f.K.copy()
         K[0] *= w / W
         K[1] *= h / H
+        if not self.encode:  # decoding and resizing only
+            return torch.from_numpy(np.ascontiguousarray(color.transpose(2, 0, 1))), torch.from_numpy(d)
         # back-project, normals from the cross product of finite differences (valid 3x3 neighbourhood)
         v, u = np.mgrid[0:h, 0:w].astype(np.float32)
         X = (u - K[0, 2]) / K[0, 0] * d
@@ -120,10 +122,14 @@ def main() -> None:
         ds = SevenScenes(root, "train")
     W, H = Image.open(ds.frames[0].color_path).size
 
-    base = DecodeEveryTime(ds, args.short_side, args.crop)
-    base_loader = DataLoader(base, batch_size=args.batch_size, shuffle=True, num_workers=args.workers,
-                             persistent_workers=args.workers > 0)
-    r_base = rate(base_loader, args.batches)
+    def base_rate(encode: bool) -> float:
+        base = DecodeEveryTime(ds, args.short_side, args.crop, encode=encode)
+        loader = DataLoader(base, batch_size=args.batch_size, shuffle=True, num_workers=args.workers,
+                            persistent_workers=args.workers > 0)
+        return rate(loader, args.batches)
+
+    r_base_load = base_rate(False)
+    r_base = base_rate(True)
 
     t0 = time.perf_counter()
     cached = CachedFrames(ds, args.cache_dir, args.short_side)
@@ -140,16 +146,18 @@ def main() -> None:
         return out
 
     cached_loader = DataLoader(cached, batch_size=args.batch_size, shuffle=True, num_workers=0)
+    r_cached_load = rate(cached_loader, args.batches)
     r_cached = rate(cached_loader, args.batches, on_device)
 
     cpu = platform.processor() or platform.machine()
     print(f"\nData pipeline, {len(ds)} frames of {W}x{H} from {root}, batch {args.batch_size}, "
           f"{args.short_side}-short-side, {args.crop} crops, MND ({date.today()}, {torch.get_num_threads()} threads, {cpu}, device {device})\n")
-    print("| pipeline | samples/s |")
-    print("|---|---|")
-    print(f"| decode + resize + NumPy MND + crop per sample, {args.workers} workers | {r_base:.1f} |")
-    print(f"| decode-once cache (memmap) + Kornia MND + crop on the batch ({device}) | {r_cached:.1f} |")
-    print(f"\nspeed-up: {r_cached / r_base:.1f}x; building the cache took {t_cache:.1f}s once")
+    print("| pipeline | loading only, samples/s | loading + MND encoding + crop, samples/s |")
+    print("|---|---|---|")
+    print(f"| per sample in {args.workers} workers: PIL decode + resize, NumPy MND + crop | {r_base_load:.1f} | {r_base:.1f} |")
+    print(f"| decode-once cache (memmap), Kornia MND + crop on the batch ({device}) | {r_cached_load:.1f} | {r_cached:.1f} |")
+    print(f"\nspeed-up: loading {r_cached_load / r_base_load:.1f}x, end to end {r_cached / r_base:.1f}x; "
+          f"building the cache took {t_cache:.1f}s once")
 
 
 if __name__ == "__main__":

@@ -24,13 +24,13 @@ evaluate_at_end: true    # evaluate each stage on the test split (per condition)
 # Iteration budgets and learning-rate factors of each stage (the CPU default; experiment=paper sets the paper's)
 stages:
   separate:
-    max_steps: 300          # optimiser steps of stage one (both streams at once); paper: ~30k
+    max_steps: 200          # optimiser steps of stage one (both streams at once); paper: ~30k
     lr_scale: 1.0           # multiplies optimizer.lr
     val_every: 100          # validate every N steps
   finetune_fc:
-    max_steps: 500          # steps on precomputed stream features (cheap); paper: 10-15k
+    max_steps: 300          # steps on precomputed stream features (cheap); paper: 10-15k
     lr_scale: 1.0
-    val_every: 250
+    val_every: 150
     feature_crops: 4        # random crops per training frame whose frozen features are computed once
     feature_batch_size: 128 # batch size of the feature-space training
   finetune_all:
@@ -38,6 +38,6 @@ stages:
     lr_scale: 0.8           # the paper's 0.8x base learning rate in stage three
     val_every: 60
   single:
-    max_steps: 300          # PoseNet baselines (one network, one stage)
+    max_steps: 200          # PoseNet baselines (one network, one stage)
     lr_scale: 1.0
     val_every: 100

@@ -157,3 +157,35 @@ def test_depth_model_on_rgb_only_dataset(tmp_path):
 def test_stage_and_model_must_agree(scene, tmp_path):
     with pytest.raises(ValueError, match=r"\+stage=single"):
         train(cfg_for(scene, tmp_path, "+stage=separate", "model=posenet_rgb"))
+
+
+def test_tensorboard_and_offline_wandb_loggers(scene, tmp_path):
+    cfg = cfg_for(scene, tmp_path, "+stage=single", "model=posenet_rgb", "model.backbone=tiny", "logger=many",
+                  "stages.single.max_steps=8")
+    train(cfg)
+    exp = tmp_path / "smoke"
+    events = list((exp / "tensorboard" / "single").glob("events.out.tfevents.*"))
+    assert events, "TensorBoard wrote no event file"
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for ev in events:
+        acc = EventAccumulator(str(ev))
+        acc.Reload()
+        tags |= set(acc.Tags()["scalars"])
+    assert {"val/median_position_m", "train/loss", "test/pose/all/median_position_m"} <= tags
+    runs = list((exp / "wandb").glob("offline-run-*"))
+    assert runs, "wandb did not write an offline run"
+    assert list(runs[0].glob("*.wandb"))
+    # CSV is always written
+    assert "val/median_position_m" in (exp / "single" / "metrics.csv").read_text().splitlines()[0]
+
+
+def test_smoke_renders_a_small_benchmark(tmp_path):
+    """experiment=smoke without data.root renders its small benchmark and runs the three stages."""
+    pytest.importorskip("moderngl")
+    cfg = compose_train(["+stage=all"], tmp_path)
+    train(cfg)
+    m = json.loads((tmp_path / "smoke" / "finetune_all" / "metrics.json").read_text())
+    assert set(m["test"]["fused"]) == {"all", "normal", "night", "fast", "dynamic"}
+    assert m["test"]["fused"]["all"]["n"] == 4 * 16

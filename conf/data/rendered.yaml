@@ -4,4 +4,5 @@ defaults:
   - /synth@synth: default
   - _self_
 source: rendered
-root: null            # where rendered benchmarks are cached (null: $RELOC_CACHE/rendered)
+root: null            # null: render data.synth (once, cached); a folder: read that 7-Scenes-layout scene instead
+render_dir: null      # where rendered benchmarks are cached (null: $RELOC_CACHE/rendered)

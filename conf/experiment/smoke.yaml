@@ -10,6 +10,16 @@ data:
   short_side: 56
   batch_size: 8
   eval_batch_size: 32
+  synth:                     # a small benchmark when rendering (ignored with data.root=...)
+    width: 160
+    height: 120
+    fx: 146.25
+    fy: 146.25
+    cx: 80.0
+    cy: 60.0
+    frames_per_sequence: 40
+    val_frames: 16
+    test_frames: 16
 stages:
   separate: {max_steps: 16, val_every: 8}
   finetune_fc: {max_steps: 24, val_every: 12, feature_crops: 2, feature_batch_size: 32}

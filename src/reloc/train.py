@@ -166,8 +166,9 @@ class Runner:
         callbacks += [
             ModelCheckpoint(dirpath=stage_dir, filename="last", every_n_train_steps=scfg.val_every,
                             save_top_k=1, enable_version_counter=False),
+            # weights only: best.ckpt is for evaluation, last.ckpt (with optimiser state) for resuming
             ModelCheckpoint(dirpath=stage_dir, filename="best", monitor="val/median_position_m", mode="min",
-                            save_top_k=1, enable_version_counter=False),
+                            save_top_k=1, save_weights_only=True, enable_version_counter=False),
         ]
         return instantiate(
             cfg.trainer,

@@ -13,6 +13,10 @@ Splits (documented choice):
 TUM RGB-D sequences are one split each: give ``root`` (train) and ``test_root`` (and optionally
 ``val_root``) as separate sequence folders.
 
+With ``source: rendered`` the benchmark of ``synth`` is rendered on first use into ``render_dir``
+(default ``$RELOC_CACHE/rendered``); giving ``root`` instead reads that folder (any 7-Scenes-layout
+scene, e.g. one rendered earlier with ``python -m reloc.data.synth out=...``).
+
 The loaders carry raw uint8 colour and metric depth at the cached resolution; the depth
 encoding and the crops run on the batch on the device (``reloc.data.transforms``).
 """
@@ -40,6 +44,7 @@ class RelocDataModule(L.LightningDataModule):
         test_root: str | None = None,
         val_root: str | None = None,
         synth: Any = None,
+        render_dir: str | None = None,
         reader_kwargs: dict | None = None,
         train_split: str = "train",
         val_split: str = "auto",
@@ -58,6 +63,7 @@ class RelocDataModule(L.LightningDataModule):
         self.test_root = test_root
         self.val_root = val_root
         self.synth = synth
+        self.render_dir = render_dir
         self.reader_kwargs = dict(reader_kwargs or {})
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.short_side = short_side
@@ -75,12 +81,13 @@ class RelocDataModule(L.LightningDataModule):
     def scene_root(self) -> Path:
         """The dataset folder (for the rendered benchmark: generated on first use)."""
         if self._scene_root is None:
-            if self.source == "rendered":
+            if self.source == "rendered" and not self.root:
                 from reloc.data.synth import ensure_benchmark
 
                 if self.synth is None:
                     raise ValueError("data.source=rendered needs a data.synth config (see conf/synth/default.yaml)")
-                self._scene_root = Path(ensure_benchmark(self.synth, Path(self.root) if self.root else None))
+                out = Path(self.render_dir).expanduser() if self.render_dir else None
+                self._scene_root = Path(ensure_benchmark(self.synth, out))
             else:
                 if not self.root:
                     raise ValueError(f"data.root is required for data.source={self.source!r} (the dataset folder)")

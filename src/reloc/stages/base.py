@@ -154,7 +154,21 @@ class PoseStage(L.LightningModule):
         return {"pose": out["pose"]}
 
     # -- training step --------------------------------------------------------------------
-    def check_loss(self, loss: torch.Tensor, batch: dict, batch_idx: int) -> bool:
+    def training_step(self, batch: dict, batch_idx: int):
+        out = self.model(*self.net_inputs(batch))
+        return self.optimise(out, batch["pose"], batch, batch_idx)
+
+    def optimise(self, out: dict, gt: torch.Tensor, batch, batch_idx: int):
+        """The loss of ``out`` against ``gt``, logged; ``None`` (batch skipped) when non-finite and allowed."""
+        loss, parts = self.criterion(out, gt)
+        if not self.check_loss(loss, batch, batch_idx):
+            return None
+        self.log("train/loss", loss, prog_bar=True)
+        for k, v in parts.items():
+            self.log(f"train/{k}", v)
+        return loss
+
+    def check_loss(self, loss: torch.Tensor, batch, batch_idx: int) -> bool:
         """True if finite; otherwise stop or count-and-skip according to ``fail_on_nonfinite``."""
         if torch.isfinite(loss):
             return True

@@ -65,16 +65,6 @@ class _DualStage(PoseStage):
     def primary_head(self) -> str:
         return "fused"
 
-    def training_step(self, batch: dict, batch_idx: int):
-        out = self.model(*self.net_inputs(batch))
-        loss, parts = self.criterion(out, batch["pose"])
-        if not self.check_loss(loss, batch, batch_idx):
-            return None
-        self.log("train/loss", loss, prog_bar=True)
-        for k, v in parts.items():
-            self.log(f"train/{k}", v)
-        return loss
-
 
 class SeparateStage(_DualStage):
     stage_name = "separate"
@@ -116,14 +106,7 @@ class FinetuneFCStage(_DualStage):
             gt = batch["pose"]
         else:  # precomputed (features, pose) pairs
             feats, gt = batch
-        out = {"pose": self.model.fusion_forward(feats)}
-        loss, parts = self.criterion(out, gt)
-        if not self.check_loss(loss, batch if isinstance(batch, dict) else {}, batch_idx):
-            return None
-        self.log("train/loss", loss, prog_bar=True)
-        for k, v in parts.items():
-            self.log(f"train/{k}", v)
-        return loss
+        return self.optimise({"pose": self.model.fusion_forward(feats)}, gt, batch, batch_idx)
 
     @torch.no_grad()
     def compute_features(self, loader, crops: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -164,16 +147,6 @@ class SingleStage(PoseStage):
         self.match_input_norm()
         stream = "depth" if self.hparams.model.get("input") == "depth" else "color"
         self.criterion = build_loss(stream_loss_config(self.hparams.loss, stream))
-
-    def training_step(self, batch: dict, batch_idx: int):
-        out = self.model(*self.net_inputs(batch))
-        loss, parts = self.criterion(out, batch["pose"])
-        if not self.check_loss(loss, batch, batch_idx):
-            return None
-        self.log("train/loss", loss, prog_bar=True)
-        for k, v in parts.items():
-            self.log(f"train/{k}", v)
-        return loss
 
 
 def copy_matching(src: nn.Module, dst: nn.Module) -> int:
