@@ -17,15 +17,14 @@ image's size. The PNG is written atomically (a temporary file, then ``os.replace
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from reloc.encodings import encode_depth
+from reloc.report.figures import atomic_write
 
 __all__ = ["DEFAULT_INTRINSICS", "PANELS", "default_intrinsics", "encode_all", "make_figure", "main"]
 
@@ -105,26 +104,12 @@ def make_figure(
     fig.tight_layout()
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with atomic_write(out, "wb", suffix=".png") as f:
             fig.savefig(f, format="png")
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the PNG the usual permissions
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     finally:
         plt.close(fig)
     return out
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def _parser() -> argparse.ArgumentParser:
