@@ -6,7 +6,9 @@ dual-stream model runs ``all`` and a PoseNet model ``single``.
 
 Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights at the end of the
 stage, what the next stage starts from), ``last.ckpt`` (for resuming a killed run), ``best.ckpt``
-(by ``val/median_position_m``), ``metrics.csv`` and ``metrics.json`` (test medians per condition).
+(by ``val/median_position_m``), ``metrics.csv`` and ``metrics.json`` (test medians per condition), and
+``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.evaluation`, the same
+core as ``python -m reloc.evaluate``).
 A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
 previous stage's ``final.ckpt`` in the same experiment folder, trained first when missing.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import time
 import uuid
 from pathlib import Path
@@ -31,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import DataLoader, TensorDataset
 
 from reloc.checkpoints import CheckpointError, load_weights
+from reloc.evaluation import evaluate_stage
 from reloc.loggers import build_loggers
 from reloc.paths import CONF_DIR
 from reloc.stages.modules import STAGES, FinetuneFCStage
@@ -207,6 +211,7 @@ class Runner:
         elif final.is_file():
             for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json"):
                 (stage_dir / old).unlink(missing_ok=True)
+            shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
         trainer = self.build_trainer(name, stage_dir)
         data = self.dm
         if isinstance(module, FinetuneFCStage):
@@ -226,8 +231,10 @@ class Runner:
         if module.skipped_nonfinite:
             result["skipped_nonfinite_batches"] = module.skipped_nonfinite
         if cfg.evaluate_at_end:
-            trainer.test(module, datamodule=self.dm, verbose=False)
-            result["test"] = module.test_results["metrics"]
+            # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
+            result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
+                                            device=trainer.strategy.root_device, precision=cfg.trainer.precision,
+                                            loggers=trainer.loggers, step=trainer.global_step)
         write_json(result, stage_dir / "metrics.json")
         self.results[name] = result
         log.info("stage %s done in %.1fs -> %s", name, time.perf_counter() - t0, stage_dir)

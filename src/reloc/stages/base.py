@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from reloc.data.transforms import BatchPreprocessor
 from reloc.encodings import CHANNELS
 from reloc.geometry import normalize_pose, pose_errors
-from reloc.metrics import summarize_by_condition
+from reloc.metrics import error_summary
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +115,7 @@ class PoseStage(L.LightningModule):
         self.lr_scale = float(lr_scale)
         self.fail_on_nonfinite = fail_on_nonfinite
         self.skipped_nonfinite = 0
-        self._eval_rows: list[dict] = []
-        self.test_results: dict | None = None
+        self._val_errors: dict[str, list] = {}
 
     def match_input_norm(self) -> None:
         """With pretrained weights, normalise colour as those weights expect (GoogLeNet: (x-0.5)/0.5)."""
@@ -185,66 +184,27 @@ class PoseStage(L.LightningModule):
         self.log("train/skipped_nonfinite", float(self.skipped_nonfinite))
         return False
 
-    # -- evaluation -------------------------------------------------------------------------
-    def _eval_step(self, batch: dict) -> None:
-        out = self.model(*self.net_inputs(batch))
-        gt = batch["pose"].float()
-        row = {"condition": list(batch["condition"]), "path": list(batch["path"]), "gt": gt.detach()}
-        for head, pose in self.head_poses(out).items():
-            pose = normalize_pose(pose.float())
-            pos, ori = pose_errors(pose, gt)
-            row[head] = (pose.detach(), pos.detach(), ori.detach())
-        self._eval_rows.append(row)
-
-    def _gather_eval(self) -> dict:
-        rows, self._eval_rows = self._eval_rows, []
-        if not rows:
-            return {}
-        heads = [k for k in rows[0] if k not in ("condition", "path", "gt")]
-        res = {
-            "condition": [c for r in rows for c in r["condition"]],
-            "path": [p for r in rows for p in r["path"]],
-            "gt": torch.cat([r["gt"] for r in rows]),
-        }
-        for h in heads:
-            res[h] = {
-                "pose": torch.cat([r[h][0] for r in rows]),
-                "position_error_m": torch.cat([r[h][1] for r in rows]),
-                "orientation_error_deg": torch.cat([r[h][2] for r in rows]),
-            }
-        return res
-
+    # -- validation -------------------------------------------------------------------------
+    # (test-split evaluation, per condition, is reloc.evaluation's, shared with `python -m reloc.evaluate`)
     def primary_head(self) -> str:
+        """The head whose errors are logged as ``val/median_*`` (the others as ``val/<head>/median_*``)."""
         return "pose"
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch)
+        out = self.model(*self.net_inputs(batch))
+        gt = batch["pose"].float()
+        for head, pose in self.head_poses(out).items():
+            pos, ori = pose_errors(normalize_pose(pose.float()), gt)
+            self._val_errors.setdefault(head, []).append((pos.detach(), ori.detach()))
 
     def on_validation_epoch_end(self) -> None:
-        res = self._gather_eval()
-        if not res:
-            return
+        errors, self._val_errors = self._val_errors, {}
         primary = self.primary_head()
-        for head in [k for k in res if isinstance(res[k], dict)]:
-            s = summarize_by_condition(res[head]["position_error_m"], res[head]["orientation_error_deg"], ["all"] * len(res["path"]))["all"]
+        for head, parts in errors.items():
+            s = error_summary(torch.cat([p for p, _ in parts]), torch.cat([o for _, o in parts]))
             prefix = "val" if head == primary else f"val/{head}"
             self.log(f"{prefix}/median_position_m", s["median_position_m"])
             self.log(f"{prefix}/median_orientation_deg", s["median_orientation_deg"])
-
-    def test_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch)
-
-    def on_test_epoch_end(self) -> None:
-        res = self._gather_eval()
-        metrics = {}
-        for head in [k for k in res if isinstance(res[k], dict)]:
-            metrics[head] = summarize_by_condition(
-                res[head]["position_error_m"], res[head]["orientation_error_deg"], res["condition"]
-            )
-            for cond, s in metrics[head].items():
-                self.log(f"test/{head}/{cond}/median_position_m", s["median_position_m"])
-                self.log(f"test/{head}/{cond}/median_orientation_deg", s["median_orientation_deg"])
-        self.test_results = {"frames": res, "metrics": metrics}
 
     # -- optimisation ---------------------------------------------------------------------
     def trainable_parameters(self):

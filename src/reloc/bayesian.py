@@ -1,0 +1,138 @@
+"""Bayesian PoseNet / Bayesian dual-stream CNN: Monte Carlo dropout over random crops at test time.
+
+Kendall & Cipolla's Bayesian PoseNet, and the paper's Bayesian dual-stream CNN (section V-C): the
+dropout layers stay active at test time, every frame is cropped ``samples`` times at random (30 in
+the paper), the network's outputs are averaged, and their spread is the per-frame uncertainty::
+
+    from reloc.bayesian import predict
+    heads = predict(module, batch, samples=30)   # module: a stage LightningModule, batch: raw, on its device
+    pose, position_std_m, orientation_std_deg = heads["fused"]
+
+- Only the dropout modules switch to train mode (:func:`reloc.models.dropout_active`); batch norm
+  stays in eval mode, so its running statistics neither change nor depend on the batch.
+- The ``samples`` crops of a frame go through the network together, as one batch
+  (:class:`reloc.data.transforms.BatchPreprocessor` with ``n_crops=samples`` returns them frame-major:
+  frame 0's crops, then frame 1's, ...). ``max_rows`` splits a batch of frames into passes of at
+  most that many rows, never splitting a frame's samples.
+- Positions are averaged; quaternions are averaged after aligning their signs (q and -q are the same
+  rotation) and renormalised onto ``qw >= 0`` (:func:`reloc.geometry.mean_pose`).
+- The uncertainty of a frame is the RMS distance of the sampled positions from their mean
+  (``position_std_m``) and the RMS angle of the sampled rotations from the mean rotation
+  (``orientation_std_deg``).
+
+``samples=1`` is one centre crop (the deterministic evaluation crop); with ``dropout=False`` it is
+exactly the deterministic prediction. ``samples > 1`` always takes random crops.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+
+from reloc.geometry import mean_pose, normalize_pose
+from reloc.models import dropout_active
+
+__all__ = ["predict", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
+
+#: one head's Bayesian prediction: (mean pose (B, 7), position_std_m (B,), orientation_std_deg (B,))
+HeadPrediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+@contextlib.contextmanager
+def _eval_mode(module: torch.nn.Module) -> Iterator[None]:
+    """The module in eval mode inside (batch norm frozen), its previous mode restored after."""
+    was = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was)
+
+
+def _check_samples(samples: int) -> int:
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"expected samples >= 1 (crops per frame), got {samples!r}")
+    return samples
+
+
+def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> tuple[dict, dict]:
+    """One pass of ``samples`` crops per frame of a raw batch through ``module``'s network.
+
+    ``module`` is a stage LightningModule (anything with ``preprocess``, ``net_inputs``, ``model`` and
+    ``head_poses``), put in eval mode for the pass with only its dropout modules active when
+    ``dropout``. Returns ``(inputs, outputs)``: the preprocessed batch (``B·samples`` rows, frame-major,
+    with ``frame_index``) and the network's output dict. No gradients are recorded.
+    """
+    samples = _check_samples(samples)
+    with torch.no_grad(), _eval_mode(module), dropout_active(module.model, bool(dropout)):
+        b = module.preprocess(batch, train=False, n_crops=samples)
+        out = module.model(*module.net_inputs(b))
+    return b, out
+
+
+def aggregate(module, inputs: dict, outputs: dict, samples: int) -> dict[str, HeadPrediction]:
+    """``{head: (mean pose, position_std_m, orientation_std_deg)}`` from :func:`forward_samples`'s result.
+
+    The poses are computed in float64 (the means and spreads of nearly identical samples stay exact).
+    """
+    samples = _check_samples(samples)
+    fi = inputs["frame_index"]
+    rows = fi.shape[0]
+    if rows % samples:
+        raise ValueError(f"{rows} rows are not a whole number of frames of {samples} samples")
+    n_frames = rows // samples
+    expected = torch.arange(n_frames, device=fi.device).repeat_interleave(samples)
+    if not torch.equal(fi, expected):
+        raise ValueError("the preprocessed rows are not frame-major (frame 0's samples, then frame 1's, ...)")
+    heads = {}
+    for head, pose in module.head_poses(outputs).items():
+        pose = normalize_pose(pose.detach().double()).reshape(n_frames, samples, 7)
+        heads[head] = mean_pose(pose, dim=-2)
+    return heads
+
+
+def frame_chunks(n_frames: int, samples: int, max_rows: int | None) -> list[slice]:
+    """Slices of frames so that each pass has at most ``max_rows`` rows (at least one whole frame)."""
+    per_pass = n_frames if not max_rows else max(1, int(max_rows) // samples)
+    return [slice(i, min(i + per_pass, n_frames)) for i in range(0, n_frames, per_pass)]
+
+
+def slice_batch(batch: dict, sl: slice, n: int) -> dict:
+    """Frames ``sl`` of a batch of ``n`` frames (per-frame tensors and lists sliced, the rest kept)."""
+    out: dict[str, Any] = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor) and v.dim() > 0 and v.shape[0] == n:
+            out[k] = v[sl]
+        elif isinstance(v, (list, tuple)) and len(v) == n:
+            out[k] = list(v[sl])
+        else:
+            out[k] = v
+    return out
+
+
+def predict(
+    module, batch: dict, samples: int, dropout: bool = True, max_rows: int | None = None
+) -> dict[str, HeadPrediction]:
+    """Bayesian prediction of every head of ``module`` for a raw batch (see the module docstring).
+
+    Args:
+        module: a stage LightningModule (``reloc.stages``), on the batch's device.
+        batch: a raw collated batch (uint8 colour, metric depth, ``K``, ...) on that device.
+        samples: crops (network samples) per frame; 30 in the paper.
+        dropout: keep the dropout layers active (Monte Carlo dropout); ``False`` leaves only the
+            crops random.
+        max_rows: at most this many rows (frames × samples) per network pass; ``None``: the whole batch.
+
+    Returns ``{head: (pose (B, 7) float64 with qw >= 0, position_std_m (B,), orientation_std_deg (B,))}``.
+    """
+    samples = _check_samples(samples)
+    n = batch["color"].shape[0]
+    parts: list[dict[str, HeadPrediction]] = []
+    for sl in frame_chunks(n, samples, max_rows):
+        sub = batch if (sl.start == 0 and sl.stop == n) else slice_batch(batch, sl, n)
+        inputs, outputs = forward_samples(module, sub, samples, dropout)
+        parts.append(aggregate(module, inputs, outputs, samples))
+    return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]

@@ -1,0 +1,696 @@
+"""Evaluation core: per-frame predictions, metrics, uncertainty and activations of a trained stage.
+
+Used by the end-of-stage evaluation of ``reloc.train`` and by the ``reloc.evaluate`` CLI, so both
+report the same numbers for the same checkpoint and data (same crops, batches, device and arithmetic)::
+
+    result = run_model(module, dm.test_dataloader(), samples=0)       # an EvalResult
+    metrics = write_outputs(result, out_dir, meta={"checkpoint": ...}) # predictions*.csv, metrics.json, ...
+
+A module is a stage LightningModule (``reloc.stages``). Its heads are those it reports
+(``head_poses``): ``color``/``depth`` (stage one), ``color``/``depth``/``fused`` (stages two and three),
+``pose`` (a PoseNet). The *primary* head, the one in ``predictions.csv``, is ``fused`` when there is
+one, else ``pose``, else ``color``.
+
+Predictions: the deterministic evaluation (``samples`` 0 or 1) is one centre crop per frame with
+dropout off; ``samples > 1`` is Bayesian sampling (:mod:`reloc.bayesian`: that many random crops per
+frame with dropout active, averaged, their spread the uncertainty). Predicted poses are normalised
+(unit quaternion, ``qw >= 0``) and the errors computed in float64 with :func:`reloc.geometry.pose_errors`.
+
+Files written into an output folder (each atomically: a temporary file, then ``os.replace``):
+
+- ``predictions.csv``: the primary head; ``predictions-<head>.csv``: every head (same columns).
+  One row per frame: ``path, sequence, condition, gt_x, gt_y, gt_z, gt_qw, gt_qx, gt_qy, gt_qz,
+  pred_x, ..., pred_qz, position_error_m, orientation_error_deg``; with sampling also
+  ``position_std_m, orientation_std_deg``; for a dual-stream network also
+  ``activation_colour_concat, activation_depth_concat[, activation_fused]`` (the frame's mean
+  activation of the colour and depth halves of the concatenated stream features and of the fused
+  features after the fusion FC; ``fused`` only from stages that trained the fusion layers).
+- ``metrics.json``: ``heads`` = ``{head: {"all" | condition: summary}}`` with the summaries of
+  :func:`reloc.metrics.summarize_by_condition` (``n``, median/mean position and orientation errors,
+  fractions within (0.25 m, 5°), (0.5 m, 5°), (1 m, 10°)); ``primary_head``; with sampling
+  ``uncertainty`` = ``{head: {"position": {"pearson", "spearman"}, "orientation": {...},
+  "rejection": [{"keep", "n", "by_position_std": summary, "by_orientation_std": summary}, ...]}}``
+  (correlation of uncertainty with error, and the errors of the most certain 90/75/50 % of the frames);
+  for a dual-stream network ``activations`` = ``{"all" | condition: {"colour (concat)", "depth (concat)",
+  "fused"}}``; plus provenance (checkpoint, stage, model, inputs, split, samples, device, files).
+- with ``report=True``: ``table.md`` (:func:`reloc.report.tables.paper_table`), ``cumulative.png``
+  (all heads), ``cumulative-conditions.png`` (the primary head per condition), ``trajectory.png``
+  (ground truth vs the primary head's positions, the training path dashed) and, for a dual-stream
+  network, ``activations.png`` (:mod:`reloc.report.figures`). A failure there is logged and listed
+  under ``report_errors``; the predictions and metrics are written regardless.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import importlib
+import io
+import json
+import logging
+import math
+import os
+import uuid
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from reloc.bayesian import aggregate, forward_samples, frame_chunks, slice_batch
+from reloc.geometry import normalize_pose, pose_errors
+from reloc.metrics import error_summary, summarize_by_condition
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "EvaluationError",
+    "HeadResult",
+    "EvalResult",
+    "run_model",
+    "head_metrics",
+    "uncertainty_metrics",
+    "activation_stats",
+    "build_metrics",
+    "write_outputs",
+    "evaluate_stage",
+    "log_test_metrics",
+    "split_loader",
+    "check_ground_truth",
+    "check_writable",
+    "atomic_write_text",
+    "read_predictions",
+    "format_summary",
+    "pick_device",
+    "HEAD_LABELS",
+    "KEEP_FRACTIONS",
+]
+
+#: report order of the heads, and which one is primary (first present of PRIMARY_ORDER)
+HEAD_ORDER = ("color", "depth", "fused", "pose")
+PRIMARY_ORDER = ("fused", "pose", "color", "depth")
+HEAD_LABELS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream (fused)", "pose": "PoseNet"}
+#: fractions of the frames kept (the least uncertain) in the rejection analysis
+KEEP_FRACTIONS = (0.9, 0.75, 0.5)
+#: activation statistics: key in metrics.json / activation_bars → CSV column
+ACTIVATION_COLUMNS = {
+    "colour (concat)": "activation_colour_concat",
+    "depth (concat)": "activation_depth_concat",
+    "fused": "activation_fused",
+}
+POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+#: stages whose fusion layers are trained (their fused features mean something)
+FUSION_TRAINED_STAGES = ("finetune_fc", "finetune_all")
+
+
+class EvaluationError(ValueError):
+    """The data cannot be evaluated (e.g. frames without ground truth)."""
+
+
+# ------------------------------------------------------------------------------ results
+
+
+@dataclass
+class HeadResult:
+    """One head's predictions over the evaluated frames (float64 numpy arrays)."""
+
+    pose: np.ndarray  # (N, 7), unit quaternion with qw >= 0
+    position_error_m: np.ndarray  # (N,)
+    orientation_error_deg: np.ndarray  # (N,)
+    position_std_m: np.ndarray | None = None  # (N,) with Bayesian sampling
+    orientation_std_deg: np.ndarray | None = None
+
+
+@dataclass
+class EvalResult:
+    """Per-frame results of :func:`run_model`."""
+
+    paths: list[str]
+    sequences: list[str]
+    conditions: list[str]
+    gt: np.ndarray  # (N, 7)
+    heads: dict[str, HeadResult]
+    samples: int = 0  # 0: deterministic; > 1: Bayesian sampling with that many crops
+    activations: dict[str, np.ndarray] = field(default_factory=dict)  # per-frame means, ACTIVATION_COLUMNS keys
+
+    @property
+    def primary(self) -> str:
+        return next(h for h in PRIMARY_ORDER if h in self.heads)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+
+# ---------------------------------------------------------------------------- running
+
+
+def pick_device(accelerator: Any = "auto") -> torch.device:
+    """The device Lightning's ``accelerator`` setting would train on (single device)."""
+    acc = str(accelerator or "auto").lower()
+    if acc == "cpu":
+        return torch.device("cpu")
+    if acc in ("auto", "gpu", "cuda") and torch.cuda.is_available():
+        return torch.device("cuda")
+    if acc in ("auto", "gpu", "mps") and getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
+        return torch.device("mps")
+    return torch.device("cpu")
+
+
+def _autocast(precision: Any, device: torch.device):
+    """The autocast context of Lightning's mixed ``precision`` settings (none for full precision)."""
+    p = str(precision or "32-true")
+    if p in ("16-mixed", "16"):
+        return torch.autocast(device.type, dtype=torch.float16)
+    if p in ("bf16-mixed", "bf16"):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def split_loader(dm, split: str):
+    """The evaluation loader (frames in order, evaluation batch size) of ``split`` of a RelocDataModule."""
+    if split == "test":
+        return dm.test_dataloader()
+    if split == "val":
+        return dm.val_dataloader()
+    if split == "train":
+        return dm.train_eval_dataloader()
+    raise ValueError(f"split={split!r}: expected train, val or test")
+
+
+def check_ground_truth(poses: torch.Tensor | np.ndarray, paths: Sequence[str], where: str = "") -> None:
+    """Raise an :class:`EvaluationError` unless every ``(N, 7)`` pose is finite with a non-zero quaternion."""
+    p = poses.detach() if isinstance(poses, torch.Tensor) else torch.from_numpy(np.asarray(poses, dtype=np.float64))
+    p = p.double().cpu().reshape(-1, 7)
+    finite = torch.isfinite(p).all(dim=1)
+    qnorm = torch.where(finite, p[:, 3:].norm(dim=1), torch.zeros(len(p), dtype=p.dtype))
+    bad = ~finite | (qnorm < 1e-6)
+    if bad.any():
+        idx = [int(i) for i in torch.nonzero(bad).flatten()]
+        first = paths[idx[0]] if idx[0] < len(paths) else f"frame {idx[0]}"
+        kind = "non-finite values" if not bool(finite[idx[0]]) else "a zero quaternion"
+        raise EvaluationError(
+            f"cannot score {where or 'the evaluated frames'}: {len(idx)} of {len(p)} frames have no usable "
+            f"ground-truth pose ({kind} in the first, {first}); evaluation needs a camera pose for every frame"
+        )
+
+
+def _dual_halves(model) -> int | None:
+    """Width of the colour half of a dual-stream model's ``concat`` (None for a PoseNet)."""
+    if not hasattr(model, "color_stream") or not hasattr(model, "concat_dim"):
+        return None
+    stream = model.color_stream
+    return int(stream.feat_dim if getattr(model, "fusion_point", "final") == "final" else stream.aux_fc_dim)
+
+
+def _row_activations(module, out: dict) -> dict[str, torch.Tensor]:
+    """Per-row mean activations of the colour/depth halves of ``concat`` and of ``fused_feat``."""
+    dc = _dual_halves(module.model)
+    if dc is None or "concat" not in out:
+        return {}
+    concat = out["concat"].detach().double()
+    acts = {"colour (concat)": concat[:, :dc].mean(dim=1), "depth (concat)": concat[:, dc:].mean(dim=1)}
+    if getattr(module, "stage_name", None) in FUSION_TRAINED_STAGES and "fused_feat" in out:
+        acts["fused"] = out["fused_feat"].detach().double().mean(dim=1)
+    return acts
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def run_model(
+    module,
+    loader: Iterable[dict],
+    samples: int = 0,
+    dropout: bool = True,
+    device: torch.device | str | None = None,
+    precision: Any = None,
+    max_rows: int | None = None,
+    split: str = "",
+) -> EvalResult:
+    """Predict every frame of ``loader`` (raw collated batches) with every head of ``module``.
+
+    ``samples`` 0 or 1: deterministic (centre crop, dropout off); ``> 1``: Bayesian sampling with that
+    many random crops per frame, dropout active when ``dropout`` (see :mod:`reloc.bayesian`).
+    ``device``: where to run (default: where the module is); ``precision``: Lightning's precision
+    setting (``16-mixed`` / ``bf16-mixed`` autocast). ``max_rows`` bounds the rows of one sampling pass.
+    The module's device and train/eval mode are restored afterwards.
+    """
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
+        raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
+    bayes = samples > 1
+    n_samples = samples if bayes else 1
+    old_device = next(module.parameters()).device
+    device = torch.device(device) if device is not None else old_device
+    was_training = module.training
+    module.to(device)
+    paths: list[str] = []
+    sequences: list[str] = []
+    conditions: list[str] = []
+    gts: list[torch.Tensor] = []
+    heads: dict[str, list[list[torch.Tensor]]] = {}
+    acts: dict[str, list[torch.Tensor]] = {}
+    try:
+        module.eval()
+        for batch in loader:
+            n = int(batch["color"].shape[0])
+            bpaths = [str(p) for p in batch["path"]]
+            check_ground_truth(batch["pose"], bpaths, where=f"split {split!r}" if split else "")
+            batch = _to_device(batch, device)
+            chunks = frame_chunks(n, n_samples, max_rows) if bayes else [slice(0, n)]
+            for sl in chunks:
+                sub = batch if (sl.start == 0 and sl.stop == n) else slice_batch(batch, sl, n)
+                with _autocast(precision, device), torch.inference_mode():
+                    inputs, out = forward_samples(module, sub, n_samples, dropout=dropout and bayes)
+                    if bayes:
+                        per_head = aggregate(module, inputs, out, n_samples)
+                    else:
+                        per_head = {h: (normalize_pose(p.detach().double()),) for h, p in module.head_poses(out).items()}
+                    row_acts = _row_activations(module, out)
+                for h, vals in per_head.items():
+                    heads.setdefault(h, []).append([v.cpu() for v in vals])
+                for k, v in row_acts.items():
+                    acts.setdefault(k, []).append(v.reshape(-1, n_samples).mean(dim=1).cpu())
+            gts.append(batch["pose"].detach().double().cpu())
+            paths += bpaths
+            sequences += [str(s) for s in batch.get("sequence", [""] * n)]
+            conditions += [str(c) for c in batch.get("condition", ["normal"] * n)]
+    finally:
+        module.to(old_device)
+        module.train(was_training)
+    if not paths:
+        raise EvaluationError(f"no frames to evaluate{f' in split {split!r}' if split else ''}")
+    gt = torch.cat(gts)
+    results: dict[str, HeadResult] = {}
+    for h in [h for h in HEAD_ORDER if h in heads] + [h for h in heads if h not in HEAD_ORDER]:
+        cols = list(zip(*heads[h]))
+        pose = torch.cat(cols[0])
+        pos, ori = pose_errors(pose, gt)
+        results[h] = HeadResult(
+            pose=pose.numpy(),
+            position_error_m=pos.numpy(),
+            orientation_error_deg=ori.numpy(),
+            position_std_m=torch.cat(cols[1]).numpy() if bayes else None,
+            orientation_std_deg=torch.cat(cols[2]).numpy() if bayes else None,
+        )
+    return EvalResult(
+        paths=paths,
+        sequences=sequences,
+        conditions=conditions,
+        gt=gt.numpy(),
+        heads=results,
+        samples=samples if bayes else 0,
+        activations={k: torch.cat(v).numpy() for k, v in acts.items()},
+    )
+
+
+# ---------------------------------------------------------------------------- metrics
+
+
+def head_metrics(result: EvalResult) -> dict[str, dict[str, dict]]:
+    """``{head: {"all" | condition: summary}}`` (:func:`reloc.metrics.summarize_by_condition`)."""
+    return {
+        h: summarize_by_condition(
+            torch.from_numpy(r.position_error_m), torch.from_numpy(r.orientation_error_deg), result.conditions
+        )
+        for h, r in result.heads.items()
+    }
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0..N-1 with ties given their average rank."""
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x), dtype=np.float64)
+    ranks[order] = np.arange(len(x), dtype=np.float64)
+    _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+    return np.bincount(inv, weights=ranks)[inv] / counts[inv]
+
+
+def pearson(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Pearson correlation; ``None`` when undefined (fewer than 2 frames, or a constant input)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return None
+    a, b = a - a.mean(), b - b.mean()
+    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
+    return _finite_or_none(float((a * b).sum()) / den) if den > 0 else None
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Spearman rank correlation (Pearson of the ranks, ties averaged); ``None`` when undefined."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return None
+    return pearson(_ranks(a), _ranks(b))
+
+
+def uncertainty_metrics(r: HeadResult, keep: Sequence[float] = KEEP_FRACTIONS) -> dict | None:
+    """Correlation of the uncertainty with the error, and the errors after rejecting uncertain frames.
+
+    ``rejection[i]`` keeps the ``round(keep·N)`` (at least one) frames with the smallest
+    ``position_std_m`` (``by_position_std``) or ``orientation_std_deg`` (``by_orientation_std``)
+    and summarises their errors like ``metrics.error_summary``.
+    """
+    if r.position_std_m is None or r.orientation_std_deg is None:
+        return None
+    n = len(r.position_error_m)
+    pos, ori = torch.from_numpy(r.position_error_m), torch.from_numpy(r.orientation_error_deg)
+    out: dict[str, Any] = {
+        "position": {"pearson": pearson(r.position_std_m, r.position_error_m),
+                     "spearman": spearman(r.position_std_m, r.position_error_m)},
+        "orientation": {"pearson": pearson(r.orientation_std_deg, r.orientation_error_deg),
+                        "spearman": spearman(r.orientation_std_deg, r.orientation_error_deg)},
+        "rejection": [],
+    }
+    for k in keep:
+        m = max(1, int(round(k * n)))
+        by_pos = torch.from_numpy(np.argsort(r.position_std_m, kind="mergesort")[:m].copy())
+        by_ori = torch.from_numpy(np.argsort(r.orientation_std_deg, kind="mergesort")[:m].copy())
+        out["rejection"].append({
+            "keep": float(k),
+            "n": m,
+            "by_position_std": error_summary(pos[by_pos], ori[by_pos]),
+            "by_orientation_std": error_summary(pos[by_ori], ori[by_ori]),
+        })
+    return out
+
+
+def activation_stats(result: EvalResult) -> dict[str, dict[str, float]]:
+    """``{"all" | condition: {"colour (concat)": mean, "depth (concat)": mean[, "fused": mean]}}``."""
+    if not result.activations:
+        return {}
+    conds = np.asarray(result.conditions)
+    out = {"all": {k: float(v.mean()) for k, v in result.activations.items()}}
+    for c in sorted(set(result.conditions)):
+        sel = conds == c
+        out[c] = {k: float(v[sel].mean()) for k, v in result.activations.items()}
+    return out
+
+
+def build_metrics(result: EvalResult, meta: dict | None = None) -> dict:
+    """The ``metrics.json`` payload of a result (``meta``: provenance keys put first)."""
+    metrics: dict[str, Any] = dict(meta or {})
+    metrics.update({
+        "frames": len(result),
+        "samples": result.samples,
+        "primary_head": result.primary,
+        "heads": head_metrics(result),
+    })
+    if result.samples > 1:
+        metrics["uncertainty"] = {h: uncertainty_metrics(r) for h, r in result.heads.items()}
+    acts = activation_stats(result)
+    if acts:
+        metrics["activations"] = acts
+    return metrics
+
+
+# ------------------------------------------------------------------------------ files
+
+
+def check_writable(folder: Path, hint: str = "set out_dir=... to a writable folder") -> Path:
+    """Create ``folder`` and check a file can be written there; ``PermissionError`` saying so if not."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{uuid.uuid4().hex[:8]}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise PermissionError(f"output folder {folder} is not writable ({e.strerror or e}); {hint}") from e
+    return folder
+
+
+@contextlib.contextmanager
+def _atomic_target(path: Path) -> Iterator[Path]:
+    """A temporary path next to ``path`` (same suffix) that replaces ``path`` if the block succeeds."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    with _atomic_target(Path(path)) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))  # the shortest text that reads back as the same float64
+
+
+def prediction_columns(result: EvalResult) -> list[str]:
+    cols = ["path", "sequence", "condition", *(f"gt_{f}" for f in POSE_FIELDS), *(f"pred_{f}" for f in POSE_FIELDS),
+            "position_error_m", "orientation_error_deg"]
+    if result.samples > 1:
+        cols += ["position_std_m", "orientation_std_deg"]
+    cols += [ACTIVATION_COLUMNS[k] for k in ACTIVATION_COLUMNS if k in result.activations]
+    return cols
+
+
+def predictions_csv(result: EvalResult, head: str) -> str:
+    """The CSV text of one head's predictions (see the module docstring for the columns)."""
+    r = result.heads[head]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(prediction_columns(result))
+    act_keys = [k for k in ACTIVATION_COLUMNS if k in result.activations]
+    for i in range(len(result)):
+        row = [result.paths[i], result.sequences[i], result.conditions[i]]
+        row += [_fmt(v) for v in result.gt[i]] + [_fmt(v) for v in r.pose[i]]
+        row += [_fmt(r.position_error_m[i]), _fmt(r.orientation_error_deg[i])]
+        if result.samples > 1:
+            row += [_fmt(r.position_std_m[i]), _fmt(r.orientation_std_deg[i])]
+        row += [_fmt(result.activations[k][i]) for k in act_keys]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def read_predictions(path: Path) -> dict[str, np.ndarray | list[str]]:
+    """Columns of a ``predictions*.csv``: text columns as lists, numeric ones as float64 arrays."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    out: dict[str, Any] = {}
+    for j, name in enumerate(header):
+        col = [r[j] for r in body]
+        out[name] = col if name in ("path", "sequence", "condition") else np.array([float(v) for v in col])
+    return out
+
+
+def _json_text(obj: Any) -> str:
+    return json.dumps(obj, indent=2)
+
+
+def _input_labels(meta: dict) -> dict[str, str]:
+    """What each head sees, for the table's ``input`` column."""
+    inputs = meta.get("inputs") or {}
+    enc = inputs.get("encoding")
+    enc_label = {"single": "depth", "triple": "depth x3", "normals": "normals", "jet": "jet depth",
+                 "mnd": "MND"}.get(enc, str(enc))
+    model = meta.get("model", "")
+    if model == "dual_stream":
+        return {"color": "RGB", "depth": enc_label, "fused": f"RGB + {enc_label}"}
+    inp = meta.get("input", "rgb")
+    return {"pose": {"rgb": "RGB", "depth": enc_label, "rgbd": f"RGB+{enc_label} (early fusion)"}.get(inp, inp)}
+
+
+def _architecture(head: str, meta: dict, bayes: bool) -> str:
+    stage = meta.get("stage", "")
+    if head == "pose":
+        name = "PoseNet"
+    elif head == "fused":
+        name = "Dual-stream CNN" + {"finetune_fc": " (stage 2)", "finetune_all": ""}.get(stage, "")
+    else:
+        name = f"Dual-stream {HEAD_LABELS[head]}" + (" (stage 1)" if stage == "separate" else "")
+    return f"Bayesian {name}" if bayes else name
+
+
+def table_rows(result: EvalResult, metrics: dict) -> list[dict]:
+    """Rows for :func:`reloc.report.tables.paper_table`: one per head and condition (``all`` first)."""
+    labels = _input_labels(metrics)
+    rows = []
+    for h, per_cond in metrics["heads"].items():
+        for cond in ["all"] + [c for c in per_cond if c != "all"]:
+            s = per_cond[cond]
+            rows.append({
+                "architecture": _architecture(h, metrics, result.samples > 1),
+                "input": labels.get(h, h),
+                "condition": cond,
+                "median_position_m": s["median_position_m"],
+                "median_orientation_deg": s["median_orientation_deg"],
+                "n": s["n"],
+            })
+    return rows
+
+
+def _write_report(result: EvalResult, metrics: dict, out_dir: Path, train_xyz: np.ndarray | None,
+                  title: str | None) -> tuple[dict[str, str], list[str]]:
+    """``table.md`` and the figures; returns (written files, errors). Never raises for a report failure."""
+    files: dict[str, str] = {}
+    errors: list[str] = []
+
+    def attempt(key: str, name: str, fn) -> None:
+        try:
+            with _atomic_target(out_dir / name) as tmp:
+                written = fn(tmp)
+                if written is not None and Path(written) != tmp and Path(written).exists():
+                    os.replace(written, tmp)
+            files[key] = name
+        except Exception as e:  # a report problem must not lose the predictions and metrics
+            log.error("could not write %s: %s: %s", out_dir / name, type(e).__name__, e)
+            errors.append(f"{name}: {type(e).__name__}: {e}")
+
+    try:
+        paper_table = importlib.import_module("reloc.report.tables").paper_table
+    except (ImportError, AttributeError) as e:
+        paper_table = None
+        errors.append(f"table.md: {e}")
+        log.warning("no table.md: %s", e)
+    if paper_table is not None:
+        rows = table_rows(result, metrics)
+
+        def table(tmp: Path) -> None:
+            tmp.write_text(paper_table(rows, title=title))
+
+        attempt("table", "table.md", table)
+    try:
+        figures = importlib.import_module("reloc.report.figures")
+    except ImportError as e:
+        errors.append(f"figures: {e}")
+        log.warning("no figures: %s", e)
+        return files, errors
+
+    def errs(r: HeadResult) -> dict[str, np.ndarray]:
+        return {"position_error_m": r.position_error_m, "orientation_error_deg": r.orientation_error_deg}
+
+    runs = {HEAD_LABELS.get(h, h): errs(r) for h, r in result.heads.items()}
+    attempt("cumulative", "cumulative.png", lambda tmp: figures.cumulative_histogram(runs, tmp, title=title))
+    primary = result.heads[result.primary]
+    conds = sorted(set(result.conditions))
+    if len(conds) > 1:
+        sel = np.asarray(result.conditions)
+        by_cond = {c: {k: v[sel == c] for k, v in errs(primary).items()} for c in conds}
+        t = f"{title} — {HEAD_LABELS.get(result.primary, result.primary)}" if title else None
+        attempt("cumulative_conditions", "cumulative-conditions.png",
+                lambda tmp: figures.cumulative_histogram(by_cond, tmp, title=t))
+    attempt("trajectory", "trajectory.png",
+            lambda tmp: figures.trajectory_plot(result.gt[:, :3], primary.pose[:, :3], tmp, train_xyz=train_xyz, title=title,
+                                                sequence=np.asarray(result.sequences)))
+    stats = {c: v for c, v in metrics.get("activations", {}).items() if c != "all"}
+    if stats:
+        attempt("activations", "activations.png", lambda tmp: figures.activation_bars(stats, tmp, title=title))
+    return files, errors
+
+
+def write_outputs(
+    result: EvalResult,
+    out_dir: Path,
+    meta: dict | None = None,
+    report: bool = True,
+    train_xyz: np.ndarray | None = None,
+    title: str | None = None,
+) -> dict:
+    """Write the predictions, (with ``report``) the table and figures, and last ``metrics.json``.
+
+    Returns the metrics payload (what ``metrics.json`` holds).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics = build_metrics(result, meta)
+    files: dict[str, Any] = {"predictions": "predictions.csv", "per_head": {}}
+    atomic_write_text(out_dir / "predictions.csv", predictions_csv(result, result.primary))
+    for h in result.heads:
+        name = f"predictions-{h}.csv"
+        atomic_write_text(out_dir / name, predictions_csv(result, h))
+        files["per_head"][h] = name
+    if report:
+        written, errors = _write_report(result, metrics, out_dir, train_xyz, title)
+        files.update(written)
+        if errors:
+            metrics["report_errors"] = errors
+    metrics["files"] = files
+    atomic_write_text(out_dir / "metrics.json", _json_text(metrics))
+    return metrics
+
+
+# ----------------------------------------------------------------------- from training
+
+
+def module_meta(module, checkpoint: str | Path | None, split: str) -> dict:
+    """Provenance of a stage module's evaluation."""
+    hp = module.hparams
+    model = hp["model"]
+    meta = {
+        "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "stage": module.stage_name,
+        "model": model.get("name"),
+        "backbone": model.get("backbone"),
+        "inputs": dict(module.inputs),
+        "split": split,
+    }
+    if model.get("name") == "posenet":
+        meta["input"] = model.get("input", "rgb")
+    return meta
+
+
+def log_test_metrics(loggers: Iterable, metrics: dict[str, dict[str, dict]], step: int = 0) -> None:
+    """Log ``test/<head>/<condition>/median_{position_m,orientation_deg}`` to Lightning loggers."""
+    flat = {}
+    for head, per_cond in metrics.items():
+        for cond, s in per_cond.items():
+            flat[f"test/{head}/{cond}/median_position_m"] = s["median_position_m"]
+            flat[f"test/{head}/{cond}/median_orientation_deg"] = s["median_orientation_deg"]
+    for lg in loggers or ():
+        lg.log_metrics(flat, step=step)
+        lg.finalize("success")
+
+
+def evaluate_stage(
+    module,
+    dm,
+    out_dir: Path,
+    checkpoint: str | Path | None = None,
+    device: torch.device | str | None = None,
+    precision: Any = None,
+    loggers: Iterable = (),
+    step: int = 0,
+    split: str = "test",
+) -> dict[str, dict[str, dict]]:
+    """The end-of-stage evaluation of ``reloc.train``: write ``out_dir``'s predictions and metrics, log
+    the medians, and return ``{head: {"all" | condition: summary}}``."""
+    result = run_model(module, split_loader(dm, split), device=device, precision=precision, split=split)
+    metrics = write_outputs(result, out_dir, module_meta(module, checkpoint, split), report=False)
+    log_test_metrics(loggers, metrics["heads"], step)
+    return metrics["heads"]
+
+
+def format_summary(metrics: dict) -> str:
+    """Median errors per head and condition as a text table."""
+    heads = metrics["heads"]
+    first = next(iter(heads.values()))
+    conds = ["all"] + [c for c in first if c != "all"]
+    head = f"{'median error (m / deg)':<24}" + "".join(f"{c:>18}" for c in conds)
+    lines = [head, "-" * len(head)]
+    for h, m in heads.items():
+        cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m
+                        else f"{'-':>18}" for c in conds)
+        lines.append(f"{HEAD_LABELS.get(h, h):<24}{cells}")
+    lines.append("frames: " + ", ".join(f"{c} {first[c]['n']}" for c in conds))
+    for h, u in (metrics.get("uncertainty") or {}).items():
+        if u:
+            p, o = u["position"]["spearman"], u["orientation"]["spearman"]
+            lines.append(f"{HEAD_LABELS.get(h, h)}: Spearman(uncertainty, error) position "
+                         f"{'n/a' if p is None else f'{p:.2f}'}, orientation {'n/a' if o is None else f'{o:.2f}'}")
+    return "\n".join(lines)
