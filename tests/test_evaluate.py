@@ -205,8 +205,8 @@ def test_report_uses_the_report_interfaces(run, tmp_path, monkeypatch):
         Path(out).write_bytes(b"png")
         return Path(out)
 
-    def trajectory_plot(gt_xyz, pred_xyz, out, train_xyz=None, title=None, up_axis="auto"):
-        calls["trajectory"] = (gt_xyz, pred_xyz, train_xyz)
+    def trajectory_plot(gt_xyz, pred_xyz, out, train_xyz=None, title=None, up_axis="auto", sequence=None):
+        calls["trajectory"] = (gt_xyz, pred_xyz, train_xyz, sequence)
         Path(out).write_bytes(b"png")
         return Path(out)
 
@@ -240,7 +240,8 @@ def test_report_uses_the_report_interfaces(run, tmp_path, monkeypatch):
     for v in runs.values():
         assert set(v) == {"position_error_m", "orientation_error_deg"} and v["position_error_m"].shape == (12,)
     assert set(calls["cumulative"][1]) == {"normal", "night"}
-    gt, pred, train_xyz = calls["trajectory"]
+    gt, pred, train_xyz, sequence = calls["trajectory"]
+    assert list(sequence) == ["seq-02"] * 6 + ["seq-03"] * 6  # so the plot breaks its lines between sequences
     assert gt.shape == (12, 3) and pred.shape == (12, 3) and train_xyz.shape == (12, 3)
     T = np.loadtxt(run.scene / "seq-01" / "frame-000000.pose.txt")
     np.testing.assert_allclose(train_xyz[0], T[:3, 3], atol=1e-9)  # the training split's path

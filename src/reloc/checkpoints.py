@@ -1,9 +1,7 @@
-"""Checkpoints of the stages: atomic saving, our metadata, and checked loading across stages."""
+"""Checkpoints of the stages: our metadata, and checked loading across stages."""
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import torch
@@ -11,19 +9,6 @@ import torch
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, not ours, or of another model/encoding."""
-
-
-def atomic_save(obj, path: str | Path) -> None:
-    """``torch.save`` into a temporary file next to ``path``, then rename: never a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def read_checkpoint(path: str | Path) -> dict:

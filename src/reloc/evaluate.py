@@ -43,11 +43,11 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
+from reloc.atomic import check_writable
 from reloc.checkpoints import CheckpointError, read_checkpoint
 from reloc.evaluation import (
     EvaluationError,
     check_ground_truth,
-    check_writable,
     format_summary,
     module_meta,
     pick_device,
@@ -185,7 +185,7 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     ckpt, _ = find_checkpoint(cfg, overrides)
     module = load_module(ckpt, cfg)
     out_dir = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_out_dir(ckpt, split, samples)
-    out_dir = check_writable(out_dir.resolve())
+    out_dir = check_writable(out_dir.resolve(), "set out_dir=... to a writable folder")
 
     dm = instantiate(cfg.data, _recursive_=False)
     ds = dm.dataset(split)

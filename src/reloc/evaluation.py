@@ -50,8 +50,7 @@ import json
 import logging
 import math
 import os
-import uuid
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,6 +58,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from reloc.atomic import atomic_path, write_text
 from reloc.bayesian import aggregate, forward_samples, frame_chunks, slice_batch
 from reloc.geometry import normalize_pose, pose_errors
 from reloc.metrics import error_summary, summarize_by_condition
@@ -79,8 +79,6 @@ __all__ = [
     "log_test_metrics",
     "split_loader",
     "check_ground_truth",
-    "check_writable",
-    "atomic_write_text",
     "read_predictions",
     "format_summary",
     "pick_device",
@@ -413,39 +411,6 @@ def build_metrics(result: EvalResult, meta: dict | None = None) -> dict:
 # ------------------------------------------------------------------------------ files
 
 
-def check_writable(folder: Path, hint: str = "set out_dir=... to a writable folder") -> Path:
-    """Create ``folder`` and check a file can be written there; ``PermissionError`` saying so if not."""
-    folder = Path(folder)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".write-test-{uuid.uuid4().hex[:8]}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise PermissionError(f"output folder {folder} is not writable ({e.strerror or e}); {hint}") from e
-    return folder
-
-
-@contextlib.contextmanager
-def _atomic_target(path: Path) -> Iterator[Path]:
-    """A temporary path next to ``path`` (same suffix) that replaces ``path`` if the block succeeds."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    with _atomic_target(Path(path)) as tmp:
-        tmp.write_text(text)
-    return Path(path)
-
-
 def _fmt(v: float) -> str:
     return repr(float(v))  # the shortest text that reads back as the same float64
 
@@ -543,7 +508,7 @@ def _write_report(result: EvalResult, metrics: dict, out_dir: Path, train_xyz: n
 
     def attempt(key: str, name: str, fn) -> None:
         try:
-            with _atomic_target(out_dir / name) as tmp:
+            with atomic_path(out_dir / name) as tmp:
                 written = fn(tmp)
                 if written is not None and Path(written) != tmp and Path(written).exists():
                     os.replace(written, tmp)
@@ -610,10 +575,10 @@ def write_outputs(
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = build_metrics(result, meta)
     files: dict[str, Any] = {"predictions": "predictions.csv", "per_head": {}}
-    atomic_write_text(out_dir / "predictions.csv", predictions_csv(result, result.primary))
+    write_text(out_dir / "predictions.csv", predictions_csv(result, result.primary))
     for h in result.heads:
         name = f"predictions-{h}.csv"
-        atomic_write_text(out_dir / name, predictions_csv(result, h))
+        write_text(out_dir / name, predictions_csv(result, h))
         files["per_head"][h] = name
     if report:
         written, errors = _write_report(result, metrics, out_dir, train_xyz, title)
@@ -621,7 +586,7 @@ def write_outputs(
         if errors:
             metrics["report_errors"] = errors
     metrics["files"] = files
-    atomic_write_text(out_dir / "metrics.json", _json_text(metrics))
+    write_text(out_dir / "metrics.json", _json_text(metrics))
     return metrics
 
 

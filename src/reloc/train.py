@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +28,10 @@ import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig
 from torch.utils.data import DataLoader, TensorDataset
 
+from reloc.atomic import atomic_path, check_writable, write_json
 from reloc.checkpoints import CheckpointError, load_weights
 from reloc.evaluation import evaluate_stage
 from reloc.loggers import build_loggers
@@ -50,15 +49,8 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     """Lightning checkpoints written to a temporary file and renamed: a kill never leaves half a file."""
 
     def save_checkpoint(self, checkpoint, path, storage_options=None):
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-        try:
+        with atomic_path(path) as tmp:
             super().save_checkpoint(checkpoint, tmp, storage_options)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
 
 
 class FeatureDataModule(L.LightningDataModule):
@@ -80,13 +72,6 @@ class FeatureDataModule(L.LightningDataModule):
         return self.images.test_dataloader()
 
 
-def write_json(obj: Any, path: Path) -> None:
-    """Write JSON atomically (temporary file + rename)."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False))
-    os.replace(tmp, path)
-
-
 def default_stage(cfg: DictConfig) -> str:
     return "all" if cfg.model.name == "dual_stream" else "single"
 
@@ -103,25 +88,13 @@ def requested_stage(cfg: DictConfig) -> str:
     return name
 
 
-def check_writable(folder: Path) -> None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".write-test-{uuid.uuid4().hex[:8]}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise PermissionError(
-            f"output folder {folder} is not writable ({e.strerror}); set paths.output_root=... to a writable folder"
-        ) from e
-
-
 class Runner:
     """Runs the requested stage(s) of one experiment, chaining checkpoints through ``exp_dir``."""
 
     def __init__(self, cfg: DictConfig):
         self.cfg = cfg
         self.exp_dir = Path(cfg.paths.exp_dir).expanduser().resolve()
-        check_writable(self.exp_dir)
+        check_writable(self.exp_dir, "set paths.output_root=... to a writable folder")
         self.dm = instantiate(cfg.data, _recursive_=False)
         self.results: dict[str, dict] = {}
 
@@ -235,7 +208,7 @@ class Runner:
             result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
                                             device=trainer.strategy.root_device, precision=cfg.trainer.precision,
                                             loggers=trainer.loggers, step=trainer.global_step)
-        write_json(result, stage_dir / "metrics.json")
+        write_json(stage_dir / "metrics.json", result)
         self.results[name] = result
         log.info("stage %s done in %.1fs -> %s", name, time.perf_counter() - t0, stage_dir)
         return result

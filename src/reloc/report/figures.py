@@ -13,16 +13,14 @@ Every file is written atomically (:func:`atomic_write`: a temporary file in the 
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
-import os
-import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import IO
 
 import numpy as np
+
+from reloc.atomic import atomic_open
 
 from reloc.report.tables import condition_label, order_conditions
 
@@ -57,34 +55,9 @@ _TRAIN_COLOUR, _GT_COLOUR, _PRED_COLOUR = "tab:red", "tab:blue", "tab:green"
 # ----------------------------------------------------------------------------------- writing
 
 
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-@contextlib.contextmanager
-def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp") -> Iterator[IO]:
-    """Open a temporary file next to ``path``; on a clean exit it replaces ``path``, on an error it is removed.
-
-    ``mode`` is ``"wb"`` (binary) or ``"w"`` (UTF-8 text). Missing parent folders are created; the file gets
-    the usual permissions (``0666 & ~umask``) rather than ``mkstemp``'s 0600.
-    """
-    if mode not in ("w", "wb"):
-        raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    try:
-        text = {} if mode == "wb" else {"encoding": "utf-8", "newline": ""}
-        with os.fdopen(fd, mode, **text) as f:
-            yield f
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp"):
+    """Open a file that replaces ``path`` on a clean exit (see :func:`reloc.atomic.atomic_open`)."""
+    return atomic_open(path, mode)
 
 
 def _pyplot():
