@@ -34,6 +34,7 @@ import torch
 from PIL import Image
 from torch.utils.data import DataLoader, Dataset
 
+from reloc.data.io import image_size
 from reloc.data.schema import FrameDataset, make_sample
 from reloc.data.transforms import resized_shape, scale_intrinsics
 
@@ -191,5 +192,6 @@ class CachedFrames(Dataset):
 
 
 def _first_size(ds: FrameDataset) -> tuple[int, int]:
-    s = ds[0]
-    return tuple(s["color"].shape[-2:])
+    """``(H, W)`` of the first frame, from its header (the build decodes every frame once anyway)."""
+    W, H = image_size(ds.frames[0].color_path)
+    return H, W
