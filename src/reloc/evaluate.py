@@ -133,7 +133,8 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     loss = hp.get("loss") or (to_container(cfg.loss) if cfg is not None else {"kind": "euclidean"})
     crop = hp.get("crop", cfg.crop if cfg is not None else 224)
     try:
-        module = STAGES[stage](model=model_cfg, encoding=meta["encoding"], loss=loss, crop=crop)
+        module = STAGES[stage](model=model_cfg, encoding=meta["encoding"], loss=loss, crop=crop,
+                               short_side=meta.get("short_side", hp.get("short_side")))
     except (ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"{path}: cannot rebuild its {stage!r} model ({type(e).__name__}: {e})") from e
     module.hparams.model.update(pretrained)

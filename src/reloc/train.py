@@ -131,6 +131,7 @@ class Runner:
             crop=cfg.crop,
             lr_scale=cfg.stages[name].lr_scale,
             fail_on_nonfinite=cfg.fail_on_nonfinite,
+            short_side=cfg.data.get("short_side"),
             **extra,
         )
 

@@ -83,6 +83,8 @@ class PoseStage(L.LightningModule):
         scheduler: a partial LR scheduler or ``None``.
         crop: crop size taken on the device.
         lr_scale: multiplies the optimiser's learning rate (stage three: 0.8).
+        short_side: the shorter image side the data were resized to before cropping (``data.short_side``);
+            recorded in the checkpoint so that :class:`reloc.relocalizer.Relocalizer` resizes raw frames alike.
         fail_on_nonfinite: NaN/Inf loss stops the run (True) or skips the batch (False, counted).
     """
 
@@ -98,11 +100,13 @@ class PoseStage(L.LightningModule):
         crop: int = 224,
         lr_scale: float = 1.0,
         fail_on_nonfinite: bool = True,
+        short_side: int | None = None,
     ):
         super().__init__()
         model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
-                                   "lr_scale": lr_scale, "stage": self.stage_name})
+                                   "lr_scale": lr_scale, "stage": self.stage_name,
+                                   "short_side": None if short_side is None else int(short_side)})
         self.inputs = model_inputs(model, encoding)
         self.preprocess = BatchPreprocessor(
             crop_size=crop,
@@ -235,4 +239,6 @@ class PoseStage(L.LightningModule):
             "model": self.hparams.model,
             "encoding": self.hparams.encoding,
             "inputs": self.inputs,
+            "crop": self.hparams.crop,
+            "short_side": self.hparams.get("short_side"),
         }
