@@ -28,10 +28,10 @@ import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, TensorDataset
 
-from reloc.atomic import atomic_path, check_writable, write_json
+from reloc.atomic import atomic_path, check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError, load_weights
 from reloc.evaluation import evaluate_stage
 from reloc.loggers import build_loggers
@@ -183,7 +183,7 @@ class Runner:
         if resume:
             log.info("stage %s: resuming the interrupted run from %s", name, resume)
         elif final.is_file():
-            for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json"):
+            for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json", "config.yaml"):
                 (stage_dir / old).unlink(missing_ok=True)
             shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
         trainer = self.build_trainer(name, stage_dir)
@@ -209,6 +209,8 @@ class Runner:
             result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
                                             device=trainer.strategy.root_device, precision=cfg.trainer.precision,
                                             loggers=trainer.loggers, step=trainer.global_step)
+        # the resolved config this stage was trained with (reloc.reproduce reuses a stage only when it matches)
+        write_text(stage_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         write_json(stage_dir / "metrics.json", result)
         self.results[name] = result
         log.info("stage %s done in %.1fs -> %s", name, time.perf_counter() - t0, stage_dir)
