@@ -266,3 +266,66 @@ def write_table(text: str, out: str | Path) -> Path:
     with atomic_write(out, "w") as f:
         f.write(text)
     return out
+
+
+# ----------------------------------------------------------------------------------- added for reloc.reproduce
+
+
+def improvement_percent(baseline: Mapping, model: Mapping, where: str = "improvement") -> dict[str, float | None]:
+    """Table IV's improvement of ``model`` over ``baseline`` in percent, as numbers.
+
+    ``baseline`` and ``model`` are ``{"median_position_m", "median_orientation_deg"}`` dicts (one condition);
+    returns ``{"position": p, "orientation": o}`` with ``100 * (baseline - model) / baseline`` (the value
+    :func:`improvement_table` shows, unrounded), ``None`` where the baseline is 0 (undefined).
+    """
+    base = _errors(baseline, f"{where}: baseline")
+    mod = _errors(model, f"{where}: model")
+    return {what: (None if b == 0 else 100.0 * (b - m) / b) for what, b, m in zip(("position", "orientation"), base, mod)}
+
+
+def scene_label(scene: str) -> str:
+    """A dataset's name in a table's first column: ``chess`` -> ``Chess`` (the rest unchanged)."""
+    s = str(scene)
+    return s[:1].upper() + s[1:]
+
+
+def scene_table(
+    cells: Mapping[str, Mapping[str, Mapping]],
+    columns: list[str],
+    title: str | None = None,
+    average: bool = True,
+) -> str:
+    """Table III's layout as Markdown: one line per dataset (scene), one column per method.
+
+    ``cells`` maps a scene to ``{column: {"median_position_m", "median_orientation_deg"}}``; ``columns`` gives
+    the methods in column order (e.g. ``"PoseNet (RGB)"``). A cell reads ``0.52 m, 12.54°``; a missing one
+    ``—``. With ``average`` a last line ``Average`` holds the mean over the scenes of each column's medians
+    (as the paper's Table III), ``—`` for a column that lacks a scene. Scenes keep the order of ``cells``.
+    """
+    if not isinstance(cells, Mapping) or not cells:
+        raise ValueError("scene_table needs a non-empty dict scene -> {column: errors}")
+    if not columns:
+        raise ValueError("scene_table needs at least one column")
+    parsed: dict[str, dict[str, tuple[float, float]]] = {}
+    for scene, row in cells.items():
+        if not isinstance(row, Mapping):
+            raise ValueError(f"scene {scene!r}: expected a dict column -> errors, got {type(row).__name__}")
+        unknown = [c for c in row if c not in columns]
+        if unknown:
+            raise ValueError(f"scene {scene!r}: column(s) {unknown} are not among the columns {columns}")
+        parsed[str(scene)] = {c: _errors(v, f"scene {scene!r}, column {c!r}") for c, v in row.items()}
+
+    def cell(v: tuple[float, float] | None) -> str:
+        return MISSING if v is None else f"{format_position(v[0])}, {format_orientation(v[1])}"
+
+    body = [[scene_label(s), *(cell(row.get(c)) for c in columns)] for s, row in parsed.items()]
+    if average:
+        line = ["Average"]
+        for c in columns:
+            vals = [row[c] for row in parsed.values() if c in row]
+            if len(vals) != len(parsed):
+                line.append(MISSING)
+            else:
+                line.append(cell((sum(v[0] for v in vals) / len(vals), sum(v[1] for v in vals) / len(vals))))
+        body.append(line)
+    return markdown_table(["Dataset", *columns], body, ["l"] + ["r"] * len(columns), title)
