@@ -1,0 +1,14 @@
+# Where the dual-stream network concatenates its streams (the paper's section V-B): after the final
+# features (the paper's choice), after Icp-3 (regression 1) or after Icp-6 (regression 2). 3 jobs.
+#   python -m reloc.train -m --config-dir sweeps --config-name fusion [experiment=smoke]
+defaults:
+  - train
+  - _self_
+
+sweep:
+  name: fusion
+
+hydra:
+  sweeper:
+    params:
+      model.fusion: final,regression1,regression2
