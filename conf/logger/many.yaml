@@ -1,3 +1,4 @@
+# TensorBoard and W&B together: the same metrics, config and figures on both
 defaults:
   - tensorboard
   - wandb
