@@ -1,0 +1,424 @@
+"""Relocalization as a function: a trained checkpoint in, camera poses of RGB-D frames out.
+
+::
+
+    from reloc.relocalizer import Relocalizer
+
+    reloc = Relocalizer.from_checkpoint("outputs/default/finetune_all/final.ckpt")
+    p = reloc.predict(color, depth, K)      # color (H, W, 3) uint8, depth (H, W) metres, K (3, 3)
+    p.pose       # (7,) float64: x y z qw qx qy qz, camera-to-world, unit quaternion with qw >= 0
+    p.matrix     # (4, 4) camera-to-world
+    ps = reloc.predict(colors, depths, K)   # a batch: (B, H, W, 3), (B, H, W), K (3, 3) shared or (B, 3, 3)
+    ps.pose      # (B, 7)
+
+    bayes = Relocalizer.from_checkpoint(path, samples=30)   # Bayesian: MC dropout over 30 random crops
+    p = bayes.predict(color, depth, K)
+    p.position_std_m, p.orientation_std_deg                 # the per-frame uncertainty
+
+Inputs of :meth:`Relocalizer.predict` (one frame, or a batch with a leading ``B``):
+
+- ``color``: RGB ``uint8``, a numpy array ``(H, W, 3)`` / ``(B, H, W, 3)`` (channel-last, as PIL and
+  OpenCV give it; convert BGR to RGB first), a torch tensor ``(3, H, W)`` / ``(B, 3, H, W)``
+  (channel-first, as torchvision gives it), or a PIL image.
+- ``depth``: floating metres, ``0`` = invalid, ``(H, W)`` (or ``(1, H, W)``) / ``(B, H, W)`` (or
+  ``(B, 1, H, W)``), numpy or torch, the same ``H, W`` as the colour (register or resize it first).
+  NaN and Inf count as invalid, exactly as the data pipeline treats them. Integer depth (raw sensor
+  units) is refused: divide it by the depth scale first (1000 for millimetres, 5000 for TUM).
+  Needed by every model with a depth input (the dual-stream network, PoseNet on depth or RGB-D);
+  ignored by an RGB-only PoseNet.
+- ``K``: the depth camera's 3x3 intrinsics at the resolution of the frames given, shared ``(3, 3)``
+  or per frame ``(B, 3, 3)``. Needed by the encodings that compute surface normals (``normals`` and
+  the paper's ``mnd``); the others (``single``, ``triple``, ``jet``, RGB) do not use it.
+
+Preprocessing is exactly what evaluation does (``python -m reloc.evaluate``), so the API and
+``predictions.csv`` agree for the same frames: every frame is resized to the checkpoint's
+``short_side`` by :func:`reloc.data.cache.resize_frame` (PIL bilinear colour, nearest depth, ``K`` scaled
+on the half-pixel grid), as the data module's cache does; then the stage module's
+:class:`~reloc.data.transforms.BatchPreprocessor` (``train=False``: Kornia depth encoding of the whole
+frame, the centre crop, colour normalisation), then the network (eval mode, no gradients), with the
+same arithmetic as :func:`reloc.evaluation.run_model`. ``samples > 1`` is :func:`reloc.bayesian.predict`
+(dropout active when ``dropout``, that many random crops per frame, averaged; the random crops and
+dropout masks come from torch's global RNG, so ``torch.manual_seed`` makes them reproducible).
+
+Which head: the one ``predictions.csv`` of ``reloc.evaluate`` reports (:data:`reloc.evaluation.PRIMARY_ORDER`):
+``fused`` for the dual-stream stages two and three, ``pose`` for a PoseNet, and for a stage-one
+(``separate``) checkpoint, whose fusion layers are untrained, the colour stream. ``head="depth"``
+(or ``"color"``) picks a stream of a dual-stream checkpoint instead. Both streams always run:
+a dual-stream checkpoint needs depth whichever head is reported.
+
+Bad input raises ``ValueError`` / ``TypeError`` naming the argument and what was expected; a file that
+is not a reloc checkpoint raises :class:`reloc.checkpoints.CheckpointError`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from reloc.bayesian import forward_samples
+from reloc.bayesian import predict as bayesian_predict
+from reloc.data.cache import resize_frame
+from reloc.data.io import intrinsics_problem
+from reloc.evaluation import PRIMARY_ORDER, pick_device
+from reloc.geometry import normalize_pose, pose_to_matrix
+
+log = logging.getLogger(__name__)
+
+__all__ = ["INTRINSICS_ENCODINGS", "Prediction", "Relocalizer", "choose_head", "module_heads", "placeholder_K",
+           "resize_inputs"]
+
+#: depth encodings that compute surface normals from the depth and the intrinsics (reloc.encodings)
+INTRINSICS_ENCODINGS = ("normals", "mnd")
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The poses :meth:`Relocalizer.predict` returns (one frame: no leading ``B``).
+
+    ``pose``: ``(7,)`` / ``(B, 7)`` float64, ``x y z qw qx qy qz``, camera-to-world, metres, unit
+    quaternion with ``qw >= 0``. ``matrix``: ``(4, 4)`` / ``(B, 4, 4)`` camera-to-world.
+    ``position_std_m`` / ``orientation_std_deg``: the Bayesian uncertainty (a float / ``(B,)``),
+    only when sampling (``samples > 1``), else ``None``. ``head``: the head that gave the poses.
+    """
+
+    pose: np.ndarray
+    matrix: np.ndarray
+    position_std_m: np.ndarray | float | None = None
+    orientation_std_deg: np.ndarray | float | None = None
+    head: str = ""
+
+    @property
+    def position(self) -> np.ndarray:
+        """``(3,)`` / ``(B, 3)`` camera centre in world coordinates, metres."""
+        return self.pose[..., :3]
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """``(4,)`` / ``(B, 4)`` camera-to-world rotation ``(qw, qx, qy, qz)``, ``qw >= 0``."""
+        return self.pose[..., 3:]
+
+
+def placeholder_K(h: int, w: int) -> torch.Tensor:
+    """A nominal ``(3, 3)`` float32 K for models that do not use intrinsics (f = w, centred)."""
+    return torch.tensor([[w, 0.0, (w - 1) / 2], [0.0, w, (h - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float32)
+
+
+def resize_inputs(
+    color: torch.Tensor, depth: torch.Tensor | None, K: torch.Tensor | None, short_side: int | None
+) -> dict[str, torch.Tensor]:
+    """One checked frame (``color`` uint8 ``(3, H, W)``, ``depth`` float32 ``(1, H, W)`` or ``None``,
+    ``K`` float32 ``(3, 3)`` or ``None``) resized like the data module's cache (:func:`resize_frame`).
+
+    Returns ``{"color", "depth", "K"}`` at the working resolution; a missing depth becomes all zeros
+    (invalid) and a missing ``K`` :func:`placeholder_K`, for the models that use neither.
+    """
+    H, W = color.shape[-2:]
+    if depth is None:
+        depth = torch.zeros((1, H, W), dtype=torch.float32)
+    if K is None:
+        K = placeholder_K(H, W)
+    c, d, k = resize_frame(color, depth, K, short_side)
+    return {"color": c.contiguous(), "depth": d.contiguous(), "K": k}
+
+
+def module_heads(module) -> tuple[str, ...]:
+    """The heads a stage module reports (``color``/``depth``[/``fused``] for dual-stream stages, ``pose``)."""
+    return tuple(getattr(module, "report_heads", ("pose",)))
+
+
+def choose_head(module, head: str | None = None) -> str:
+    """``head`` checked against :func:`module_heads`; ``None``: the primary head of ``reloc.evaluate``."""
+    heads = module_heads(module)
+    if head is None:
+        return next(h for h in PRIMARY_ORDER if h in heads)
+    if head not in heads:
+        raise ValueError(f"head={head!r}: this {module.stage_name!r} checkpoint reports {', '.join(heads)}")
+    return head
+
+
+# ------------------------------------------------------------------------------ input checks
+
+
+def _is_array(x: Any) -> bool:
+    return isinstance(x, (np.ndarray, torch.Tensor))
+
+
+def _shape(x: Any) -> str:
+    if _is_array(x):
+        return f"shape {tuple(x.shape)} ({x.dtype})"
+    return f"a {type(x).__name__}"
+
+
+def _as_color(color: Any) -> tuple[torch.Tensor, bool]:
+    """``(B, 3, H, W)`` uint8 tensor and whether a batch was given."""
+    try:
+        from PIL import Image
+
+        if isinstance(color, Image.Image):
+            color = np.asarray(color.convert("RGB"))
+    except ImportError:  # pragma: no cover - PIL is a dependency
+        pass
+    if not _is_array(color):
+        raise TypeError(f"color: expected an RGB uint8 numpy array (H, W, 3), a torch tensor (3, H, W) or a PIL "
+                        f"image, got {_shape(color)}")
+    numpy = isinstance(color, np.ndarray)
+    layout = "(H, W, 3) / (B, H, W, 3) (numpy arrays are channel-last)" if numpy else \
+        "(3, H, W) / (B, 3, H, W) (torch tensors are channel-first)"
+    if color.ndim not in (3, 4) or color.shape[-1 if numpy else -3] != 3:
+        raise ValueError(f"color: expected an RGB image {layout}, got {_shape(color)}")
+    t = torch.from_numpy(np.ascontiguousarray(color)) if numpy else color.detach().cpu()
+    if t.dtype != torch.uint8:
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            raise ValueError(f"color: contains NaN or Inf ({_shape(color)}); expected uint8 RGB values 0-255")
+        hint = (" (for floats in [0, 1] pass (img * 255).round() as uint8)" if t.is_floating_point() else "")
+        raise TypeError(f"color: expected uint8 RGB values 0-255, got {t.dtype}{hint}")
+    batched = t.ndim == 4
+    if numpy:
+        t = t.permute(0, 3, 1, 2) if batched else t.permute(2, 0, 1)
+    if not batched:
+        t = t.unsqueeze(0)
+    if t.shape[0] == 0:
+        raise ValueError("color: expected at least one frame, got an empty batch (B = 0)")
+    if min(t.shape[-2:]) < 3:
+        raise ValueError(f"color: expected an image of at least 3x3 pixels, got {tuple(t.shape[-2:])} (H, W)")
+    return t.contiguous(), batched
+
+
+def _as_depth(depth: Any, B: int, H: int, W: int, batched: bool, max_plausible: float | None) -> torch.Tensor:
+    """``(B, 1, H, W)`` float32 metres with non-finite values set to 0 (invalid)."""
+    if not _is_array(depth):
+        raise TypeError(f"depth: expected a numpy array or torch tensor of metres, got {_shape(depth)}")
+    t = torch.from_numpy(np.asarray(depth)) if isinstance(depth, np.ndarray) else depth.detach().cpu()
+    want = f"({B}, {H}, {W}) or ({B}, 1, {H}, {W})" if batched else f"({H}, {W}) or (1, {H}, {W})"
+    if batched:
+        ok = (t.ndim == 3 and t.shape[0] == B) or (t.ndim == 4 and t.shape[:2] == (B, 1))
+    else:
+        ok = t.ndim == 2 or (t.ndim == 3 and t.shape[0] == 1)
+    if not ok:
+        raise ValueError(f"depth: expected {want} (like color), got {_shape(depth)}")
+    if tuple(t.shape[-2:]) != (H, W):
+        raise ValueError(
+            f"depth: is {t.shape[-2]}x{t.shape[-1]} (H x W) but color is {H}x{W}; colour and depth must have "
+            "the same size (resize or register the depth to the colour image first)"
+        )
+    if not t.is_floating_point():
+        raise TypeError(
+            f"depth: expected metric depth as floats (metres, 0 = invalid), got {t.dtype}; divide raw sensor "
+            "values by the depth scale first (e.g. depth / 1000 for millimetres, / 5000 for TUM RGB-D)"
+        )
+    t = t.reshape(B, 1, H, W).float()
+    t = torch.where(torch.isfinite(t), t, torch.zeros_like(t))  # NaN / Inf: invalid, as the data pipeline does
+    lo, hi = float(t.min()), float(t.max())
+    if lo < 0:
+        raise ValueError(f"depth: expected metres >= 0 (0 = invalid), got a minimum of {lo:g}")
+    if max_plausible is not None and hi > max_plausible:
+        raise ValueError(
+            f"depth: reaches {hi:g}, beyond {max_plausible:g} m: is it in millimetres or other sensor units? "
+            "Divide by the depth scale (e.g. 1000) to get metres"
+        )
+    return t.contiguous()
+
+
+def _as_K(K: Any, B: int) -> torch.Tensor:
+    """``(B, 3, 3)`` float32, every matrix a plausible pinhole K."""
+    if not _is_array(K):
+        if isinstance(K, Sequence) and not isinstance(K, str):
+            K = np.asarray(K, dtype=np.float64)
+        else:
+            raise TypeError(f"K: expected a 3x3 matrix (numpy, torch or nested lists), got {_shape(K)}")
+    a = K.detach().cpu().numpy() if isinstance(K, torch.Tensor) else np.asarray(K)
+    if a.dtype == bool or not np.issubdtype(a.dtype, np.number):
+        raise TypeError(f"K: expected a numeric 3x3 matrix, got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if a.shape == (3, 3):
+        a = np.broadcast_to(a, (B, 3, 3))
+    elif a.shape != (B, 3, 3):
+        raise ValueError(f"K: expected a 3x3 matrix (shared) or ({B}, 3, 3) (one per frame), got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError("K: contains NaN or Inf; expected finite intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+    for i, k in enumerate(a):
+        problem = intrinsics_problem(k)
+        if problem is not None:
+            where = "K" if B == 1 else f"K[{i}]"
+            raise ValueError(f"{where}: not a pinhole intrinsics matrix: {problem}")
+    return torch.from_numpy(np.array(a, dtype=np.float32))
+
+
+# ------------------------------------------------------------------------------ the API
+
+
+class Relocalizer:
+    """A trained stage module as a pose function (see the module docstring).
+
+    Args:
+        module: a stage LightningModule (``reloc.stages``), e.g. from :func:`reloc.evaluate.load_module`.
+        short_side: the short image side frames are resized to before the crop (the training run's
+            ``data.short_side``).
+        samples: ``0``/``1``: deterministic (centre crop, dropout off); ``N > 1``: Bayesian sampling.
+        dropout: keep dropout active while sampling (``False``: random crops only).
+        head: which head's poses (default: the primary head, see the module docstring).
+        device: ``"auto"`` (CUDA, then MPS, then the CPU), ``"cpu"``, ``"cuda"``, a ``torch.device``.
+        max_rows: at most this many rows (frames x samples) per network pass when sampling.
+        checkpoint: where the module came from (for messages and provenance).
+
+    The module is moved to ``device`` and put in eval mode.
+    """
+
+    def __init__(
+        self,
+        module,
+        short_side: int | None,
+        samples: int = 0,
+        dropout: bool = True,
+        head: str | None = None,
+        device: str | torch.device = "auto",
+        max_rows: int | None = 512,
+        checkpoint: str | Path | None = None,
+    ):
+        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
+            raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic, N > 1: Bayesian), "
+                             f"got {samples!r}")
+        if short_side is not None and (isinstance(short_side, bool) or int(short_side) != short_side or short_side < 1):
+            raise ValueError(f"short_side: expected a positive number of pixels, got {short_side!r}")
+        self.module = module
+        self.checkpoint = str(checkpoint) if checkpoint is not None else None
+        self.short_side = None if short_side is None else int(short_side)
+        self.samples = int(samples)
+        self.dropout = bool(dropout)
+        self.max_rows = max_rows
+        crop = min(module.preprocess.crop_size)
+        if self.short_side is not None and self.short_side < crop:
+            raise ValueError(f"short_side={self.short_side} is smaller than the model's {crop}-pixel crop")
+        self.heads = module_heads(module)
+        self.head = choose_head(module, head)
+        self.device = pick_device(device) if isinstance(device, str) and device.lower() in ("auto", "gpu") \
+            else torch.device(device)
+        self.module.to(self.device).eval()
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        device: str | torch.device = "auto",
+        samples: int = 0,
+        dropout: bool = True,
+        short_side: int | None = None,
+        head: str | None = None,
+        max_rows: int | None = 512,
+    ) -> Relocalizer:
+        """Load a reloc checkpoint (any stage) with :func:`reloc.evaluate.load_module`.
+
+        ``short_side``: ``None`` takes the one the checkpoint records (``data.short_side`` of its
+        training run); a checkpoint that records none needs it here.
+        """
+        from reloc.evaluate import load_module  # reloc.evaluate imports Hydra's app machinery
+
+        path = Path(path).expanduser()
+        module = load_module(path)
+        if short_side is None:
+            short_side = module.hparams.get("short_side")
+            if short_side is None:
+                raise ValueError(
+                    f"{path}: the checkpoint records no short_side (the data.short_side its frames were resized to "
+                    "before cropping); pass short_side= (e.g. 128 for the CPU default, 256 for experiment=paper)"
+                )
+        return cls(module, short_side, samples=samples, dropout=dropout, head=head, device=device,
+                   max_rows=max_rows, checkpoint=path)
+
+    # -- what the model needs ---------------------------------------------------------------
+    @property
+    def encoding(self) -> str | None:
+        """The depth encoding the model uses (``None``: RGB only)."""
+        return self.module.inputs.get("encoding")
+
+    @property
+    def needs_depth(self) -> bool:
+        return self.encoding is not None
+
+    @property
+    def needs_intrinsics(self) -> bool:
+        return self.encoding in INTRINSICS_ENCODINGS
+
+    @property
+    def crop(self) -> tuple[int, int]:
+        return tuple(self.module.preprocess.crop_size)  # type: ignore[return-value]
+
+    @property
+    def stage(self) -> str:
+        return self.module.stage_name
+
+    def describe(self) -> dict:
+        """What this relocalizer runs (for provenance files)."""
+        model = self.module.hparams["model"]
+        return {"checkpoint": self.checkpoint, "stage": self.stage, "model": model.get("name"),
+                "backbone": model.get("backbone"), "inputs": dict(self.module.inputs), "head": self.head,
+                "short_side": self.short_side, "crop": list(self.crop), "samples": self.samples,
+                "dropout": self.dropout if self.samples > 1 else False, "device": str(self.device)}
+
+    def __repr__(self) -> str:
+        return (f"Relocalizer(stage={self.stage!r}, head={self.head!r}, encoding={self.encoding!r}, "
+                f"short_side={self.short_side}, crop={self.crop}, samples={self.samples}, device={self.device})")
+
+    # -- steps ------------------------------------------------------------------------------
+    def prepare(self, color: Any, depth: Any = None, K: Any = None) -> tuple[dict[str, torch.Tensor], bool]:
+        """Check and resize raw frames into a collated batch on the CPU; returns ``(batch, batched)``."""
+        c, batched = _as_color(color)
+        B, _, H, W = c.shape
+        d = None
+        if depth is not None:
+            d = _as_depth(depth, B, H, W, batched, self.module.preprocess.max_plausible_depth)
+        elif self.needs_depth:
+            raise ValueError(
+                f"depth: this {self.stage!r} checkpoint's model ({self.module.hparams['model'].get('name')}, depth "
+                f"encoding {self.encoding!r}) needs a depth image ({'B, ' if batched else ''}H, W) in metres; got None"
+            )
+        k = None
+        if K is not None:
+            k = _as_K(K, B)
+        elif self.needs_intrinsics:
+            raise ValueError(
+                f"K: the {self.encoding!r} depth encoding computes surface normals and needs the depth camera's 3x3 "
+                f"intrinsics at the {W}x{H} resolution of the frames given; got None"
+            )
+        frames = [resize_inputs(c[i], None if d is None else d[i], None if k is None else k[i], self.short_side)
+                  for i in range(B)]
+        batch = {key: torch.stack([f[key] for f in frames]) for key in ("color", "depth", "K")}
+        if d is None:
+            batch.pop("depth")  # an RGB model: nothing to crop
+        return batch, batched
+
+    def run(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        """Poses of a prepared (resized, collated) batch: ``{"pose": (B, 7)[, "position_std_m": (B,),
+        "orientation_std_deg": (B,)]}`` as float64 numpy arrays."""
+        batch = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        with torch.inference_mode():
+            if self.samples > 1:
+                pose, pos_std, ori_std = bayesian_predict(self.module, batch, self.samples, dropout=self.dropout,
+                                                          max_rows=self.max_rows)[self.head]
+                return {"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
+                        "orientation_std_deg": ori_std.cpu().numpy()}
+            _, out = forward_samples(self.module, batch, 1, dropout=False)
+            pose = normalize_pose(self.module.head_poses(out)[self.head].detach().double())
+            return {"pose": pose.cpu().numpy()}
+
+    def predict(self, color: Any, depth: Any = None, K: Any = None) -> Prediction:
+        """The camera pose of one frame or a batch (see the module docstring for the inputs)."""
+        batch, batched = self.prepare(color, depth, K)
+        res = self.run(batch)
+        pose = res["pose"]
+        matrix = pose_to_matrix(torch.from_numpy(pose)).numpy()
+        pos_std, ori_std = res.get("position_std_m"), res.get("orientation_std_deg")
+        if not batched:
+            pose, matrix = pose[0], matrix[0]
+            pos_std = None if pos_std is None else float(pos_std[0])
+            ori_std = None if ori_std is None else float(ori_std[0])
+        return Prediction(pose=pose, matrix=matrix, position_std_m=pos_std, orientation_std_deg=ori_std,
+                          head=self.head)
+
+    __call__ = predict

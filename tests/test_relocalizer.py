@@ -1,0 +1,285 @@
+"""reloc.relocalizer.Relocalizer on tiny trained runs: the same poses as reloc.evaluate, Bayesian sampling, bad input.
+
+The frames are read here with PIL and numpy (not reloc.data.io), the intrinsics are fakedata's, and the
+rotation matrices are checked against fakedata.quat_to_matrix (not reloc.geometry).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from PIL import Image
+
+from conftest import compose_train
+from fakedata import quat_to_matrix, seven_scenes_K, write_seven_scenes
+from reloc.bayesian import forward_samples
+from reloc.checkpoints import CheckpointError
+from reloc.evaluate import evaluate
+from reloc.evaluation import read_predictions
+from reloc.paths import CONF_DIR
+from reloc.relocalizer import Prediction, Relocalizer
+from reloc.train import train
+
+SIZE = (64, 48)  # (W, H) of the fake frames
+POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
+#: a few optimiser steps per stage: enough for weights that differ from their initialisation
+BUDGET = [
+    "stages.separate.max_steps=4", "stages.separate.val_every=4",
+    "stages.finetune_fc.max_steps=4", "stages.finetune_fc.val_every=4",
+    "stages.finetune_all.max_steps=2", "stages.finetune_all.val_every=2",
+    "stages.single.max_steps=4", "stages.single.val_every=4",
+    "evaluate_at_end=false",
+]  # fmt: skip
+
+
+def eval_cfg(run, *extra):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("evaluate", overrides=["experiment=smoke", f"paths.output_root={run.out}",
+                                              "trainer.enable_progress_bar=false", "report=false", *run.common, *extra])
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A dual-stream run (three stages) and a PoseNet RGB run, each evaluated by reloc.evaluate."""
+    base = tmp_path_factory.mktemp("relocalizer")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RELOC_CACHE", str(base / "cache"))
+        scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),
+                                   size=SIZE)
+        common = ["data=sevenscenes", f"data.root={scene}"]
+        out = base / "out"
+        train(compose_train([*common, *BUDGET, "+stage=all"], out))
+        train(compose_train([*common, *BUDGET, "+stage=single", "model=posenet_rgb", "name=posenet"], out))
+        r = SimpleNamespace(base=base, scene=scene, out=out, common=common, exp=out / "smoke")
+        evaluate(eval_cfg(r))                         # finetune_all
+        evaluate(eval_cfg(r, "+stage=separate"))      # stage one: colour and depth heads
+        evaluate(eval_cfg(r, "model=posenet_rgb", "name=posenet"))
+    return r
+
+
+def read_frames(paths):
+    """Colour (B, H, W, 3) uint8 and depth (B, H, W) metres of 7-Scenes frames, read with PIL."""
+    colors, depths = [], []
+    for p in paths:
+        colors.append(np.array(Image.open(p).convert("RGB")))
+        raw = np.array(Image.open(str(p).replace(".color.png", ".depth.png"))).astype(np.float64)
+        raw[(raw == 0) | (raw == 65535)] = 0.0
+        depths.append((raw / 1000.0).astype(np.float32))
+    return np.stack(colors), np.stack(depths)
+
+
+def csv_poses(path: Path):
+    cols = read_predictions(path)
+    return cols["path"], np.stack([cols[f"pred_{k}"] for k in POSE], axis=1)
+
+
+# ------------------------------------------------------------------------- agreement with reloc.evaluate
+
+
+def test_dual_stream_poses_equal_reloc_evaluate(run):
+    paths, expected = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu")
+    assert (reloc.stage, reloc.head, reloc.encoding, reloc.short_side, reloc.crop) == ("finetune_all", "fused", "mnd",
+                                                                                       56, (48, 48))
+    colors, depths = read_frames(paths)
+    K = seven_scenes_K(SIZE)
+    batch = reloc.predict(colors, depths, K)
+    assert isinstance(batch, Prediction) and batch.pose.shape == (len(paths), 7) and batch.pose.dtype == np.float64
+    np.testing.assert_allclose(batch.pose, expected, atol=1e-5, rtol=0)
+    assert batch.position_std_m is None and batch.orientation_std_deg is None
+    # the poses differ between frames by far more than the tolerance: the comparison can tell frames apart
+    assert np.abs(expected - expected[:1]).max() > 1e-3
+    # one frame at a time, and torch inputs (channel-first, (B, 1, H, W) depth, per-frame K) give the same poses
+    for i in (0, len(paths) - 1):
+        one = reloc.predict(colors[i], depths[i], K)
+        assert one.pose.shape == (7,) and one.matrix.shape == (4, 4)
+        np.testing.assert_allclose(one.pose, expected[i], atol=1e-5, rtol=0)
+    t = reloc.predict(torch.from_numpy(colors).permute(0, 3, 1, 2), torch.from_numpy(depths)[:, None],
+                      torch.from_numpy(np.stack([K] * len(paths))))
+    np.testing.assert_allclose(t.pose, expected, atol=1e-5, rtol=0)
+
+
+def test_posenet_rgb_poses_equal_reloc_evaluate_without_depth_or_K(run):
+    paths, expected = csv_poses(run.out / "posenet" / "single" / "eval-test" / "predictions.csv")
+    reloc = Relocalizer.from_checkpoint(run.out / "posenet" / "single" / "final.ckpt", device="cpu")
+    assert (reloc.head, reloc.needs_depth, reloc.needs_intrinsics) == ("pose", False, False)
+    colors, _ = read_frames(paths)
+    np.testing.assert_allclose(reloc.predict(colors).pose, expected, atol=1e-5, rtol=0)
+    pil = Image.open(paths[0])  # a PIL image works too
+    np.testing.assert_allclose(reloc.predict(pil).pose, expected[0], atol=1e-5, rtol=0)
+
+
+def test_stage_one_reports_the_colour_stream_unless_asked_for_depth(run):
+    stage1 = run.exp / "separate"
+    paths, colour = csv_poses(stage1 / "eval-test" / "predictions-color.csv")
+    _, depth_head = csv_poses(stage1 / "eval-test" / "predictions-depth.csv")
+    _, primary = csv_poses(stage1 / "eval-test" / "predictions.csv")
+    np.testing.assert_array_equal(primary, colour)  # evaluation's primary head of stage one
+    colors, depths = read_frames(paths)
+    K = seven_scenes_K(SIZE)
+    default = Relocalizer.from_checkpoint(stage1 / "final.ckpt", device="cpu")
+    assert default.head == "color" and default.heads == ("color", "depth")
+    np.testing.assert_allclose(default.predict(colors, depths, K).pose, colour, atol=1e-5, rtol=0)
+    d = Relocalizer.from_checkpoint(stage1 / "final.ckpt", device="cpu", head="depth")
+    np.testing.assert_allclose(d.predict(colors, depths, K).pose, depth_head, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="head='fused'.*reports color, depth"):
+        Relocalizer.from_checkpoint(stage1 / "final.ckpt", head="fused")
+
+
+def test_pose_and_matrix_are_one_rigid_camera_to_world_transform(run):
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu")
+    paths, _ = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
+    colors, depths = read_frames(paths)
+    p = reloc.predict(colors, depths, seven_scenes_K(SIZE))
+    assert p.matrix.shape == (len(paths), 4, 4)
+    for pose, T in zip(p.pose, p.matrix):
+        q = pose[3:]
+        assert math.isclose(np.linalg.norm(q), 1.0, abs_tol=1e-12) and q[0] >= 0
+        np.testing.assert_allclose(T[:3, :3], quat_to_matrix(q), atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], pose[:3], atol=0)
+        np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        assert math.isclose(np.linalg.det(T[:3, :3]), 1.0, abs_tol=1e-12)
+    np.testing.assert_array_equal(p.position, p.pose[:, :3])
+    np.testing.assert_array_equal(p.quaternion, p.pose[:, 3:])
+
+
+def test_short_side_override_changes_the_working_resolution(run):
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu", short_side=64)
+    colors, depths = read_frames(csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")[0][:1])
+    batch, batched = reloc.prepare(colors[0], depths[0], seven_scenes_K(SIZE))
+    assert not batched
+    assert tuple(batch["color"].shape) == (1, 3, 64, round(64 * 64 / 48))  # short side 64, the long side rounded
+    assert tuple(batch["depth"].shape) == (1, 1, 64, 85)
+    # K scaled on the half-pixel grid: fx' = sx*fx, cx' = sx*(cx + 0.5) - 0.5
+    K, sx, sy = seven_scenes_K(SIZE), 85 / 64, 64 / 48
+    np.testing.assert_allclose(batch["K"][0].numpy(), [[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5],
+                                                       [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]],
+                               rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------- Bayesian
+
+
+def test_bayesian_mean_and_spread_of_the_sampled_poses(run):
+    """samples=N: the mean pose and RMS spreads of the N dropout samples, recomputed here with numpy."""
+    path = run.exp / "finetune_all" / "final.ckpt"
+    bayes = Relocalizer.from_checkpoint(path, device="cpu", samples=6)
+    colors, depths = read_frames(csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")[0][:3])
+    K = seven_scenes_K(SIZE)
+    torch.manual_seed(7)
+    p = bayes.predict(colors, depths, K)
+    assert p.position_std_m.shape == (3,) and p.orientation_std_deg.shape == (3,)
+    assert (p.position_std_m > 0).all() and (p.orientation_std_deg > 0).all()
+
+    torch.manual_seed(7)  # the same crops and dropout masks, drawn directly
+    batch, _ = bayes.prepare(colors, depths, K)
+    with torch.inference_mode():
+        _, out = forward_samples(bayes.module, batch, 6, dropout=True)
+    raw = bayes.module.head_poses(out)["fused"].double().numpy().reshape(3, 6, 7)
+    for i in range(3):
+        t, q = raw[i, :, :3], raw[i, :, 3:]
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        q = q * np.sign((q @ q[0])[:, None])  # q and -q are one rotation: align with the first sample
+        qm = q.mean(0) / np.linalg.norm(q.mean(0))
+        qm = qm * (1 if qm[0] >= 0 else -1)
+        np.testing.assert_allclose(p.pose[i], np.concatenate([t.mean(0), qm]), atol=1e-9)
+        np.testing.assert_allclose(p.position_std_m[i], np.sqrt(((t - t.mean(0)) ** 2).sum(1).mean()), rtol=1e-9)
+        ang = np.degrees(2 * np.arccos(np.clip(np.abs(q @ qm), 0, 1)))
+        np.testing.assert_allclose(p.orientation_std_deg[i], np.sqrt((ang ** 2).mean()), rtol=1e-4, atol=1e-6)
+
+    one = bayes.predict(colors[0], depths[0], K)
+    assert isinstance(one.position_std_m, float) and isinstance(one.orientation_std_deg, float)
+    torch.manual_seed(7)
+    again = bayes.predict(colors, depths, K)
+    np.testing.assert_array_equal(again.pose, p.pose)  # reproducible for a seed
+
+
+# ------------------------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture(scope="module")
+def dual(run):
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu")
+    colors, depths = read_frames(csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")[0][:2])
+    return SimpleNamespace(reloc=reloc, color=colors[0], depth=depths[0], colors=colors, depths=depths,
+                           K=seven_scenes_K(SIZE))
+
+
+def test_non_finite_depth_counts_as_invalid_like_zero(dual):
+    d = dual.depth.copy()
+    d[5:9, 10:20] = np.nan
+    d[20, 30:40] = np.inf
+    zeros = dual.depth.copy()
+    zeros[5:9, 10:20] = 0.0
+    zeros[20, 30:40] = 0.0
+    got = dual.reloc.predict(dual.color, d, dual.K).pose
+    np.testing.assert_array_equal(got, dual.reloc.predict(dual.color, zeros, dual.K).pose)
+    assert np.abs(got - dual.reloc.predict(dual.color, dual.depth, dual.K).pose).max() > 0  # the holes matter
+
+
+@pytest.mark.parametrize("case, exc, match", [
+    ("depth_size", ValueError, r"depth: is 24x32 .* but color is 48x64"),
+    ("float_color", TypeError, r"color: expected uint8 RGB values 0-255, got torch.float32"),
+    ("nan_color", ValueError, r"color: contains NaN or Inf"),
+    ("chw_numpy", ValueError, r"color: .*numpy arrays are channel-last"),
+    ("int_depth", TypeError, r"depth: expected metric depth as floats .* divide raw sensor values by the depth scale"),
+    ("mm_depth", ValueError, r"depth: reaches 4000, .* millimetres"),
+    ("negative_depth", ValueError, r"depth: expected metres >= 0"),
+    ("no_depth", ValueError, r"depth: this 'finetune_all' checkpoint's model .*needs a depth image"),
+    ("no_K", ValueError, r"K: the 'mnd' depth encoding computes surface normals"),
+    ("K_shape", ValueError, r"K: expected a 3x3 matrix .* got shape \(4, 4\)"),
+    ("K_nan", ValueError, r"K: contains NaN or Inf"),
+    ("K_bad", ValueError, r"K: not a pinhole intrinsics matrix: focal lengths must be positive"),
+    ("K_batch", ValueError, r"K: expected a 3x3 matrix \(shared\) or \(2, 3, 3\)"),
+    ("depth_batch", ValueError, r"depth: expected \(2, 48, 64\) or \(2, 1, 48, 64\)"),
+])  # fmt: skip
+def test_bad_input_names_the_argument(dual, case, exc, match):
+    c, d, K = dual.color, dual.depth, dual.K
+    colors, depths = dual.colors, dual.depths
+    args = {
+        "depth_size": (c, d[::2, ::2], K),
+        "float_color": (torch.from_numpy(c).permute(2, 0, 1).float(), d, K),
+        "nan_color": (np.where(np.zeros(c.shape, bool), 0, np.full(c.shape, np.nan, np.float32)), d, K),
+        "chw_numpy": (np.ascontiguousarray(c.transpose(2, 0, 1)), d, K),
+        "int_depth": (c, (d * 1000).astype(np.uint16), K),
+        "mm_depth": (c, np.full_like(d, 4000.0), K),
+        "negative_depth": (c, d - 10.0, K),
+        "no_depth": (c, None, K),
+        "no_K": (c, d, None),
+        "K_shape": (c, d, np.eye(4)),
+        "K_nan": (c, d, np.where(np.eye(3) > 0, np.nan, K)),
+        "K_bad": (c, d, np.diag([-500.0, 500.0, 1.0])),
+        "K_batch": (colors, depths, np.stack([K] * 3)),
+        "depth_batch": (colors, depths[:1], K),
+    }[case]
+    with pytest.raises(exc, match=match):
+        dual.reloc.predict(*args)
+
+
+def test_not_a_checkpoint_and_a_checkpoint_without_short_side(run, tmp_path):
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.ckpt: not a readable PyTorch checkpoint"):
+        Relocalizer.from_checkpoint(junk)
+    other = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(CheckpointError, match="not a reloc checkpoint"):
+        Relocalizer.from_checkpoint(other)
+
+    ckpt = torch.load(run.out / "posenet" / "single" / "final.ckpt", map_location="cpu", weights_only=False)
+    ckpt["reloc"]["short_side"] = None
+    ckpt["hyper_parameters"]["short_side"] = None
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    with pytest.raises(ValueError, match="records no short_side .* pass short_side="):
+        Relocalizer.from_checkpoint(old)
+    reloc = Relocalizer.from_checkpoint(old, short_side=56, device="cpu")
+    paths, expected = csv_poses(run.out / "posenet" / "single" / "eval-test" / "predictions.csv")
+    np.testing.assert_allclose(reloc.predict(read_frames(paths[:1])[0]).pose, expected[:1], atol=1e-5, rtol=0)
