@@ -41,3 +41,25 @@ stages:
     max_steps: 200          # PoseNet baselines (one network, one stage)
     lr_scale: 1.0
     val_every: 100
+
+# What a job returns to a sweeper (python -m reloc.train -m ...; sweeps/README.md): a weighted sum of the
+# final stage's validation metrics, lower is better. The default is metres + 0.02 x degrees (1 degree counts
+# like 2 cm, so the paper's typical 0.3-0.5 m / 3-10 degree errors weigh both terms). Change a weight with
+# objective.metrics={val/median_orientation_deg:0.05} (0 turns a term off), add one with
+# ++objective.metrics={val/depth/median_position_m:1}; stage one also logs val/color/... and val/depth/...
+objective:
+  metrics:
+    val/median_position_m: 1.0        # the final stage's primary head (stage one: the mean of its two streams)
+    val/median_orientation_deg: 0.02
+
+# Multirun (-m): every job trains in its own folder ${paths.output_root}/sweeps/<sweep.name>/<time>/<job number>/
+# and writes status.json there (ok + objective + metrics, or failed + error + traceback)
+sweep:
+  name: ${name}           # the sweep folder's name (the sweeps/*.yaml files set their own)
+  max_failure_rate: 0.5   # fraction of a sweep's jobs that may fail before it stops (Optuna: per batch of n_jobs trials)
+  summarize: true         # write summary.csv/summary.md/objective.png into the sweep folder when it ends (reloc.summarize)
+
+hydra:
+  callbacks:
+    sweep_jobs:           # records failed jobs and applies sweep.max_failure_rate (reloc.sweeps.SweepCallback)
+      _target_: reloc.sweeps.SweepCallback

@@ -77,6 +77,7 @@ __all__ = [
     "write_outputs",
     "evaluate_stage",
     "log_test_metrics",
+    "log_figures",
     "split_loader",
     "check_ground_truth",
     "read_predictions",
@@ -622,6 +623,18 @@ def log_test_metrics(loggers: Iterable, metrics: dict[str, dict[str, dict]], ste
         lg.finalize("success")
 
 
+def log_figures(loggers: Iterable, out_dir: Path, files: dict, step: int = 0, split: str = "test") -> dict[str, Path]:
+    """Log the figures of ``write_outputs`` (``files``: its ``metrics["files"]``) as images named
+    ``eval-<split>/<file stem>`` (``eval-test/cumulative``, ``eval-test/trajectory``, ...) on the loggers
+    that show images (TensorBoard, W&B; :func:`reloc.loggers.log_images`). Returns ``{tag: path}``."""
+    from reloc.loggers import log_images
+
+    images = {f"eval-{split}/{Path(name).stem}": Path(out_dir) / name
+              for name in files.values() if isinstance(name, str) and name.endswith(".png")}
+    log_images(loggers, images, step)
+    return images
+
+
 def evaluate_stage(
     module,
     dm,
@@ -632,11 +645,33 @@ def evaluate_stage(
     loggers: Iterable = (),
     step: int = 0,
     split: str = "test",
+    report: bool | None = None,
 ) -> dict[str, dict[str, dict]]:
     """The end-of-stage evaluation of ``reloc.train``: write ``out_dir``'s predictions and metrics, log
-    the medians, and return ``{head: {"all" | condition: summary}}``."""
+    the medians, and return ``{head: {"all" | condition: summary}}``.
+
+    ``report``: also write ``table.md`` and the figures (as ``python -m reloc.evaluate`` does) and log the
+    figures as images (:func:`log_figures`); ``None`` (default): when one of ``loggers`` shows images
+    (``logger=tensorboard|wandb|many``).
+    """
+    from reloc.loggers import image_loggers
+
+    loggers = list(loggers or ())
+    if report is None:
+        report = bool(image_loggers(loggers))
     result = run_model(module, split_loader(dm, split), device=device, precision=precision, split=split)
-    metrics = write_outputs(result, out_dir, module_meta(module, checkpoint, split), report=False)
+    train_xyz = None
+    if report and split != "train":
+        from reloc.evaluate import training_positions
+
+        train_xyz = training_positions(dm)
+    metrics = write_outputs(result, out_dir, module_meta(module, checkpoint, split), report=report,
+                            train_xyz=train_xyz, title=f"{module.stage_name} · {split}")
+    if report:
+        try:
+            log_figures(loggers, out_dir, metrics["files"], step, split)
+        except Exception as e:  # a dashboard problem must not lose the stage's results
+            log.error("could not log the figures of %s to the dashboards: %s: %s", out_dir, type(e).__name__, e)
     log_test_metrics(loggers, metrics["heads"], step)
     return metrics["heads"]
 

@@ -245,6 +245,15 @@ def read_status(folder: str | Path) -> dict | None:
     return data if isinstance(data, dict) else None
 
 
+def global_rank() -> int:
+    """This process's global rank in a distributed job (0 when not distributed): torchrun/Lightning's ``RANK``,
+    a SLURM task's ``SLURM_PROCID`` (one task per GPU under hydra/launcher=slurm), else ``LOCAL_RANK``."""
+    for var in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
+        if os.environ.get(var, "").strip().isdigit():
+            return int(os.environ[var])
+    return 0
+
+
 class SweepJob:
     """The ``status.json`` of one multirun job; every method does nothing outside a multirun.
 
@@ -281,7 +290,7 @@ class SweepJob:
 
     def write(self, status: str, **extra: Any) -> None:
         # under DDP every rank runs the job; the first one writes its status
-        if not self.active or os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0")) != "0":
+        if not self.active or global_rank() != 0:
             return
         record = {"status": status, "job": self.num, "overrides": self.overrides, "host": socket.gethostname(),
                   "pid": os.getpid(), "started": self.started}

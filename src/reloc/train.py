@@ -11,10 +11,17 @@ stage, what the next stage starts from), ``last.ckpt`` (for resuming a killed ru
 core as ``python -m reloc.evaluate``).
 A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
 previous stage's ``final.ckpt`` in the same experiment folder, trained first when missing.
+
+``train(cfg)`` returns the sweep objective (``objective.metrics`` of ``conf/train.yaml``: by default the
+final stage's ``val/median_position_m + 0.02 * val/median_orientation_deg``). In a multirun (``-m``; the
+``sweeps/`` definitions) every job trains in its own folder ``${paths.output_root}/sweeps/<sweep>/<time>/<job>``
+and writes ``status.json`` there; failed jobs are recorded and tolerated up to ``sweep.max_failure_rate``
+(:mod:`reloc.sweeps`). Under DDP (``trainer=ddp``, docs/cluster.md) global rank zero writes the files.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -26,15 +33,17 @@ import hydra
 import lightning as L
 import torch
 from hydra.utils import instantiate
+from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher, _SubprocessScriptLauncher
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, TensorDataset
 
 from reloc.atomic import atomic_path, check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError, load_weights
 from reloc.evaluation import evaluate_stage
-from reloc.loggers import build_loggers
+from reloc.loggers import build_loggers, finish_loggers
 from reloc.paths import CONF_DIR
 from reloc.stages.modules import STAGES, FinetuneFCStage
 
@@ -160,6 +169,79 @@ class Runner:
             plugins=[AtomicCheckpointIO()],
         )
 
+    # -- distributed runs (trainer=ddp | ddp_cpu, SLURM tasks): see docs/cluster.md -----------------
+    class FinalCheckpoint(L.Callback):
+        """Writes the stage's ``final.ckpt`` when ``fit`` ends, in the training processes.
+
+        ``trainer.save_checkpoint`` writes on global rank zero only (all ranks meet in its barrier). It runs
+        here rather than after ``fit`` because with ``ddp_spawn`` only the workers hold the step count and
+        the optimiser state (the main process gets the weights back, nothing else).
+        """
+
+        def __init__(self, path: Path):
+            self.path = path
+
+        def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+            trainer.save_checkpoint(self.path)
+
+    @staticmethod
+    def spawned(trainer: L.Trainer) -> bool:
+        """Whether ``fit`` ran in spawned worker processes (``ddp_spawn``) and this is the main process."""
+        return isinstance(trainer.strategy.launcher, _MultiProcessingLauncher)
+
+    @staticmethod
+    def check_ddp_launch(trainer: L.Trainer) -> None:
+        """Stop before ``trainer.strategy=ddp`` starts its other processes inside a multirun.
+
+        That strategy starts them by running the command line again (with ``LOCAL_RANK`` set), which in a
+        multirun (``-m``; every job of ``hydra/launcher=local``) would start the whole sweep again.
+        """
+        launcher = trainer.strategy.launcher
+        if not isinstance(launcher, _SubprocessScriptLauncher) or launcher.num_processes < 2:
+            return
+        if launcher.cluster_environment.creates_processes_externally:  # SLURM tasks, torchrun, already started
+            return
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+            raise ValueError(
+                f"trainer.strategy=ddp with trainer.devices={launcher.num_processes} starts "
+                "its other processes by running the command line again, which in a multirun (-m, hydra/launcher=local) "
+                "would start the sweep again; use trainer.strategy=ddp_spawn in a local sweep, or hydra/launcher=slurm "
+                "(SLURM starts one task per GPU)"
+            )
+
+    @staticmethod
+    def fitted_steps(trainer: L.Trainer, final: Path) -> int:
+        """Optimiser steps of the stage: ``trainer.global_step``, or under ``ddp_spawn`` (whose main process
+        ran no loop) the workers' count saved in ``final.ckpt``."""
+        if Runner.spawned(trainer):
+            return int(torch.load(final, map_location="cpu", mmap=True, weights_only=False)["global_step"])
+        return trainer.global_step
+
+    @staticmethod
+    @contextlib.contextmanager
+    def rank_zero_writes(trainer: L.Trainer, what: str):
+        """``with Runner.rank_zero_writes(trainer, what) as zero: if zero: ...``: the evaluation and the files
+        of a stage happen on global rank zero only (the only process with ``ddp_spawn``); under DDP the other
+        ranks wait for it at the end of the block and stop with an error if it failed, so none waits forever."""
+        if trainer.world_size > 1 and not trainer.is_global_zero:
+            log.info("%s: global rank %d of %d leaves the test evaluation and the stage's files to rank zero",
+                     what, trainer.global_rank, trainer.world_size)
+            yield False
+            if not trainer.strategy.broadcast(True, src=0):
+                raise RuntimeError(f"{what}: global rank zero failed after training (see its log); "
+                                   f"rank {trainer.global_rank} stops too")
+            return
+        try:
+            yield True
+        except BaseException:
+            with contextlib.suppress(Exception):
+                trainer.strategy.broadcast(False, src=0)  # tell the waiting ranks
+            raise
+        trainer.strategy.broadcast(True, src=0)
+
     def run_stage(self, name: str, requested: bool = True, init_from: str | None = "auto") -> dict:
         cfg = self.cfg
         stage_dir = self.exp_dir / name
@@ -187,6 +269,7 @@ class Runner:
                 (stage_dir / old).unlink(missing_ok=True)
             shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
         trainer = self.build_trainer(name, stage_dir)
+        self.check_ddp_launch(trainer)
         data = self.dm
         if isinstance(module, FinetuneFCStage):
             scfg = cfg.stages[name]
@@ -197,21 +280,28 @@ class Runner:
             log.info("stage %s: computed %d frozen stream features (%d crops/frame) in %.1fs",
                      name, len(feats), scfg.feature_crops, time.perf_counter() - tf)
             data = FeatureDataModule(feats, poses, scfg.feature_batch_size, self.dm)
+        trainer.callbacks.append(self.FinalCheckpoint(final))  # final.ckpt: written by rank zero when fit ends
         trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
-        trainer.save_checkpoint(final)
+        steps = self.fitted_steps(trainer, final)
         result: dict[str, Any] = {"stage": name, "checkpoint": str(final), "train_time_s": time.perf_counter() - t0,
-                                  "steps": trainer.global_step,
+                                  "steps": steps,
                                   "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
         if module.skipped_nonfinite:
             result["skipped_nonfinite_batches"] = module.skipped_nonfinite
-        if cfg.evaluate_at_end:
-            # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
-            result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
-                                            device=trainer.strategy.root_device, precision=cfg.trainer.precision,
-                                            loggers=trainer.loggers, step=trainer.global_step)
-        # the resolved config this stage was trained with (reloc.reproduce reuses a stage only when it matches)
-        write_text(stage_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        write_json(stage_dir / "metrics.json", result)
+        # under ddp_spawn the test medians go to metrics.json only: the workers that held the loggers' runs are gone
+        eval_loggers = () if self.spawned(trainer) else trainer.loggers
+        with self.rank_zero_writes(trainer, f"stage {name}") as zero:  # DDP: rank zero evaluates and writes
+            if zero:
+                if cfg.evaluate_at_end:
+                    # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
+                    result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
+                                                    device=trainer.strategy.root_device,
+                                                    precision=cfg.trainer.precision, loggers=eval_loggers, step=steps)
+                # the resolved config this stage was trained with (reloc.reproduce reuses a stage when it matches)
+                write_text(stage_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+                write_json(stage_dir / "metrics.json", result)
+                # one dashboard run per stage: W&B run finished, TensorBoard closed
+                finish_loggers(trainer.loggers, result)
         self.results[name] = result
         log.info("stage %s done in %.1fs -> %s", name, time.perf_counter() - t0, stage_dir)
         return result
@@ -252,22 +342,41 @@ def results_table(results: dict[str, dict]) -> str:
 
 
 def train(cfg: DictConfig) -> float:
-    """Run the configured stage(s); returns the final stage's validation median position error."""
+    """Run the configured stage(s); returns the objective of the final stage (what a sweeper minimises).
+
+    The objective is ``objective.metrics`` (:class:`reloc.sweeps.Objective`) of the final stage's validation
+    metrics: by default ``val/median_position_m + 0.02 * val/median_orientation_deg``. A metric the final stage
+    does not log is an :class:`reloc.sweeps.ObjectiveError` before anything trains; so is a NaN/Inf objective.
+    """
+    from reloc.sweeps import Objective, final_stage
+
     torch.set_float32_matmul_precision("high")
+    stage = final_stage(requested_stage(cfg))
+    objective = Objective.from_config(cfg)
+    objective.check_stage(stage)
     runner = Runner(cfg)
     results = runner.run()
-    table = results_table(results)
-    print(f"\nTest results ({cfg.data.source} data, experiment folder {runner.exp_dir}):\n{table}\n", flush=True)
-    last = list(results.values())[-1]
-    return float(last["val"].get("val/median_position_m", float("nan")))
+    if rank_zero_only.rank == 0:  # under DDP the other ranks hold no test results
+        table = results_table(results)
+        print(f"\nTest results ({cfg.data.source} data, experiment folder {runner.exp_dir}):\n{table}\n", flush=True)
+    last = results[stage] if stage in results else list(results.values())[-1]
+    return objective.value(last["val"], where=f"stage {stage} (its validation metrics)")
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float:
+    """The Hydra app; in a multirun (``-m``) each job trains in its own folder and writes status.json (reloc.sweeps)."""
+    from reloc.sweeps import Objective, ObjectiveError, SweepJob, final_stage
+
+    job = SweepJob.start(cfg)
     try:
-        return train(cfg)
-    except (CheckpointError, FileNotFoundError, PermissionError, FloatingPointError) as e:
-        log.error("%s", e)
+        value = train(cfg)
+        job.succeeded(value, Objective.from_config(cfg).weights, final_stage(requested_stage(cfg)), cfg.paths.exp_dir)
+        return value
+    except BaseException as e:  # recorded (failed + traceback), then raised: Hydra's sweepers decide what follows
+        job.failed(e)
+        if isinstance(e, (CheckpointError, FileNotFoundError, PermissionError, FloatingPointError, ObjectiveError)):
+            log.error("%s", e)
         raise
 
 

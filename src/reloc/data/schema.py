@@ -13,6 +13,7 @@ Sample (a dict):
 - ``path``: str, the colour file
 - ``sequence``: str, the sequence the frame belongs to (e.g. ``seq-01``)
 - ``condition``: str, ``normal`` unless the dataset says otherwise (``night``, ``fast``, ``dynamic``)
+- ``index``: int, the frame's position in its dataset (DDP validation drops the frames its sampler repeats by it)
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-SAMPLE_KEYS = ("color", "depth", "pose", "K", "path", "sequence", "condition")
+SAMPLE_KEYS = ("color", "depth", "pose", "K", "path", "sequence", "condition", "index")
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,9 @@ class FrameDataset(Dataset):
             depth = load_depth(f.depth_path, scale=f.depth_scale)
         else:
             depth = np.zeros((1, *color.shape[1:]), np.float32)
-        return make_sample(color, depth, f)
+        s = make_sample(color, depth, f)
+        s["index"] = i
+        return s
 
     @property
     def conditions(self) -> list[str]:

@@ -9,10 +9,12 @@ stage can check it before loading.
 from __future__ import annotations
 
 import logging
+import warnings
 from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities.warnings import PossibleUserWarning
 from omegaconf import DictConfig, OmegaConf
 
 from reloc.data.transforms import BatchPreprocessor
@@ -197,18 +199,78 @@ class PoseStage(L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         out = self.model(*self.net_inputs(batch))
         gt = batch["pose"].float()
+        index = self.frame_index(batch, gt.shape[0])
         for head, pose in self.head_poses(out).items():
             pos, ori = pose_errors(normalize_pose(pose.float()), gt)
-            self._val_errors.setdefault(head, []).append((pos.detach(), ori.detach()))
+            self._val_errors.setdefault(head, []).append((index, pos.detach(), ori.detach()))
 
     def on_validation_epoch_end(self) -> None:
         errors, self._val_errors = self._val_errors, {}
+        #: ``{head: error_summary}`` over all validation frames (every rank holds the same), for subclasses
+        self.val_summaries = self.val_error_summaries(errors)
+        if self.trainer.world_size > 1:
+            # the values below are already the same on every rank (gathered), so they are logged without a
+            # reduction; Lightning's hint to reduce epoch-level metrics does not apply to them
+            warnings.filterwarnings("ignore", message=r"It is recommended to use `self\.log\('val/",
+                                    category=PossibleUserWarning)
         primary = self.primary_head()
-        for head, parts in errors.items():
-            s = error_summary(torch.cat([p for p, _ in parts]), torch.cat([o for _, o in parts]))
+        for head, s in self.val_summaries.items():
             prefix = "val" if head == primary else f"val/{head}"
-            self.log(f"{prefix}/median_position_m", s["median_position_m"])
-            self.log(f"{prefix}/median_orientation_deg", s["median_orientation_deg"])
+            self.log(f"{prefix}/median_position_m", s["median_position_m"], sync_dist=False)
+            self.log(f"{prefix}/median_orientation_deg", s["median_orientation_deg"], sync_dist=False)
+
+    @staticmethod
+    def frame_index(batch: dict, n: int) -> torch.Tensor:
+        """The dataset index of each of the ``n`` frames of ``batch`` (``index``, int64 ``(n,)``); ``-1``
+        for every frame when the batch has none."""
+        index = batch.get("index")
+        device = batch["pose"].device
+        if index is None:
+            return torch.full((n,), -1, dtype=torch.long, device=device)
+        index = torch.as_tensor(index, device=device).long().reshape(-1)
+        if index.numel() != n:
+            raise ValueError(f"the batch's 'index' has {index.numel()} entries for {n} frames")
+        return index
+
+    def val_error_summaries(self, errors: dict[str, list]) -> dict[str, dict[str, float]]:
+        """``{head: error_summary}`` of the per-frame errors collected by :meth:`validation_step`.
+
+        Under DDP every rank validated its share of the frames: the errors of all ranks are gathered
+        (``all_gather``) and the duplicates that Lightning's ``DistributedSampler`` adds to pad the last
+        batches (the same dataset ``index`` twice) are dropped, so the medians are those of all validation
+        frames, each counted once: the values a single process gets, on every rank.
+        """
+        if not errors:
+            return {}
+        heads = list(errors)
+        index = torch.cat([i for i, _, _ in errors[heads[0]]])
+        columns = []  # one row per frame: position and orientation error of each head
+        for h in heads:
+            columns += [torch.cat([p for _, p, _ in errors[h]]), torch.cat([o for _, _, o in errors[h]])]
+        values = torch.stack(columns, dim=1)
+        if self.trainer.world_size > 1:
+            index, values = self._gather_rows(index, values)
+            if bool((index < 0).any()):
+                raise ValueError(
+                    "validation under DDP needs each sample's dataset index (an integer 'index' in the sample "
+                    "dict; reloc.data's readers and frame cache add it) to drop the frames Lightning's "
+                    "DistributedSampler repeats to pad the last batch; these validation batches have none"
+                )
+            unique, inverse = torch.unique(index, return_inverse=True)
+            rows = torch.arange(index.numel(), device=index.device)
+            first = torch.full_like(unique, index.numel()).scatter_reduce(0, inverse, rows, reduce="amin")
+            values = values[first]
+        return {h: error_summary(values[:, 2 * k], values[:, 2 * k + 1]) for k, h in enumerate(heads)}
+
+    def _gather_rows(self, index: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``index`` ``(n,)`` and ``values`` ``(n, C)`` of every rank, concatenated (ranks may hold different ``n``)."""
+        counts = self.all_gather(torch.tensor([index.numel()], device=index.device)).reshape(-1)
+        pad = int(counts.max()) - index.numel()
+        index = torch.nn.functional.pad(index, (0, pad), value=-1)
+        values = torch.nn.functional.pad(values, (0, 0, 0, pad))
+        all_index, all_values = self.all_gather(index), self.all_gather(values)  # (W, m), (W, m, C)
+        valid = torch.arange(all_index.shape[1], device=counts.device)[None, :] < counts[:, None]
+        return all_index[valid], all_values[valid]
 
     # -- optimisation ---------------------------------------------------------------------
     def trainable_parameters(self):

@@ -82,12 +82,11 @@ class SeparateStage(_DualStage):
 
     def on_validation_epoch_end(self) -> None:
         super().on_validation_epoch_end()
-        m = self.trainer.callback_metrics
-        if "val/color/median_position_m" in m and "val/depth/median_position_m" in m:
+        s = self.val_summaries  # over all validation frames, the same on every rank (DDP: gathered)
+        if "color" in s and "depth" in s:
             # the checkpoint monitor of stage one: the mean of the two streams' median errors
-            self.log("val/median_position_m", (m["val/color/median_position_m"] + m["val/depth/median_position_m"]) / 2)
-            self.log("val/median_orientation_deg",
-                     (m["val/color/median_orientation_deg"] + m["val/depth/median_orientation_deg"]) / 2)
+            for key in ("median_position_m", "median_orientation_deg"):
+                self.log(f"val/{key}", (s["color"][key] + s["depth"][key]) / 2, sync_dist=False)
 
 
 class FinetuneFCStage(_DualStage):
