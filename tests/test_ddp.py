@@ -161,6 +161,27 @@ def test_gather_handles_uneven_shares_and_drops_repeats(scene, tmp_path):
         module.val_error_summaries(no_index)
 
 
+def test_each_rank_draws_its_own_crops_and_dropout(scene, tmp_path):
+    """seed_everything seeds every DDP rank alike; training re-seeds each with seed + rank (one process: untouched)."""
+    module = Runner(cfg_for(scene, tmp_path, "model=posenet_rgb")).build_module("single")
+
+    def first_draw(world_size: int, rank: int) -> torch.Tensor:
+        torch.manual_seed(7)
+        module._trainer = SimpleNamespace(world_size=world_size, global_rank=rank)
+        module.on_train_start()
+        return torch.rand(4)
+
+    torch.manual_seed(7)
+    unseeded = torch.rand(4)
+    assert torch.equal(first_draw(1, 0), unseeded)       # a single process keeps its stream
+    rank0, rank1 = first_draw(2, 0), first_draw(2, 1)
+    assert torch.equal(rank0, unseeded)                    # rank 0: seed + 0
+    torch.manual_seed(8)
+    assert torch.equal(rank1, torch.rand(4))               # rank 1: seed + 1, so different windows and masks
+    assert not torch.equal(rank0, rank1)
+    module._trainer = None
+
+
 def test_uncached_samples_carry_their_index(scene):
     dm = RelocDataModule(source="7scenes", root=str(scene), short_side=None, cache=False, eval_batch_size=4)
     index = torch.cat([b["index"] for b in dm.val_dataloader()])

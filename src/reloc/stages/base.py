@@ -133,6 +133,12 @@ class PoseStage(L.LightningModule):
             self.preprocess.mean.copy_(torch.tensor(norm["mean"]))
             self.preprocess.std.copy_(torch.tensor(norm["std"]))
 
+    def on_train_start(self) -> None:
+        if self.trainer.world_size > 1:
+            # every DDP rank was seeded alike (seed_everything): give each its own crop windows and dropout
+            # masks, or all ranks would draw the same offsets for their different frames
+            torch.manual_seed(torch.initial_seed() + self.global_rank)
+
     # -- data on the device ---------------------------------------------------------------
     def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
         if not isinstance(batch, dict) or "color" not in batch:
