@@ -28,3 +28,24 @@ def compose_train(overrides: list[str], out: Path):
                 *overrides,
             ],
         )
+
+
+#: a few optimiser steps per stage: enough for weights that differ from their initialisation
+TINY_BUDGET = [
+    "stages.separate.max_steps=4", "stages.separate.val_every=4",
+    "stages.finetune_fc.max_steps=4", "stages.finetune_fc.val_every=4",
+    "stages.finetune_all.max_steps=2", "stages.finetune_all.val_every=2",
+    "stages.single.max_steps=4", "stages.single.val_every=4",
+    "evaluate_at_end=false",
+]  # fmt: skip
+
+
+def train_dual_and_posenet(scene: Path, out: Path) -> list[str]:
+    """Train the dual-stream network (three stages, experiment ``smoke``) and a PoseNet RGB (``posenet``) on
+    the 7-Scenes folder ``scene`` with :data:`TINY_BUDGET`, under ``out``; returns the data overrides used."""
+    from reloc.train import train
+
+    common = ["data=sevenscenes", f"data.root={scene}"]
+    train(compose_train([*common, *TINY_BUDGET, "+stage=all"], out))
+    train(compose_train([*common, *TINY_BUDGET, "+stage=single", "model=posenet_rgb", "name=posenet"], out))
+    return common

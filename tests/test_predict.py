@@ -20,22 +20,14 @@ import pytest
 from hydra import compose, initialize_config_dir
 from PIL import Image
 
-from conftest import compose_train
+from conftest import train_dual_and_posenet
 from fakedata import quat_to_matrix, seven_scenes_K, truncate_file, write_seven_scenes, write_tum
 from reloc.data.io import DataError
 from reloc.paths import CONF_DIR
 from reloc.predict import predict
 from reloc.relocalizer import Relocalizer
-from reloc.train import train
 
 SIZE = (64, 48)
-BUDGET = [
-    "stages.separate.max_steps=4", "stages.separate.val_every=4",
-    "stages.finetune_fc.max_steps=4", "stages.finetune_fc.val_every=4",
-    "stages.finetune_all.max_steps=2", "stages.finetune_all.val_every=2",
-    "stages.single.max_steps=4", "stages.single.val_every=4",
-    "evaluate_at_end=false",
-]  # fmt: skip
 #: TUM's freiburg1 colour camera at 640x480
 FR1 = (517.3, 516.5, 318.6, 255.3)
 
@@ -47,9 +39,7 @@ def run(tmp_path_factory):
         mp.setenv("RELOC_CACHE", str(base / "cache"))
         scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),
                                    size=SIZE)
-        common = ["data=sevenscenes", f"data.root={scene}"]
-        train(compose_train([*common, *BUDGET, "+stage=all"], base / "out"))
-        train(compose_train([*common, *BUDGET, "+stage=single", "model=posenet_rgb", "name=posenet"], base / "out"))
+        common = train_dual_and_posenet(scene, base / "out")
     # a sequence folder without pose files (what a robot records), in no scene
     frames = base / "frames" / "today"
     frames.mkdir(parents=True)

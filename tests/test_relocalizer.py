@@ -16,7 +16,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from PIL import Image
 
-from conftest import compose_train
+from conftest import train_dual_and_posenet
 from fakedata import quat_to_matrix, seven_scenes_K, write_seven_scenes
 from reloc.bayesian import forward_samples
 from reloc.checkpoints import CheckpointError
@@ -24,18 +24,9 @@ from reloc.evaluate import evaluate
 from reloc.evaluation import read_predictions
 from reloc.paths import CONF_DIR
 from reloc.relocalizer import Prediction, Relocalizer
-from reloc.train import train
 
 SIZE = (64, 48)  # (W, H) of the fake frames
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
-#: a few optimiser steps per stage: enough for weights that differ from their initialisation
-BUDGET = [
-    "stages.separate.max_steps=4", "stages.separate.val_every=4",
-    "stages.finetune_fc.max_steps=4", "stages.finetune_fc.val_every=4",
-    "stages.finetune_all.max_steps=2", "stages.finetune_all.val_every=2",
-    "stages.single.max_steps=4", "stages.single.val_every=4",
-    "evaluate_at_end=false",
-]  # fmt: skip
 
 
 def eval_cfg(run, *extra):
@@ -52,10 +43,8 @@ def run(tmp_path_factory):
         mp.setenv("RELOC_CACHE", str(base / "cache"))
         scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),
                                    size=SIZE)
-        common = ["data=sevenscenes", f"data.root={scene}"]
         out = base / "out"
-        train(compose_train([*common, *BUDGET, "+stage=all"], out))
-        train(compose_train([*common, *BUDGET, "+stage=single", "model=posenet_rgb", "name=posenet"], out))
+        common = train_dual_and_posenet(scene, out)
         r = SimpleNamespace(base=base, scene=scene, out=out, common=common, exp=out / "smoke")
         evaluate(eval_cfg(r))                         # finetune_all
         evaluate(eval_cfg(r, "+stage=separate"))      # stage one: colour and depth heads

@@ -96,6 +96,7 @@ from reloc.data.readers import (
     _read_tum_list,
     associate_one_to_one,
     scale_intrinsics,
+    scan_frame_files,
 )
 from reloc.evaluation import POSE_FIELDS, pick_device
 from reloc.geometry import pose_to_matrix
@@ -118,7 +119,6 @@ __all__ = [
 FORMATS = ("auto", "7scenes", "tum")
 _FRAME_FILE = re.compile(r"^frame-(\d+)\.(color|depth)\.([A-Za-z]+)$")
 _SEQ_DIR = re.compile(r"^seq-(\d+)$")
-_COLOR_EXTS = ("png", "jpg", "jpeg")
 
 
 @dataclass(frozen=True)
@@ -174,22 +174,8 @@ class _Sizes:
 
 def _seven_scenes_folder(folder: Path, sequence: str, need_depth: bool, K_user, scene_K: np.ndarray | None,
                          depth_scale: float, sizes: _Sizes) -> list[InputFrame]:
-    color: dict[int, Path] = {}
-    depth: dict[int, Path] = {}
-    for e in os.scandir(folder):
-        m = _FRAME_FILE.match(e.name)
-        if not m:
-            continue
-        num, kind, ext = int(m.group(1)), m.group(2), m.group(3).lower()
-        p = Path(e.path)
-        if kind == "color" and ext in _COLOR_EXTS:
-            if num in color:
-                raise DataError(f"frame {num} of {folder} has two colour files: {color[num].name} and {p.name}")
-            color[num] = p
-        elif kind == "depth" and ext == "png":
-            depth[num] = p
-    if not color:
-        raise DataError(f"7-Scenes sequence folder {folder} contains no frame-XXXXXX.color.png (or .color.jpg) files")
+    files = scan_frame_files(folder)
+    color, depth = files["color"], files["depth"]
     if isinstance(K_user, str):
         raise ValueError(f"intrinsics={K_user!r}: a named preset is for TUM folders; give a 3x3 matrix for {folder}")
     own_K = folder / "camera-intrinsics.txt"

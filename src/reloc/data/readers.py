@@ -47,6 +47,7 @@ __all__ = [
     "CAMBRIDGE_FOCAL",
     "CAMBRIDGE_SIZE",
     "scale_intrinsics",
+    "scan_frame_files",
     "SevenScenes",
     "TUMRGBD",
     "PoseNetText",
@@ -155,6 +156,31 @@ class _SizeCheck:
 
 
 # ---------------------------------------------------------------------------------- 7-Scenes
+
+
+def scan_frame_files(folder: Path) -> dict[str, dict[int, Path]]:
+    """The ``frame-XXXXXX.{color.png|color.jpg, depth.png, pose.txt}`` files of a 7-Scenes sequence folder.
+
+    Returns ``{"color": {frame number: path}, "depth": {...}, "pose": {...}}``; raises :class:`DataError`
+    for a folder without colour frames or a frame with two colour files. Shared by :class:`SevenScenes`
+    and ``reloc.predict`` (which needs no pose files).
+    """
+    files: dict[str, dict[int, Path]] = {"color": {}, "depth": {}, "pose": {}}
+    for e in os.scandir(folder):
+        m = _FRAME_FILE.match(e.name)
+        if not m:
+            continue
+        num, kind, ext = int(m.group(1)), m.group(2), m.group(3).lower()
+        p = Path(e.path)
+        if kind == "color" and ext in _COLOR_EXTS:
+            if num in files["color"]:
+                raise DataError(f"frame {num} of {folder} has two colour files: {files['color'][num].name} and {p.name}")
+            files["color"][num] = p
+        elif (kind, ext) in (("depth", "png"), ("pose", "txt")):
+            files[kind][num] = p
+    if not files["color"]:
+        raise DataError(f"7-Scenes sequence folder {folder} contains no frame-XXXXXX.color.png (or .color.jpg) files")
+    return files
 
 
 class SevenScenes(FrameDataset):
@@ -322,27 +348,8 @@ class SevenScenes(FrameDataset):
     @staticmethod
     def _index_folder(folder: Path, seq: str) -> list[tuple[int, Path, Path, Path]]:
         """``(frame number, colour, depth, pose)`` of every frame in ``folder``, by frame number."""
-        color: dict[int, Path] = {}
-        depth: dict[int, Path] = {}
-        pose: dict[int, Path] = {}
-        for e in os.scandir(folder):
-            m = _FRAME_FILE.match(e.name)
-            if not m:
-                continue
-            num, kind, ext = int(m.group(1)), m.group(2), m.group(3).lower()
-            p = Path(e.path)
-            if kind == "color" and ext in _COLOR_EXTS:
-                if num in color:
-                    raise DataError(f"frame {num} of {folder} has two colour files: {color[num].name} and {p.name}")
-                color[num] = p
-            elif kind == "depth" and ext == "png":
-                depth[num] = p
-            elif kind == "pose" and ext == "txt":
-                pose[num] = p
-        if not color:
-            raise DataError(
-                f"7-Scenes sequence folder {folder} contains no frame-XXXXXX.color.png (or .color.jpg) files"
-            )
+        files = scan_frame_files(folder)
+        color, depth, pose = files["color"], files["depth"], files["pose"]
         entries = []
         for num in sorted(color):
             stem = color[num].name.split(".")[0]
