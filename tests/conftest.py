@@ -1,4 +1,5 @@
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,17 @@ def _isolated_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("RELOC_CACHE", str(tmp_path / "reloc-cache"))
     monkeypatch.setenv("WANDB_MODE", os.environ.get("WANDB_MODE", "offline"))
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
+
+
+@pytest.fixture(scope="module")
+def module_dir(tmp_path_factory, request):
+    """A folder for one test module's shared trained runs, removed when the module is done unless one of its
+    tests failed: a set of trained stages is several hundred MB, and a run of the suite trains dozens."""
+    path = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1])
+    failed_before = request.session.testsfailed
+    yield path
+    if request.session.testsfailed == failed_before:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def compose_train(overrides: list[str], out: Path):

@@ -274,7 +274,8 @@ def test_stage_under_ddp_spawn_writes_its_files_once(scene, tmp_path):
     logged = read_csv(stage / "metrics.csv")  # rank zero's training log, not clobbered by the main process
     assert any(r.get("train/loss") for r in logged) and any(r.get("val/median_position_m") for r in logged)
     names = {p.name for p in stage.iterdir()}
-    assert {"best.ckpt", "config.yaml", "eval-test", "final.ckpt", "last.ckpt", "metrics.csv", "metrics.json"} <= names
+    assert {"best.ckpt", "config.yaml", "eval-test", "final.ckpt", "metrics.csv", "metrics.json"} <= names
+    assert "last.ckpt" not in names  # rank zero removed it once final.ckpt was written
     assert not [n for n in names if "-v" in n or n.startswith("version_")], names  # no per-rank duplicates
     assert not list(tmp_path.rglob("lightning_logs"))
 

@@ -34,9 +34,9 @@ ACT = {"colour (concat)": "activation_colour_concat", "depth (concat)": "activat
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(module_dir):
     """Train the dual-stream network (three stages) and a PoseNet once; snapshot what training wrote."""
-    base = tmp_path_factory.mktemp("evalrun")
+    base = module_dir / "evalrun"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(base / "cache"))
         scene = write_seven_scenes(base / "data", sequences={"seq-01": 12, "seq-02": 6, "seq-03": 6}, train=(1,),
@@ -109,8 +109,8 @@ def test_cli_finds_the_run_and_reproduces_training(run, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def evaluated(run, tmp_path_factory):
-    out = tmp_path_factory.mktemp("eval") / "det"
+def evaluated(run, module_dir):
+    out = module_dir / "eval" / "det"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(run.base / "cache"))
         metrics = evaluate(compose_eval(run, f"out_dir={out}"))

@@ -54,8 +54,8 @@ def make_checkpoint(path: Path, stage: str, model: str, encoding: str = "mnd", b
 
 
 @pytest.fixture(scope="module")
-def ckpts(tmp_path_factory):
-    base = tmp_path_factory.mktemp("export-ckpts")
+def ckpts(module_dir):
+    base = module_dir
     return {
         "dual": make_checkpoint(base / "dual" / "final.ckpt", "finetune_all", "dual_stream"),
         "separate": make_checkpoint(base / "separate" / "final.ckpt", "separate", "dual_stream", seed=1),

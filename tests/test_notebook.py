@@ -40,10 +40,10 @@ TINY = ["stages.separate.max_steps=4", "stages.separate.val_every=4", "stages.fi
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(module_dir):
     """The dual-stream network's three stages on a fake 7-Scenes scene with a night sequence, plus
     `reloc.evaluate bayesian.samples=3` of the last stage."""
-    base = tmp_path_factory.mktemp("nbrun")
+    base = module_dir
     common = ["experiment=smoke", f"paths.output_root={base / 'out'}", "trainer.enable_progress_bar=false"]
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(base / "cache"))

@@ -33,8 +33,8 @@ FR1 = (517.3, 516.5, 318.6, 255.3)
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    base = tmp_path_factory.mktemp("predict")
+def run(module_dir):
+    base = module_dir
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(base / "cache"))
         scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),

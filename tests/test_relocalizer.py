@@ -36,9 +36,9 @@ def eval_cfg(run, *extra):
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(module_dir):
     """A dual-stream run (three stages) and a PoseNet RGB run, each evaluated by reloc.evaluate."""
-    base = tmp_path_factory.mktemp("relocalizer")
+    base = module_dir
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(base / "cache"))
         scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),

@@ -85,9 +85,9 @@ def fmt(entry: dict) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def table4(tmp_path_factory):
+def table4(module_dir):
     """Table IV trained once on a fake scene whose test split has a normal and a night sequence."""
-    base = tmp_path_factory.mktemp("table4")
+    base = module_dir
     scene = write_scene(base / "data")
     out = base / "out"
     with pytest.MonkeyPatch.context() as mp:
@@ -242,26 +242,66 @@ def test_table3_needs_the_sevenscenes_root(tmp_path):
     assert not (tmp_path / "out" / "runs").exists()  # nothing trained
 
 
-def test_table3_on_two_scenes(tmp_path):
+def test_table3_has_the_papers_eight_columns():
+    spec = rp.table_spec(compose_reproduce(["table=table3"]))
+    assert [r.label for r in spec.rows] == [
+        "PoseNet (RGB-D)", "PoseNet (RGB+MND)", "PoseNet (RGB)", "PoseNet (MND)", "Dual-stream (RGB-MND)",
+        "Bayesian PoseNet (RGB)", "Bayesian PoseNet (MND)", "Bayesian Dual-stream (RGB-MND)"]
+    assert [r.bayesian for r in spec.rows] == [0] * 5 + [30] * 3
+    # a Bayesian column evaluates the checkpoint of its deterministic column: no run of its own
+    assert sorted({r.run for r in spec.rows}) == ["dual_stream", "posenet_depth_mnd", "posenet_rgb", "posenet_rgb_mnd",
+                                            "posenet_rgbd_single"]
+
+
+#: Table III down to PoseNet RGB and Bayesian PoseNet RGB with 3 samples, on two scenes
+TABLE3_SMALL = ["table.scenes=[chess,fire]", "table.improvement=null", "table.rows.bayes_posenet_rgb.bayesian=3",
+                *(f"~table.rows.{r}" for r in ("posenet_rgbd", "posenet_rgb_mnd", "posenet_mnd", "dual_stream",
+                                                "bayes_posenet_mnd", "bayes_dual_stream"))]
+
+
+def test_table3_on_two_scenes(tmp_path, caplog):
+    from reloc.evaluate import evaluate
+
     root = tmp_path / "7scenes"
     for s in ("chess", "fire"):
         write_scene(root, s, night=False)
     out = tmp_path / "out"
-    payload = run_reproduce(["table=table3", *TINY, f"paths.output_root={out}", f"sevenscenes_root={root}",
-                             "table.scenes=[chess,fire]", "~table.rows.dual_stream"])
+    over = ["table=table3", *TINY, f"paths.output_root={out}", f"sevenscenes_root={root}", *TABLE3_SMALL]
+    payload = run_reproduce(over)
     md = (out / "tables" / "table3" / "table.md").read_text()
-    per = {}
+    per, bayes = {}, {}
     for s in ("chess", "fire"):
-        cfg = OmegaConf.load(out / "runs" / f"7scenes-{s}" / "posenet_rgb" / "single" / "config.yaml")
+        stage = out / "runs" / f"7scenes-{s}" / "posenet_rgb" / "single"
+        cfg = OmegaConf.load(stage / "config.yaml")
         assert cfg.data.source == "7scenes" and cfg.data.root == str(root / s)
         per[s] = metrics(out, f"7scenes-{s}/posenet_rgb", "single")["test"]["pose"]["all"]
+        # the Bayesian column: reloc.evaluate's Bayesian sampling of the same checkpoint, same seed, same numbers
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            ev = compose("evaluate", overrides=[*TINY, *scene_overrides(root / s), "model=posenet_rgb",
+                                                f"ckpt_path={stage / 'final.ckpt'}", "bayesian.samples=3",
+                                                f"out_dir={tmp_path / 'eval' / s}", "report=false"])
+        bayes[s] = evaluate(ev)["heads"]["pose"]["all"]
+        written = json.loads((stage / "eval-test-bayes3" / "metrics.json").read_text())
+        assert written["samples"] == 3 and written["heads"]["pose"]["all"] == bayes[s]
+        assert bayes[s] != per[s]
         (line,) = table_lines(md, s.capitalize())
-        assert line == [s.capitalize(), ", ".join(fmt(per[s]))]
+        assert line == [s.capitalize(), ", ".join(fmt(per[s])), ", ".join(fmt(bayes[s]))]
+    assert "Bayesian PoseNet (RGB)" in md and "Bayesian: 3 samples per frame" in md
     mean = {k: (per["chess"][k] + per["fire"][k]) / 2 for k in ("median_position_m", "median_orientation_deg")}
-    assert table_lines(md, "Average") == [["Average", ", ".join(fmt(mean))]]
+    bmean = {k: (bayes["chess"][k] + bayes["fire"][k]) / 2 for k in ("median_position_m", "median_orientation_deg")}
+    assert table_lines(md, "Average") == [["Average", ", ".join(fmt(mean)), ", ".join(fmt(bmean))]]
     assert payload["average"]["posenet_rgb"] == pytest.approx(mean)
-    assert [(r["scene"], r["id"]) for r in payload["rows"]] == [("chess", "posenet_rgb"), ("fire", "posenet_rgb")]
+    assert payload["average"]["bayes_posenet_rgb"] == pytest.approx(bmean)
+    assert [(r["scene"], r["id"], r["bayesian_samples"]) for r in payload["rows"]] == [
+        ("chess", "posenet_rgb", 0), ("chess", "bayes_posenet_rgb", 3),
+        ("fire", "posenet_rgb", 0), ("fire", "bayes_posenet_rgb", 3)]
     assert (out / "tables" / "table3" / "cumulative.png").is_file()
+
+    # a second invocation reuses the trained runs and the Bayesian evaluations
+    with caplog.at_level(logging.INFO, logger="reloc.reproduce"):
+        again = run_reproduce(over)
+    assert caplog.text.count("reusing the Bayesian evaluation") == 2
+    assert again["average"] == payload["average"]
 
 
 def test_scene_table_layout():
@@ -366,6 +406,7 @@ def test_overrides_split_and_merge():
         ("table.rows.posenet.head=fused", r"table\.rows\.posenet\.head=fused: stage single reports the heads pose"),
         ("table.rows.dual_stream.stage=single", r"table\.rows\.dual_stream\.stage=single, but run dual_stream is a dual_stream"),
         ("table.improvement.model=other", r"table\.improvement\.model=other is not a row id"),
+        ("+table.rows.posenet.bayesian=1", r"table\.rows\.posenet\.bayesian=1: expected 0 \(deterministic\) or a number"),
     ],
 )
 def test_bad_table_config_is_named(override, message, tmp_path):

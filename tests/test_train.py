@@ -31,7 +31,8 @@ def model_state(path):
 def test_stages_chain_across_invocations(scene, tmp_path):
     train(cfg_for(scene, tmp_path, "+stage=separate"))
     exp = tmp_path / "smoke"
-    assert (exp / "separate" / "final.ckpt").is_file() and (exp / "separate" / "last.ckpt").is_file()
+    assert (exp / "separate" / "final.ckpt").is_file()
+    assert not (exp / "separate" / "last.ckpt").exists()  # removed: final.ckpt holds the same state, newer
     train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
     s1 = model_state(exp / "separate" / "final.ckpt")
     s2 = model_state(exp / "finetune_fc" / "final.ckpt")
@@ -106,11 +107,17 @@ def test_same_seed_same_metrics(scene, tmp_path):
 
 def test_resume_after_interruption(scene, tmp_path, caplog):
     over = ["+stage=single", "model=posenet_rgb", "model.backbone=tiny", "stages.single.val_every=8"]
-    train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=8"))
     stage = tmp_path / "smoke" / "single"
-    # a killed run leaves last.ckpt but no final.ckpt
-    (stage / "final.ckpt").unlink()
-    (stage / "metrics.json").unlink()
+
+    def killed(self, trainer, pl_module):  # the job dies after step 8's last.ckpt, before final.ckpt
+        raise RuntimeError("killed")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Runner.FinalCheckpoint, "on_fit_end", killed)
+        with pytest.raises(RuntimeError, match="killed"):
+            train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=8"))
+    assert (stage / "last.ckpt").is_file() and not (stage / "final.ckpt").exists()
+    assert not (stage / "metrics.json").exists()
     with caplog.at_level(logging.INFO, logger="reloc.train"):
         train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=16"))
     assert "resuming the interrupted run" in caplog.text

@@ -646,9 +646,14 @@ def evaluate_stage(
     step: int = 0,
     split: str = "test",
     report: bool | None = None,
+    samples: int = 0,
+    dropout: bool = True,
 ) -> dict[str, dict[str, dict]]:
     """The end-of-stage evaluation of ``reloc.train``: write ``out_dir``'s predictions and metrics, log
     the medians, and return ``{head: {"all" | condition: summary}}``.
+
+    ``samples`` > 1: Bayesian sampling (that many random crops per frame, dropout active when ``dropout``),
+    as ``python -m reloc.evaluate bayesian.samples=...``; the crops follow the global seed.
 
     ``report``: also write ``table.md`` and the figures (as ``python -m reloc.evaluate`` does) and log the
     figures as images (:func:`log_figures`); ``None`` (default): when one of ``loggers`` shows images
@@ -659,14 +664,17 @@ def evaluate_stage(
     loggers = list(loggers or ())
     if report is None:
         report = bool(image_loggers(loggers))
-    result = run_model(module, split_loader(dm, split), device=device, precision=precision, split=split)
+    result = run_model(module, split_loader(dm, split), samples=samples, dropout=dropout, device=device,
+                       precision=precision, split=split)
     train_xyz = None
     if report and split != "train":
         from reloc.evaluate import training_positions
 
         train_xyz = training_positions(dm)
-    metrics = write_outputs(result, out_dir, module_meta(module, checkpoint, split), report=report,
-                            train_xyz=train_xyz, title=f"{module.stage_name} · {split}")
+    meta = module_meta(module, checkpoint, split)
+    meta["bayesian"] = {"samples": result.samples, "dropout": dropout} if result.samples else {"samples": 0}
+    title = f"{module.stage_name} · {split}" + (f" · Bayesian ({result.samples} samples)" if result.samples else "")
+    metrics = write_outputs(result, out_dir, meta, report=report, train_xyz=train_xyz, title=title)
     if report:
         try:
             log_figures(loggers, out_dir, metrics["files"], step, split)

@@ -9,7 +9,10 @@ works) that trains the runs a table needs, reuses the ones already trained, and 
     python -m reloc.reproduce -m table=table1,table2,table4       # several tables (shared runs train once)
 
 Tables (``conf/table/<table>.yaml``): ``rows`` maps a row id to a run key, the stage and head of that run
-whose test results fill the row, and the labels shown (``architecture``, ``input``); ``conditions`` are the
+whose test results fill the row, and the labels shown (``architecture``, ``input``), and optionally ``bayesian: N``
+(a Bayesian row: the same checkpoint evaluated with MC dropout over N random crops per frame, written to the
+stage's ``eval-test-bayes<N>/`` exactly as ``python -m reloc.evaluate bayesian.samples=N`` does, seeded with
+``seed``, and reused while it is newer than ``final.ckpt``; Table III's last three columns); ``conditions`` are the
 test conditions shown; ``improvement`` (Table IV) names a baseline and a model row; ``scenes`` (Table III)
 trains every run once per scene folder of ``sevenscenes_root`` (``data=sevenscenes
 data.root=${sevenscenes_root}/<scene>``) and lays the table out with one line per scene.
@@ -152,6 +155,7 @@ class Row:
     head: str
     architecture: str
     input: str
+    bayesian: int = 0  # > 1: evaluated with Bayesian sampling (MC dropout, that many random crops per frame)
 
     @property
     def label(self) -> str:
@@ -201,7 +205,13 @@ def table_spec(cfg: DictConfig) -> TableSpec:
         missing = [k for k in ROW_KEYS if r.get(k) in (None, "")]
         if missing:
             raise ReproduceError(f"{where}: table.rows.{rid} lacks {', '.join(missing)} (a row needs {', '.join(ROW_KEYS)})")
-        row = Row(str(rid), *(str(r[k]) for k in ROW_KEYS))
+        bayesian = r.get("bayesian", 0)
+        if bayesian is None:
+            bayesian = 0
+        if isinstance(bayesian, bool) or not isinstance(bayesian, int) or bayesian < 0 or bayesian == 1:
+            raise ReproduceError(f"{where}: table.rows.{rid}.bayesian={bayesian!r}: expected 0 (deterministic) or a "
+                                 "number of samples >= 2 (the paper's Bayesian networks use 30)")
+        row = Row(str(rid), *(str(r[k]) for k in ROW_KEYS), bayesian=bayesian)
         if row.run not in runs:
             raise ReproduceError(f"{where}: table.rows.{rid}.run={row.run} is not a key of runs: "
                                  f"(defined: {', '.join(runs) or 'none'})")
@@ -555,6 +565,39 @@ def _evaluate_reused(plan: RunPlan, stage: str) -> dict:
     return result
 
 
+def bayesian_dir(plan: RunPlan, stage: str, samples: int) -> Path:
+    """Where a Bayesian row's evaluation goes: ``eval-test-bayes<N>/``, as ``reloc.evaluate bayesian.samples=N``."""
+    return plan.stage_dir(stage) / f"eval-test-bayes{samples}"
+
+
+def _bayesian_results(plan: RunPlan, stage: str, samples: int) -> tuple[dict, Path]:
+    """``({head: {condition: summary}}, metrics.json)`` of the stage's Bayesian evaluation with ``samples``
+    crops per frame: reused when its ``metrics.json`` is newer than ``final.ckpt`` and records the same
+    checkpoint and samples, computed otherwise (seeded with ``seed``, like ``python -m reloc.evaluate``)."""
+    import lightning as L
+
+    from reloc.evaluate import load_module
+    from reloc.evaluation import evaluate_stage, pick_device
+
+    d = plan.stage_dir(stage)
+    ckpt = d / "final.ckpt"
+    out = bayesian_dir(plan, stage, samples)
+    metrics_file = out / "metrics.json"
+    if metrics_file.is_file() and metrics_file.stat().st_mtime >= ckpt.stat().st_mtime:
+        old = json.loads(metrics_file.read_text())
+        if old.get("samples") == samples and old.get("checkpoint") == str(ckpt) and "heads" in old:
+            log.info("run %s: reusing the Bayesian evaluation %s", plan.label, out)
+            return old["heads"], metrics_file
+    log.info("run %s: Bayesian evaluation of stage %s, %d samples per frame -> %s", plan.label, stage, samples, out)
+    module = load_module(ckpt, plan.cfg)
+    dm = instantiate(plan.cfg.data, _recursive_=False)
+    L.seed_everything(int(plan.cfg.get("seed", 0)), verbose=False)  # the random crops
+    heads = evaluate_stage(module, dm, out, checkpoint=ckpt, samples=samples,
+                           device=pick_device(plan.cfg.trainer.get("accelerator", "auto")),
+                           precision=plan.cfg.trainer.get("precision"))
+    return heads, metrics_file
+
+
 def train_plan(plan: RunPlan) -> None:
     """Train the stages of ``plan.train`` (each from the previous stage's ``final.ckpt`` in the run's folder)."""
     if not plan.train:
@@ -572,12 +615,16 @@ def train_plan(plan: RunPlan) -> None:
 
 def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
     d = plan.stage_dir(row.stage)
-    metrics_file = d / "metrics.json"
-    metrics = json.loads(metrics_file.read_text())
-    predictions = d / "eval-test" / f"predictions-{row.head}.csv"
-    if "test" not in metrics or not predictions.is_file():
-        metrics = _evaluate_reused(plan, row.stage)
-    test = metrics["test"]
+    if row.bayesian:
+        test, metrics_file = _bayesian_results(plan, row.stage, row.bayesian)
+        predictions = metrics_file.parent / f"predictions-{row.head}.csv"
+    else:
+        metrics_file = d / "metrics.json"
+        metrics = json.loads(metrics_file.read_text())
+        predictions = d / "eval-test" / f"predictions-{row.head}.csv"
+        if "test" not in metrics or not predictions.is_file():
+            metrics = _evaluate_reused(plan, row.stage)
+        test = metrics["test"]
     if row.head not in test:
         raise ReproduceError(f"table={spec.name}, row {row.id}: {metrics_file} has no test results of head "
                              f"{row.head!r} (it has {', '.join(test)})")
@@ -601,6 +648,7 @@ def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
         "scene": plan.scene,
         "stage": row.stage,
         "head": row.head,
+        "bayesian_samples": row.bayesian,
         "experiment_dir": str(plan.exp_dir),
         "checkpoint": str(d / "final.ckpt"),
         "metrics_file": str(metrics_file),
@@ -690,8 +738,9 @@ def render_markdown(spec: TableSpec, records: Sequence[dict], improvement: dict 
     for rec in records:
         scene = f" · {scene_label(rec['scene'])}" if rec["scene"] else ""
         state = "trained now" if rec["trained_now"] else "reused"
+        bayes = f", Bayesian: {rec['bayesian_samples']} samples per frame" if rec.get("bayesian_samples") else ""
         parts.append(f"- {rec['architecture']} ({rec['input']}){scene}: run `{rec['run']}`, stage `{rec['stage']}`, "
-                     f"head `{rec['head']}`: `{_relative(rec['checkpoint'], base)}` ({state})")
+                     f"head `{rec['head']}`{bayes}: `{_relative(rec['checkpoint'], base)}` ({state})")
     return "\n".join(parts) + "\n"
 
 

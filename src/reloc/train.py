@@ -5,7 +5,7 @@ Stages (``+stage=``): ``separate`` → ``finetune_fc`` → ``finetune_all`` for 
 dual-stream model runs ``all`` and a PoseNet model ``single``.
 
 Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights at the end of the
-stage, what the next stage starts from), ``last.ckpt`` (for resuming a killed run), ``best.ckpt``
+stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run; removed once ``final.ckpt`` is written), ``best.ckpt``
 (by ``val/median_position_m``), ``metrics.csv`` and ``metrics.json`` (test medians per condition), and
 ``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.evaluation`, the same
 core as ``python -m reloc.evaluate``).
@@ -183,6 +183,8 @@ class Runner:
 
         def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
             trainer.save_checkpoint(self.path)
+            if trainer.is_global_zero:  # final.ckpt holds all of last.ckpt's state (and is newer): no resume needs it
+                (self.path.parent / "last.ckpt").unlink(missing_ok=True)
 
     @staticmethod
     def spawned(trainer: L.Trainer) -> bool:
