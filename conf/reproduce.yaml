@@ -1,4 +1,5 @@
 # The paper's comparisons (Tables I-IV): python -m reloc.reproduce table=table1|table2|table3|table4 [overrides]
+# (table=bayesian: the Bayesian networks of Table III on the conditions of Table IV, not a table of the paper)
 # Every training key of conf/train.yaml can be overridden (experiment=smoke, data=..., model.backbone=...):
 # the overrides apply to every run a table needs, the run's own overrides (runs:) after them.
 # Several tables: python -m reloc.reproduce -m table=table1,table2,table4 (runs shared by tables train once).

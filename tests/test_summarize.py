@@ -188,3 +188,15 @@ def test_objective_figure_axes(tmp_path):
     assert sorted(best.get_offsets()[:, 1].tolist()) == pytest.approx([0.34, 0.44, 0.54])
     crosses = next(c for c in beta.collections if len(c.get_offsets()) == 1)
     assert crosses.get_offsets()[0, 0] == 10000  # the failed job, at its beta
+
+
+def test_close_log_ticks_do_not_overlap(tmp_path):
+    # an Optuna sweep's values within a decade: each is labelled unless it is too close to the one before
+    d = tmp_path / "sweep"
+    for i, beta in enumerate([94.4, 102.0, 183.0, 244.0]):
+        make_job(d, i, [f"loss.color.beta={beta}", f"loss.depth.beta={beta * 3}"], pos=0.5 - 0.01 * i, ori=2.0)
+    fig = objective_figure(summarize(d), {"loss.color.beta"})  # searched on a log scale (as Optuna's log=true)
+    color = fig.axes[0]
+    assert color.get_xscale() == "log"
+    assert color.get_xticks().tolist() == pytest.approx([94.4, 183.0, 244.0])  # 102 would print over 94.4
+    assert [t.get_text() for t in color.get_xticklabels()] == ["94.4", "183", "244"]

@@ -191,7 +191,7 @@ def table_spec(cfg: DictConfig) -> TableSpec:
     """The ``table`` of ``cfg`` as a :class:`TableSpec`; ReproduceError naming the key when it is malformed."""
     t = cfg.get("table")
     if not isinstance(t, (DictConfig, Mapping)) or not t.get("name"):
-        raise ReproduceError("table: no table selected; pick one with table=table1|table2|table3|table4")
+        raise ReproduceError("table: no table selected; pick one with table=table1|table2|table3|table4|bayesian")
     name = str(t.name)
     where = f"table={name}"
     runs = cfg.get("runs") or {}

@@ -465,7 +465,7 @@ def objective_figure(s: Summary, log_params: set[str] = frozenset()):
                 vals = sorted({v for v in x.values() if v is not None and v > 0})
                 ax.xaxis.set_minor_formatter(NullFormatter())
                 if vals and vals[-1] / vals[0] < 10:  # less than a decade: label the values themselves
-                    ax.set_xticks(vals[:: max(1, len(vals) // 6)])
+                    ax.set_xticks(_spread_ticks(vals, min_gap=math.log10(vals[-1] / vals[0]) / 8))
                     ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
         else:
             cats = list(dict.fromkeys(value(j, key) for j in in_order))
@@ -487,6 +487,18 @@ def objective_figure(s: Summary, log_params: set[str] = frozenset()):
     fig.suptitle("\n".join(textwrap.wrap(f"{s.folder.parent.name}/{s.folder.name}: {s.objective}", 60 * len(params))), fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _spread_ticks(vals: list[float], min_gap: float, most: int = 6) -> list[float]:
+    """At most ``most`` of the sorted positive ``vals`` as log-axis ticks, each at least ``min_gap`` decades from
+    the one before, the first and the last kept (labels of close values would print over each other)."""
+    keep = [vals[0]]
+    for v in vals[1:]:
+        if math.log10(v / keep[-1]) >= min_gap:
+            keep.append(v)
+    if keep[-1] != vals[-1]:
+        keep[-1] = vals[-1]  # the last one replaces the one too close before it
+    return keep[:: max(1, -(-len(keep) // most))] if len(keep) > most else keep
 
 
 def _plot(s: Summary, out: Path, log_params: set[str]) -> Path | None:
