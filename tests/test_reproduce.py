@@ -253,6 +253,16 @@ def test_table3_has_the_papers_eight_columns():
                                             "posenet_rgbd_single"]
 
 
+def test_bayesian_table_reuses_table4_runs():
+    spec, plans = rp.plan_runs(compose_reproduce(["table=bayesian"]), ["table=bayesian"])
+    assert [(r.label, r.bayesian) for r in spec.rows] == [
+        ("PoseNet (RGB)", 0), ("Bayesian PoseNet (RGB)", 30), ("Dual-stream CNN (RGB-MND depth (3+3))", 0),
+        ("Bayesian dual-stream CNN (RGB-MND depth (3+3))", 30)]
+    assert spec.improvement == ("bayes_posenet", "bayes_dual_stream")
+    _, table4 = rp.plan_runs(compose_reproduce(["table=table4"]), ["table=table4"])
+    assert {p.key: p.exp_dir for p in plans} == {p.key: p.exp_dir for p in table4}
+
+
 #: Table III down to PoseNet RGB and Bayesian PoseNet RGB with 3 samples, on two scenes
 TABLE3_SMALL = ["table.scenes=[chess,fire]", "table.improvement=null", "table.rows.bayes_posenet_rgb.bayesian=3",
                 *(f"~table.rows.{r}" for r in ("posenet_rgbd", "posenet_rgb_mnd", "posenet_mnd", "dual_stream",
