@@ -5,8 +5,9 @@ Stages (``+stage=``): ``separate`` → ``finetune_fc`` → ``finetune_all`` for 
 dual-stream model runs ``all`` and a PoseNet model ``single``.
 
 Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights at the end of the
-stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run; removed once ``final.ckpt`` is written), ``best.ckpt``
-(by ``val/median_position_m``), ``metrics.csv`` and ``metrics.json`` (test medians per condition), and
+stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run;
+removed once ``final.ckpt`` is written), ``best.ckpt`` (by ``val/median_position_m``), ``metrics.csv``
+and ``metrics.json`` (test medians per condition), and
 ``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.evaluation`, the same
 core as ``python -m reloc.evaluate``).
 A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
