@@ -232,6 +232,11 @@ def test_bad_inputs_name_the_folder_or_file(run, tmp_path):
     with pytest.raises(DataError, match=r"frame-000004.depth.png is unreadable or truncated"):
         predict(predict_cfg(run, f"input={broken}", f"out_dir={tmp_path / 'o2'}"))
     assert not (tmp_path / "o2" / "trajectory.tum.txt").exists()  # nothing half-written
+    shutil.copy(run.frames / "frame-000004.depth.png", broken / "frame-000004.depth.png")
+    Image.open(broken / "frame-000002.color.png").resize((66, 48)).save(broken / "frame-000002.color.png")
+    with pytest.raises(DataError, match=r"colour file .*frame-000002.color.png is 66x48 \(WxH\), expected 64x48 like "
+                                        r"the rest of the input \(e.g. .*frame-000000.color.png\)"):
+        predict(predict_cfg(run, f"input={broken}", f"out_dir={tmp_path / 'o3'}"))
 
     with pytest.raises(ValueError, match=r"intrinsics=.*not a pinhole intrinsics matrix"):
         predict(predict_cfg(run, f"input={run.frames}", "intrinsics=[[1,0,0],[0,1,0],[1,0,1]]"))

@@ -93,6 +93,7 @@ from reloc.data.readers import (
     SEVEN_SCENES_DEPTH_K,
     SEVEN_SCENES_SIZE,
     TUMRGBD,
+    SizeCheck,
     _read_tum_list,
     associate_one_to_one,
     scale_intrinsics,
@@ -155,25 +156,8 @@ def _user_K(intrinsics: Any) -> np.ndarray | str | None:
     return K
 
 
-class _Sizes:
-    """Every colour and depth image of the input must have one size (frames are batched)."""
-
-    def __init__(self):
-        self.size: tuple[int, int] | None = None
-        self.first: Path | None = None
-
-    def __call__(self, path: Path, size: tuple[int, int], kind: str) -> None:
-        if self.size is None:
-            self.size, self.first = size, path
-        elif size != self.size:
-            raise DataError(
-                f"{kind} file {path} is {size[0]}x{size[1]} (WxH), expected {self.size[0]}x{self.size[1]} like "
-                f"{self.first}; all colour and depth images of the input must have the same size"
-            )
-
-
 def _seven_scenes_folder(folder: Path, sequence: str, need_depth: bool, K_user, scene_K: np.ndarray | None,
-                         depth_scale: float, sizes: _Sizes) -> list[InputFrame]:
+                         depth_scale: float, sizes: SizeCheck) -> list[InputFrame]:
     files = scan_frame_files(folder)
     color, depth = files["color"], files["depth"]
     if isinstance(K_user, str):
@@ -201,7 +185,7 @@ def _seven_scenes_folder(folder: Path, sequence: str, need_depth: bool, K_user, 
 
 
 def _tum_folder(root: Path, need_depth: bool, K_user, depth_scale: float, max_dt: float,
-                sizes: _Sizes) -> list[InputFrame]:
+                sizes: SizeCheck) -> list[InputFrame]:
     if not max_dt > 0:
         raise ValueError(f"max_dt={max_dt}: expected a positive number of seconds")
     t_rgb, rgb_rows = _read_tum_list(root / "rgb.txt", 2, "rgb")
@@ -263,7 +247,7 @@ def list_frames(
             what = "is empty" if not names else "has no frame-XXXXXX.color.png files, seq-XX folders or rgb.txt"
             raise DataError(f"input={root} {what}; expected a 7-Scenes sequence (or scene) folder or a TUM RGB-D "
                             "sequence folder")
-    sizes = _Sizes()
+    sizes = SizeCheck("the input")  # its frames are batched
     if fmt == "tum":
         scale = 5000.0 if depth_scale is None else float(depth_scale)
         return _tum_folder(root, need_depth, K_user, scale, max_dt, sizes), fmt

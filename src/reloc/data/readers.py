@@ -48,6 +48,7 @@ __all__ = [
     "CAMBRIDGE_SIZE",
     "scale_intrinsics",
     "scan_frame_files",
+    "SizeCheck",
     "SevenScenes",
     "TUMRGBD",
     "PoseNetText",
@@ -136,11 +137,12 @@ def _fmt_size(s: tuple[int, int]) -> str:
     return f"{s[0]}x{s[1]}"
 
 
-class _SizeCheck:
-    """The one image size every colour and depth image of a sequence must have."""
+class SizeCheck:
+    """The one image size every colour and depth image of ``scope`` (a sequence; for ``reloc.predict`` the
+    whole input, which is batched) must have: ``check(path, (W, H), "colour" | "depth")``."""
 
-    def __init__(self, sequence: str):
-        self.sequence = sequence
+    def __init__(self, scope: str):
+        self.scope = scope
         self.size: tuple[int, int] | None = None
         self.first: Path | None = None
 
@@ -150,8 +152,8 @@ class _SizeCheck:
         elif size != self.size:
             raise DataError(
                 f"{kind} file {path} is {_fmt_size(size)} (WxH), expected {_fmt_size(self.size)} like the "
-                f"rest of sequence {self.sequence!r} (e.g. {self.first}); colour and depth images of a "
-                "sequence must all have the same size"
+                f"rest of {self.scope} (e.g. {self.first}); colour and depth images of {self.scope} must all "
+                "have the same size"
             )
 
 
@@ -260,7 +262,7 @@ class SevenScenes(FrameDataset):
             condition = _read_condition(folder)
             seq_K_file = folder / "camera-intrinsics.txt"
             seq_K = load_intrinsics_txt(seq_K_file) if folder != root and seq_K_file.is_file() else scene_K
-            check = _SizeCheck(seq)
+            check = SizeCheck(f"sequence {seq!r}")
             seq_meta = []
             for num, color, depth, pose in self._index_folder(folder, seq):
                 csize, _ = image_info(color)
@@ -531,7 +533,7 @@ class TUMRGBD(FrameDataset):
                 f"max_dt={max_dt}s"
             )
 
-        check = _SizeCheck(seq)
+        check = SizeCheck(f"sequence {seq!r}")
         colors, depths = [], []
         for i, j, _ in keep:
             c = root / rgb_rows[i][0]
@@ -636,11 +638,11 @@ class PoseNetText(FrameDataset):
         for s in splits:
             rows += self._read_file(root / f"dataset_{s}.txt", root)
 
-        checks: dict[str, _SizeCheck] = {}
+        checks: dict[str, SizeCheck] = {}
         frames = []
         for img, seq, vec in rows:
             size, _ = image_info(img)
-            checks.setdefault(seq, _SizeCheck(seq))(img, size, "colour")
+            checks.setdefault(seq, SizeCheck(f"sequence {seq!r}"))(img, size, "colour")
             if K_user is not None:
                 K = K_user
             else:
