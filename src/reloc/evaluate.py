@@ -39,21 +39,18 @@ import hydra
 import lightning as L
 import numpy as np
 import torch
-from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from reloc.atomic import check_writable
 from reloc.checkpoints import CheckpointError, read_checkpoint
+from reloc.cli import errors_logged, task_overrides
 from reloc.evaluation import (
     EvaluationError,
     check_ground_truth,
+    evaluate_module,
     format_summary,
-    module_meta,
     pick_device,
-    run_model,
-    split_loader,
-    write_outputs,
 )
 from reloc.paths import CONF_DIR
 from reloc.stages.base import to_container
@@ -157,22 +154,6 @@ def default_out_dir(ckpt: Path, split: str, samples: int) -> Path:
     return ckpt.parent / name
 
 
-def training_positions(dm) -> np.ndarray | None:
-    """Ground-truth positions ``(N, 3)`` of the training split (for the trajectory figure), or ``None``."""
-    try:
-        if "train" in dm.datasets:
-            frames = dm.datasets["train"].frames
-        else:  # the reader alone: its poses, without decoding and caching the images
-            from reloc.data.readers import build_dataset
-
-            split = "all" if dm.reader_kind == "tum" else dm.splits["train"]
-            frames = build_dataset(dm.reader_kind, dm.scene_root, split, **dm.reader_kwargs).frames
-        return np.stack([np.asarray(f.pose[:3], dtype=np.float64) for f in frames]) if frames else None
-    except Exception as e:  # only a figure's dashed line depends on it
-        log.warning("no training trajectory for the figure: %s: %s", type(e).__name__, e)
-        return None
-
-
 def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     """Evaluate the configured checkpoint; writes the output folder and returns its metrics payload."""
     torch.set_float32_matmul_precision("high")  # as reloc.train does (same arithmetic on GPUs)
@@ -200,18 +181,11 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
     log.info("evaluating %s (stage %s) on %d %s frames on %s%s", ckpt, module.stage_name, len(ds), split, device,
              f" with {samples} samples per frame" if samples > 1 else "")
-    result = run_model(
-        module, split_loader(dm, split), samples=samples, dropout=bool(bcfg.get("dropout", True)), device=device,
-        precision=cfg.trainer.get("precision"), max_rows=bcfg.get("max_rows"), split=split,
-    )
-    meta = module_meta(module, ckpt, split)
-    meta.update({"name": cfg.name, "data": str(dm.scene_root), "device": str(device),
-                 "bayesian": {"samples": result.samples, "dropout": bool(bcfg.get("dropout", True))} if result.samples
-                 else {"samples": 0}})
-    title = f"{cfg.name} · {module.stage_name} · {split}" + (f" · Bayesian ({result.samples} samples)" if result.samples else "")
-    metrics = write_outputs(
-        result, out_dir, meta, report=bool(cfg.get("report", True)),
-        train_xyz=training_positions(dm) if split != "train" else None, title=title,
+    metrics = evaluate_module(
+        module, dm, out_dir, checkpoint=ckpt, device=device, precision=cfg.trainer.get("precision"), split=split,
+        report=bool(cfg.get("report", True)), samples=samples, dropout=bool(bcfg.get("dropout", True)),
+        max_rows=bcfg.get("max_rows"), meta={"name": cfg.name, "data": str(dm.scene_root), "device": str(device)},
+        title=f"{cfg.name} · {module.stage_name}",
     )
     print(f"\nEvaluation of {ckpt} on the {split} split ({cfg.data.source} data) -> {out_dir}\n"
           f"{format_summary(metrics)}\n", flush=True)
@@ -220,15 +194,8 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
 
 @hydra.main(config_path=str(CONF_DIR), config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    try:
-        overrides = list(HydraConfig.get().overrides.task)
-    except ValueError:  # not started by Hydra's main
-        overrides = None
-    try:
-        metrics = evaluate(cfg, overrides)
-    except (CheckpointError, EvaluationError, FileNotFoundError, PermissionError, ValueError) as e:
-        log.error("%s", e)
-        raise
+    with errors_logged(log, CheckpointError, EvaluationError, FileNotFoundError, PermissionError, ValueError):
+        metrics = evaluate(cfg, task_overrides())
     return float(metrics["heads"][metrics["primary_head"]]["all"]["median_position_m"])
 
 

@@ -635,6 +635,57 @@ def log_figures(loggers: Iterable, out_dir: Path, files: dict, step: int = 0, sp
     return images
 
 
+def training_positions(dm) -> np.ndarray | None:
+    """Ground-truth positions ``(N, 3)`` of the training split (for the trajectory figure), or ``None``."""
+    try:
+        if "train" in dm.datasets:
+            frames = dm.datasets["train"].frames
+        else:  # the reader alone: its poses, without decoding and caching the images
+            from reloc.data.readers import build_dataset
+
+            split = "all" if dm.reader_kind == "tum" else dm.splits["train"]
+            frames = build_dataset(dm.reader_kind, dm.scene_root, split, **dm.reader_kwargs).frames
+        return np.stack([np.asarray(f.pose[:3], dtype=np.float64) for f in frames]) if frames else None
+    except Exception as e:  # only a figure's dashed line depends on it
+        log.warning("no training trajectory for the figure: %s: %s", type(e).__name__, e)
+        return None
+
+
+def evaluate_module(
+    module,
+    dm,
+    out_dir: Path,
+    checkpoint: str | Path | None = None,
+    device: torch.device | str | None = None,
+    precision: Any = None,
+    split: str = "test",
+    report: bool = True,
+    samples: int = 0,
+    dropout: bool = True,
+    max_rows: int | None = None,
+    meta: dict | None = None,
+    title: str | None = None,
+) -> dict:
+    """Predict ``split`` of the data module ``dm`` with a stage module and write ``out_dir`` (predictions,
+    ``metrics.json``, and with ``report`` ``table.md`` and the figures); returns the metrics payload.
+
+    ``samples`` > 1: Bayesian sampling (that many random crops per frame, dropout active when ``dropout``;
+    the crops follow the global seed). ``meta``: provenance added to :func:`module_meta`'s; ``title``: of
+    the report (default: the stage name), followed by the split and the sampling.
+    """
+    result = run_model(module, split_loader(dm, split), samples=samples, dropout=dropout, device=device,
+                       precision=precision, max_rows=max_rows, split=split)
+    train_xyz = None
+    if report and split != "train":
+        train_xyz = training_positions(dm)
+    info = module_meta(module, checkpoint, split)
+    info.update(meta or {})
+    info["bayesian"] = {"samples": result.samples, "dropout": dropout} if result.samples else {"samples": 0}
+    title = f"{title or module.stage_name} · {split}" + (
+        f" · Bayesian ({result.samples} samples)" if result.samples else "")
+    return write_outputs(result, out_dir, info, report=report, train_xyz=train_xyz, title=title)
+
+
 def evaluate_stage(
     module,
     dm,
@@ -647,14 +698,11 @@ def evaluate_stage(
     split: str = "test",
     report: bool | None = None,
     samples: int = 0,
-    dropout: bool = True,
 ) -> dict[str, dict[str, dict]]:
-    """The end-of-stage evaluation of ``reloc.train``: write ``out_dir``'s predictions and metrics, log
-    the medians, and return ``{head: {"all" | condition: summary}}``.
+    """The end-of-stage evaluation of ``reloc.train`` (:func:`evaluate_module`): write ``out_dir``'s
+    predictions and metrics, log the medians, and return ``{head: {"all" | condition: summary}}``.
 
-    ``samples`` > 1: Bayesian sampling (that many random crops per frame, dropout active when ``dropout``),
-    as ``python -m reloc.evaluate bayesian.samples=...``; the crops follow the global seed.
-
+    ``samples`` > 1: Bayesian sampling, as ``python -m reloc.evaluate bayesian.samples=...``.
     ``report``: also write ``table.md`` and the figures (as ``python -m reloc.evaluate`` does) and log the
     figures as images (:func:`log_figures`); ``None`` (default): when one of ``loggers`` shows images
     (``logger=tensorboard|wandb|many``).
@@ -664,17 +712,8 @@ def evaluate_stage(
     loggers = list(loggers or ())
     if report is None:
         report = bool(image_loggers(loggers))
-    result = run_model(module, split_loader(dm, split), samples=samples, dropout=dropout, device=device,
-                       precision=precision, split=split)
-    train_xyz = None
-    if report and split != "train":
-        from reloc.evaluate import training_positions
-
-        train_xyz = training_positions(dm)
-    meta = module_meta(module, checkpoint, split)
-    meta["bayesian"] = {"samples": result.samples, "dropout": dropout} if result.samples else {"samples": 0}
-    title = f"{module.stage_name} · {split}" + (f" · Bayesian ({result.samples} samples)" if result.samples else "")
-    metrics = write_outputs(result, out_dir, meta, report=report, train_xyz=train_xyz, title=title)
+    metrics = evaluate_module(module, dm, out_dir, checkpoint=checkpoint, device=device, precision=precision,
+                              split=split, report=report, samples=samples)
     if report:
         try:
             log_figures(loggers, out_dir, metrics["files"], step, split)

@@ -61,12 +61,12 @@ from typing import Any
 import hydra
 import numpy as np
 import torch
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from reloc.atomic import atomic_path, check_writable, write_json
 from reloc.checkpoints import CheckpointError
+from reloc.cli import errors_logged, task_overrides
 from reloc.data.transforms import resized_shape
 from reloc.encodings import CHANNELS
 from reloc.geometry import normalize_pose
@@ -473,20 +473,21 @@ def export_checkpoint(path: str | Path, out_dir: str | Path | None = None, short
     if short_side is None:
         short_side = module.hparams.get("short_side")
     if out_dir is None:
-        out_dir = path.parent / ("export" if path.stem == "final" else f"export-{path.stem}")
+        out_dir = default_export_dir(path)
     return export_module(module, out_dir, short_side=short_side, checkpoint=path, **kwargs)
+
+
+def default_export_dir(ckpt: Path) -> Path:
+    """``<checkpoint folder>/export`` for a ``final.ckpt``, ``export-<name>`` for another checkpoint."""
+    return ckpt.parent / ("export" if ckpt.stem == "final" else f"export-{ckpt.stem}")
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="export", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     from reloc.evaluate import find_checkpoint
 
-    try:
-        overrides = list(HydraConfig.get().overrides.task)
-    except ValueError:  # not started by Hydra's main
-        overrides = None
-    try:
-        ckpt, _ = find_checkpoint(cfg, overrides)
+    with errors_logged(log, CheckpointError, ExportError, FileNotFoundError, PermissionError, ValueError):
+        ckpt, _ = find_checkpoint(cfg, task_overrides())
         onnx_cfg = cfg.get("onnx") or {}
         frame_size = cfg.get("frame_size")
         payload = export_checkpoint(
@@ -496,11 +497,7 @@ def main(cfg: DictConfig) -> None:
             check=bool(cfg.get("check", True)), atol=float(cfg.get("atol", 1e-4)),
             frame_size=None if frame_size is None else list(OmegaConf.to_container(frame_size)),
         )
-    except (CheckpointError, ExportError, FileNotFoundError, PermissionError, ValueError) as e:
-        log.error("%s", e)
-        raise
-    out = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else \
-        ckpt.parent / ("export" if ckpt.stem == "final" else f"export-{ckpt.stem}")
+    out = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_export_dir(ckpt)
     diffs = (payload.get("check") or {}).get("network", {}).get("max_abs_diff", {})
     inputs = ", ".join(f"{s['name']} {tuple(s['shape'])}" for s in payload["inputs"])
     files = ", ".join([*payload["files"].values(), *(payload.get("pipeline") or {}).get("files", {}).values(), "export.json"])

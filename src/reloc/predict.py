@@ -72,13 +72,13 @@ import hydra
 import lightning as L
 import numpy as np
 import torch
-from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch.utils.data import DataLoader, Dataset
 
 from reloc.atomic import check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError
+from reloc.cli import errors_logged, task_overrides
 from reloc.data.io import (
     DataError,
     DataWarning,
@@ -458,15 +458,8 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
 
 @hydra.main(config_path=str(CONF_DIR), config_name="predict", version_base="1.3")
 def main(cfg: DictConfig) -> int:
-    try:
-        overrides = list(HydraConfig.get().overrides.task)
-    except ValueError:  # not started by Hydra's main
-        overrides = None
-    try:
-        payload = predict(cfg, overrides)
-    except (CheckpointError, DataError, FileNotFoundError, PermissionError, ValueError) as e:
-        log.error("%s", e)
-        raise
+    with errors_logged(log, CheckpointError, DataError, FileNotFoundError, PermissionError, ValueError):
+        payload = predict(cfg, task_overrides())
     return int(payload["frames"])
 
 

@@ -63,13 +63,13 @@ import torch
 import yaml
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.atomic import check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError
+from reloc.cli import errors_logged, task_overrides
 from reloc.paths import CONF_DIR
 from reloc.report.figures import cumulative_histogram, load_predictions
 from reloc.report.tables import (
@@ -547,41 +547,43 @@ def check_plans(plans: Sequence[RunPlan], retrain: bool) -> None:
             log.log(level, "run %s: training stage %s (%s)", plan.label, stage, plan.reasons[stage])
 
 
-def _evaluate_reused(plan: RunPlan, stage: str) -> dict:
-    """Evaluate a reused stage that has no test results (the end-of-stage evaluation of reloc.train)."""
+def _evaluate(plan: RunPlan, stage: str, out: Path, samples: int = 0) -> dict:
+    """The end-of-stage evaluation of reloc.train of the stage's ``final.ckpt`` into ``out``; with ``samples`` > 1
+    Bayesian, seeded with ``seed`` as ``python -m reloc.evaluate`` seeds it. Returns ``{head: {condition: ...}}``."""
+    import lightning as L
+
     from reloc.evaluate import load_module
     from reloc.evaluation import evaluate_stage, pick_device
 
+    ckpt = plan.stage_dir(stage) / "final.ckpt"
+    module = load_module(ckpt, plan.cfg)
+    dm = instantiate(plan.cfg.data, _recursive_=False)
+    if samples:
+        L.seed_everything(int(plan.cfg.get("seed", 0)), verbose=False)  # the random crops
+    return evaluate_stage(module, dm, out, checkpoint=ckpt, samples=samples,
+                          device=pick_device(plan.cfg.trainer.get("accelerator", "auto")),
+                          precision=plan.cfg.trainer.get("precision"))
+
+
+def _evaluate_reused(plan: RunPlan, stage: str) -> dict:
+    """Evaluate a reused stage that has no test results (the end-of-stage evaluation of reloc.train)."""
     d = plan.stage_dir(stage)
     log.info("run %s: stage %s has no test results: evaluating %s", plan.label, stage, d / "final.ckpt")
-    module = load_module(d / "final.ckpt", plan.cfg)
-    dm = instantiate(plan.cfg.data, _recursive_=False)
-    heads = evaluate_stage(module, dm, d / "eval-test", checkpoint=d / "final.ckpt",
-                           device=pick_device(plan.cfg.trainer.get("accelerator", "auto")),
-                           precision=plan.cfg.trainer.get("precision"))
+    heads = _evaluate(plan, stage, d / "eval-test")
     result = json.loads((d / "metrics.json").read_text())
     result["test"] = heads
     write_json(d / "metrics.json", result)
     return result
 
 
-def bayesian_dir(plan: RunPlan, stage: str, samples: int) -> Path:
-    """Where a Bayesian row's evaluation goes: ``eval-test-bayes<N>/``, as ``reloc.evaluate bayesian.samples=N``."""
-    return plan.stage_dir(stage) / f"eval-test-bayes{samples}"
-
-
 def _bayesian_results(plan: RunPlan, stage: str, samples: int) -> tuple[dict, Path]:
     """``({head: {condition: summary}}, metrics.json)`` of the stage's Bayesian evaluation with ``samples``
     crops per frame: reused when its ``metrics.json`` is newer than ``final.ckpt`` and records the same
     checkpoint and samples, computed otherwise (seeded with ``seed``, like ``python -m reloc.evaluate``)."""
-    import lightning as L
+    from reloc.evaluate import default_out_dir
 
-    from reloc.evaluate import load_module
-    from reloc.evaluation import evaluate_stage, pick_device
-
-    d = plan.stage_dir(stage)
-    ckpt = d / "final.ckpt"
-    out = bayesian_dir(plan, stage, samples)
+    ckpt = plan.stage_dir(stage) / "final.ckpt"
+    out = default_out_dir(ckpt, "test", samples)  # eval-test-bayes<N>/, where reloc.evaluate writes it
     metrics_file = out / "metrics.json"
     if metrics_file.is_file() and metrics_file.stat().st_mtime >= ckpt.stat().st_mtime:
         old = json.loads(metrics_file.read_text())
@@ -589,13 +591,7 @@ def _bayesian_results(plan: RunPlan, stage: str, samples: int) -> tuple[dict, Pa
             log.info("run %s: reusing the Bayesian evaluation %s", plan.label, out)
             return old["heads"], metrics_file
     log.info("run %s: Bayesian evaluation of stage %s, %d samples per frame -> %s", plan.label, stage, samples, out)
-    module = load_module(ckpt, plan.cfg)
-    dm = instantiate(plan.cfg.data, _recursive_=False)
-    L.seed_everything(int(plan.cfg.get("seed", 0)), verbose=False)  # the random crops
-    heads = evaluate_stage(module, dm, out, checkpoint=ckpt, samples=samples,
-                           device=pick_device(plan.cfg.trainer.get("accelerator", "auto")),
-                           precision=plan.cfg.trainer.get("precision"))
-    return heads, metrics_file
+    return _evaluate(plan, stage, out, samples), metrics_file
 
 
 def train_plan(plan: RunPlan) -> None:
@@ -830,15 +826,8 @@ def reproduce(cfg: DictConfig, overrides: Sequence[str]) -> dict:
 
 @hydra.main(config_path=str(CONF_DIR), config_name="reproduce", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        overrides = list(HydraConfig.get().overrides.task)
-    except ValueError:  # not started by Hydra's main
-        overrides = []
-    try:
-        reproduce(cfg, overrides)
-    except (ReproduceError, CheckpointError, FileNotFoundError, PermissionError, FloatingPointError) as e:
-        log.error("%s", e)
-        raise
+    with errors_logged(log, ReproduceError, CheckpointError, FileNotFoundError, PermissionError, FloatingPointError):
+        reproduce(cfg, task_overrides() or [])
 
 
 if __name__ == "__main__":
