@@ -145,8 +145,10 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     return module
 
 
-def default_out_dir(ckpt: Path, split: str, samples: int) -> Path:
-    name = f"eval-{split}"
+def default_out_dir(ckpt: Path, split: str, samples: int, prefix: str = "eval") -> Path:
+    """``<checkpoint folder>/<prefix>-<split>[-bayes<N>][-<checkpoint name unless final>]`` (``reloc.predict``:
+    prefix ``predict``, the input folder's name for the split)."""
+    name = f"{prefix}-{split}"
     if samples > 1:
         name += f"-bayes{samples}"
     if ckpt.stem != "final":

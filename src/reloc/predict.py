@@ -405,18 +405,9 @@ def write_predictions(out_dir: Path, frames: Sequence[InputFrame], result: dict[
 # ------------------------------------------------------------------------------------ CLI
 
 
-def default_out_dir(ckpt: Path, name: str, samples: int) -> Path:
-    out = f"predict-{name}"
-    if samples > 1:
-        out += f"-bayes{samples}"
-    if ckpt.stem != "final":
-        out += f"-{ckpt.stem}"
-    return ckpt.parent / out
-
-
 def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     """Relocalize the configured input; writes ``out_dir`` and returns the ``predict.json`` payload."""
-    from reloc.evaluate import find_checkpoint
+    from reloc.evaluate import default_out_dir, find_checkpoint
 
     t0 = time.perf_counter()
     bcfg = cfg.get("bayesian") or {}
@@ -441,7 +432,7 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
         frames, fmt = dataset_frames(cfg, split, reloc.needs_depth,
                                      f"the {reloc.stage!r} checkpoint {ckpt} (depth encoding {reloc.encoding!r})")
         name, where = split, f"split {split!r} of data={cfg.data.source}"
-    out_dir = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_out_dir(ckpt, name, samples)
+    out_dir = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_out_dir(ckpt, name, samples, prefix="predict")
     out_dir = check_writable(out_dir.resolve(), "set out_dir=... to a writable folder")
     L.seed_everything(int(cfg.get("seed", 0)), verbose=False)  # the random crops of Bayesian sampling
     log.info("predicting %d frames of %s (%s) with %s on %s", len(frames), where, fmt, reloc, device)
