@@ -9,6 +9,7 @@ defaults:
   - _self_
 
 sevenscenes_root: null  # Table III: the Microsoft 7-Scenes folder holding chess/ fire/ heads/ office/ pumpkin/ redkitchen/ stairs/
+baseline: null          # the tables train their own PoseNet runs (runs: below), no extra baseline per dual-stream run
 retrain: false          # a finished run whose recorded config.yaml differs: false stops naming the keys, true retrains it
 
 # The runs the tables draw from, defined once and shared (Tables II and IV use the same posenet_rgb and

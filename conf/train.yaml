@@ -7,7 +7,7 @@ defaults:
   - model: dual_stream
   - loss: euclidean
   - optimizer: adam
-  - scheduler: step
+  - scheduler: cosine
   - trainer: default
   - logger: csv
   - callbacks: default
@@ -17,8 +17,27 @@ defaults:
 
 name: default        # experiment name; its stages write to ${paths.output_root}/${name}/<stage>/
 seed: 0              # global seed (Python, NumPy, torch, DataLoader workers)
-crop: 112            # square crop taken on the device from the cached images (paper: 224 of 256-short-side)
+crop: [96, 128]      # crop (h, w) taken on the device from the cached images: 86% of a 112x149 frame's height and
+                     # width, so a random window turns the view by a few degrees only (paper: 224x224 of 256-short-side)
+# Position outputs standardised by the training set's per-axis mean/std (undone inside the network, so every
+# output is in metres) and quaternion biases started at the mean training orientation (reloc.models.heads)
+standardize_targets: true
+# Colour-only photometric augmentation in training (Kornia, on the device, after the crop; null: off):
+# exposure gain·x^gamma with probability p, saturation, sensor noise, motion blur
+augment:
+  p: 0.8
+  gain: [0.25, 1.3]
+  gamma: [0.7, 1.5]
+  saturation: 0.2
+  noise_std: 0.03
+  noise_p: 0.5
+  blur_p: 0.2
+  blur_kernel: 7
 fail_on_nonfinite: true  # NaN/Inf loss: true stops naming the step and batch; false skips the batch and counts it
+# After a dual-stream run that ends with stage three: train this PoseNet (a conf/model name) on the same
+# backbone for the steps of stages one + three, into <exp_dir>/baseline-<model>/, and print it beside the
+# dual-stream rows (null: no baseline)
+baseline: posenet_rgb
 evaluate_at_end: true    # evaluate each stage on the test split (per condition) when it finishes
 
 # Iteration budgets and learning-rate factors of each stage (the CPU default; experiment=paper sets the paper's)

@@ -5,6 +5,8 @@ defaults:
   - train
   - _self_
 
+baseline: null   # no same-budget PoseNet RGB after each dual-stream job
+
 sweep:
   name: fusion
 

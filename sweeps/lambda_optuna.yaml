@@ -7,6 +7,8 @@ defaults:
   - override hydra/sweeper: optuna
   - _self_
 
+baseline: null   # no same-budget PoseNet RGB after each dual-stream job
+
 sweep:
   name: lambda_optuna
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from fakedata import write_seven_scenes, write_depth_png, fake_depth
+from fakedata import write_seven_scenes, write_depth_png, write_tum, fake_depth
 from reloc.data.cache import CachedFrames, resized_shape
 from reloc.data.datamodule import RelocDataModule
 from reloc.data.readers import SevenScenes
@@ -97,3 +97,58 @@ def test_datamodule_uses_val_split_when_present(tmp_path):
 def test_datamodule_requires_root(tmp_path):
     with pytest.raises(ValueError, match="data.root is required"):
         RelocDataModule(source="7scenes").scene_root
+
+
+# ------------------------------------------------------------------------- TUM: time blocks
+
+
+def _tum_dm(root, tmp_path, **kw):
+    return RelocDataModule(source="tum", root=str(root), short_side=None, batch_size=4,
+                           cache_dir=str(tmp_path / "cache"), **kw)
+
+
+def test_datamodule_tum_time_blocks_disjoint(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from reloc.paths import CONF_DIR
+
+    root = write_tum(tmp_path / "data", n=50)
+    # data=tum_blocks as reloc.train builds it, with 5-frame blocks (the default 20 needs >= 61 frames)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(overrides=["+data=tum_blocks", f"data.root={root}", "data.reader_kwargs.time_blocks.size=5",
+                                 "data.reader_kwargs.time_blocks.gap=1", "data.short_side=null",
+                                 f"data.cache_dir={tmp_path / 'cache'}"])
+    dm = instantiate(cfg.data, _recursive_=False)
+    dm.setup("fit")
+    dm.setup("test")
+    paths = {s: [f.color_path for f in dm.dataset(s).frames] for s in ("train", "val", "test")}
+    assert len(paths["train"]) == 36 and len(paths["test"]) == 10
+    assert not set(paths["train"]) & set(paths["test"])
+    assert paths["val"] == paths["test"]  # val_split: auto → the held-out blocks
+    assert {f.extra["time_block"] for f in dm.dataset("test").frames} == {3, 7}
+    batch = next(iter(dm.test_dataloader()))
+    assert batch["color"].shape == (10, 3, 48, 64) and set(batch["sequence"]) == {root.name}
+    # val_split names another split of the same folder
+    dm = _tum_dm(root, tmp_path, val_split="all", reader_kwargs={"time_blocks": {"size": 5, "period": 4, "gap": 1}})
+    assert len(dm.dataset("val")) == 50
+
+
+def test_datamodule_tum_needs_test_root_or_time_blocks(tmp_path):
+    a = write_tum(tmp_path / "a", n=3)
+    b = write_tum(tmp_path / "b", name="rgbd_dataset_freiburg1_desk", n=2)
+    dm = _tum_dm(a, tmp_path, reader_kwargs={"max_dt": 0.02})
+    with pytest.raises(ValueError, match=r"data\.test_root.*data\.reader_kwargs\.time_blocks"):
+        dm.setup("fit")
+    assert dm.datasets == {}  # the error comes before any frame is decoded
+    with pytest.raises(ValueError, match=r"test split needs data\.test_root"):
+        dm.dataset("test")
+    assert len(dm.dataset("train")) == 3
+    # separate sequence folders: each read whole, as before
+    dm = _tum_dm(a, tmp_path, test_root=str(b))
+    dm.setup("fit")
+    assert len(dm.dataset("train")) == 3 and len(dm.dataset("val")) == 2 and len(dm.dataset("test")) == 2
+    # time_blocks splits data.root; a separate test folder as well is an error
+    dm = _tum_dm(a, tmp_path, test_root=str(b), reader_kwargs={"time_blocks": {"size": 1, "period": 2, "gap": 0}})
+    with pytest.raises(ValueError, match=r"data\.test_root.*cannot be combined.*time_blocks"):
+        dm.dataset("train")

@@ -37,7 +37,7 @@ def make_checkpoint(path: Path, stage: str, model: str, encoding: str = "mnd", b
                     crop: int = CROP, short_side: int | None = SHORT, seed: int = 0) -> Path:
     """A reloc checkpoint of an untrained ``stage`` module, its pose layers scaled up so the poses vary."""
     torch.manual_seed(seed)
-    mcfg = {**conf("model", model), "backbone": backbone}
+    mcfg = {**conf("model", model), "backbone": backbone, "pretrained": None}
     if model == "dual_stream":
         mcfg["fusion_dim"] = 512 if backbone == "tiny" else 4096
     module = STAGES[stage](model=mcfg, encoding=conf("encoding", encoding), loss=conf("loss", "euclidean"),
@@ -196,23 +196,24 @@ def test_pipeline_export_matches_the_relocalizer(ckpts, tmp_path):
 
 
 @pytest.mark.slow
-def test_real_googlenet_dual_stream_export(tmp_path):
-    """The paper's network (two GoogLeNets, fusion 4096) at the CPU default crop, both formats, checked."""
+def test_real_default_dual_stream_export(tmp_path):
+    """The CPU default's network (two ImageNet EfficientNet-Lite0 streams, fusion 4096) at its crop, both
+    formats, checked (the TensorFlow-style padding of its stride-2 convolutions must trace)."""
     torch.manual_seed(0)
-    mcfg = {**conf("model", "dual_stream"), "backbone": "googlenet"}
+    mcfg = conf("model", "dual_stream")
     module = STAGES["finetune_all"](model=mcfg, encoding=conf("encoding", "mnd"), loss=conf("loss", "euclidean"),
-                                    crop=112, short_side=128)
+                                    crop=[96, 128], short_side=112)
     formats = ["torchscript", "onnx"]
     try:
         import onnxruntime  # noqa: F401
     except ImportError:
         formats = ["torchscript"]
     t0 = time.perf_counter()
-    info = export_module(module, tmp_path / "out", short_side=128, formats=formats, exporter="legacy")
+    info = export_module(module, tmp_path / "out", short_side=112, formats=formats, exporter="legacy")
     diffs = info["check"]["network"]["max_abs_diff"]
     assert set(diffs) == set(formats) and max(diffs.values()) <= 1e-4
-    assert info["backbone"] == "googlenet" and info["inputs"][0]["shape"] == ["batch", 3, 112, 112]
-    print(f"googlenet dual-stream export + check: {time.perf_counter() - t0:.1f}s")
+    assert info["backbone"] == "efficientnet_lite0" and info["inputs"][0]["shape"] == ["batch", 3, 96, 128]
+    print(f"efficientnet_lite0 dual-stream export + check: {time.perf_counter() - t0:.1f}s")
 
 
 # --------------------------------------------------------------------------------------- bad input, CLI

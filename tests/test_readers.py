@@ -41,6 +41,7 @@ from reloc.data.schema import SAMPLE_KEYS
 from reloc.geometry import matrix_to_pose, pose_errors, pose_to_matrix
 
 REAL_7SCENES = Path("/work/shared/data/7scenes-redkitchen-frames-150-199")
+REAL_TUM = Path("/work/shared/data/rgbd_dataset_freiburg1_rpy")
 
 
 def _expected_pose(pose_file: Path) -> np.ndarray:
@@ -485,6 +486,111 @@ def test_tum_split_and_concat(tmp_path, no_warnings):
     assert set(both[4]) == set(SAMPLE_KEYS)
 
 
+
+# 50 frames, blocks of 5 (block b = frames 5b .. 5b+4), period 4: blocks 3 and 7 are held out; gap 1
+# drops the last frame before and the first frame after each held-out block from training
+BLOCKS_5_4_1 = {"size": 5, "period": 4, "gap": 1}
+TRAIN_5_4_1 = (
+    [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]  # blocks 0-2, less 14 (before block 3)
+    + [21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33]  # blocks 4-6, less 20 (after 3) and 34 (before 7)
+    + [41, 42, 43, 44, 45, 46, 47, 48, 49]  # blocks 8-9, less 40 (after block 7)
+)
+TEST_5_4_1 = [15, 16, 17, 18, 19, 35, 36, 37, 38, 39]  # blocks 3 and 7
+
+
+@pytest.fixture(scope="module")
+def tum50(tmp_path_factory):
+    return write_tum(tmp_path_factory.mktemp("tum50"), n=50)
+
+
+def _frames(ds) -> list[int]:
+    """Positions of ``ds``'s frames in the sequence's 30 Hz timeline."""
+    t0 = tum_default_times(1)[0][0]
+    return [int(round((f.extra["timestamp"] - t0) * 30)) for f in ds.frames]
+
+
+def test_tum_time_blocks_membership(tum50, no_warnings):
+    train = TUMRGBD(tum50, split="train", time_blocks=BLOCKS_5_4_1)
+    test = TUMRGBD(tum50, split="test", time_blocks=BLOCKS_5_4_1)
+    val = TUMRGBD(tum50, split="val", time_blocks=BLOCKS_5_4_1)
+    every = TUMRGBD(tum50, split="all", time_blocks=BLOCKS_5_4_1)
+    assert _frames(train) == TRAIN_5_4_1 and _frames(test) == TEST_5_4_1
+    assert [f.extra["frame"] for f in train.frames] == TRAIN_5_4_1
+    assert [f.extra["time_block"] for f in test.frames] == [3] * 5 + [7] * 5
+    assert _frames(val) == TEST_5_4_1  # val = test (a development split)
+    assert _frames(every) == list(range(50))
+    assert not set(TRAIN_5_4_1) & set(TEST_5_4_1)
+    gap = {14, 20, 34, 40}
+    assert set(TRAIN_5_4_1) | set(TEST_5_4_1) | gap == set(range(50)) and not gap & set(_frames(train))
+    # no training frame is a time neighbour of a test frame
+    assert not {i + d for i in TEST_5_4_1 for d in (-1, 1)} & set(TRAIN_5_4_1)
+    assert train.time_blocks == BLOCKS_5_4_1 and train.split == "train"
+    assert {f.sequence for f in train.frames} == {f.sequence for f in test.frames} == {tum50.name}
+    assert set(test[0]) == set(SAMPLE_KEYS)
+    # gap 0: the training split is every frame outside the held-out blocks
+    no_gap = TUMRGBD(tum50, split="train", time_blocks={"size": 5, "period": 4, "gap": 0})
+    assert _frames(no_gap) == [i for i in range(50) if i // 5 not in (3, 7)]
+    # without time_blocks every split is the whole folder, as before
+    plain = TUMRGBD(tum50, split="test")
+    assert plain.time_blocks is None and _frames(plain) == list(range(50))
+    assert "frame" not in plain.frames[0].extra
+
+
+def test_tum_time_blocks_defaults_and_short_last_block(tum50, no_warnings):
+    # defaults size 20, period 4, gap 2: blocks 0-19, 20-39, 40-49 (short); none held out → test empty
+    ds = TUMRGBD(tum50, split="train", time_blocks={})
+    assert ds.time_blocks == {"size": 20, "period": 4, "gap": 2} and len(ds) == 50
+    # size 7, period 2: even blocks 0-6, 14-20, 28-34, 42-48 train; odd blocks 7-13, 21-27, 35-41 and
+    # the short last block 7 (frame 49 alone) held out
+    ds = TUMRGBD(tum50, split="test", time_blocks={"size": 7, "period": 2, "gap": 3})
+    assert _frames(ds) == [*range(7, 14), *range(21, 28), *range(35, 42), 49]
+    # gap 3: block 0 loses 4-6; blocks 2, 4, 6 (between two held-out blocks) lose 3 at each end and keep
+    # only their middle frame
+    ds = TUMRGBD(tum50, split="train", time_blocks={"size": 7, "period": 2, "gap": 3})
+    assert _frames(ds) == [0, 1, 2, 3, 17, 31, 45]
+
+
+def test_tum_time_blocks_counts_associated_frames(tmp_path, no_warnings):
+    # blocks are cut over the associated frames: a colour frame without ground truth does not count
+    rgb, depth, gt = tum_default_times(12)
+    gt = gt[np.abs(gt - rgb[1]) > 0.025]
+    root = write_tum(tmp_path, rgb_times=rgb, depth_times=depth, gt_times=gt)
+    with pytest.warns(DataWarning, match="1 without ground truth"):
+        ds = TUMRGBD(root, split="test", time_blocks={"size": 3, "period": 2, "gap": 0})
+    # associated frames 0, 2, 3, ..., 11 → blocks [0 2 3] [4 5 6] [7 8 9] [10 11]; held out: 1 and 3
+    assert _frames(ds) == [4, 5, 6, 10, 11]
+
+
+@pytest.mark.parametrize(
+    "blocks,match",
+    [
+        ({"size": 0}, r"time_blocks\.size.*>= 1.*got 0"),
+        ({"period": 1}, r"time_blocks\.period.*>= 2.*got 1"),
+        ({"gap": -1}, r"time_blocks\.gap.*>= 0.*got -1"),
+        ({"size": 4, "gap": 2}, r"time_blocks\.gap.*2\*gap < size.*got 2"),
+        ({"size": 20.5}, r"time_blocks\.size.*integer.*20\.5"),
+        ({"period": True}, r"time_blocks\.period.*integer.*True"),
+        ({"sise": 10}, r"time_blocks\.sise.*unknown key.*10.*size, period, gap"),
+        ([20, 4, 2], r"time_blocks must be a mapping.*\[20, 4, 2\]"),
+    ],
+)
+def test_tum_time_blocks_bad_values(tum50, blocks, match):
+    with pytest.raises(ValueError, match=match):
+        TUMRGBD(tum50, split="train", time_blocks=blocks)
+
+
+def test_tum_time_blocks_empty_split(tum50, no_warnings):
+    # 50 frames in blocks of 20: blocks 0, 1, 2 — none has b % 4 == 3
+    with pytest.raises(DataError, match=r"tum50.*rgbd_dataset_freiburg1_xyz: split 'test' is empty under "
+                                        r"time_blocks=\{'size': 20, 'period': 4, 'gap': 2\}"):
+        TUMRGBD(tum50, split="test", time_blocks={"size": 20})
+    with pytest.raises(DataError, match="split 'val' is empty"):
+        TUMRGBD(tum50, split="val", time_blocks={"size": 20})
+    assert len(TUMRGBD(tum50, split="all", time_blocks={"size": 20})) == 50
+    # build_dataset passes time_blocks through, per folder of a list
+    both = build_dataset("tum", [tum50, tum50], "test", time_blocks=BLOCKS_5_4_1)
+    assert len(both) == 20
+
 # --------------------------------------------------------------------------------- PoseNet
 
 
@@ -565,6 +671,19 @@ def test_concat_has_depth(tmp_path):
 
 
 # ------------------------------------------------------------------------------- real data
+
+
+@pytest.mark.skipif(not REAL_TUM.is_dir(), reason="real TUM RGB-D sequence not available")
+def test_real_tum_time_blocks():
+    # 347 colour frames, one without ground truth within 20 ms: 346 associated frames = 17 blocks of 20
+    # and one of 6; blocks 3, 7, 11, 15 held out (80 frames); 16 gap frames
+    with pytest.warns(DataWarning, match="1 without ground truth"):
+        train = TUMRGBD(REAL_TUM, split="train", time_blocks={"size": 20, "period": 4, "gap": 2})
+    with pytest.warns(DataWarning):
+        test = TUMRGBD(REAL_TUM, split="test", time_blocks={"size": 20, "period": 4, "gap": 2})
+    assert len(train) == 250 and len(test) == 80
+    assert not {f.color_path for f in train.frames} & {f.color_path for f in test.frames}
+    np.testing.assert_allclose(train.frames[0].K, [[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
 
 
 @pytest.mark.skipif(not REAL_7SCENES.is_dir(), reason="real 7-Scenes frames not available")

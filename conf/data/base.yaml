@@ -8,7 +8,7 @@ reader_kwargs: {}     # extra reader arguments (intrinsics=..., max_dt=... for T
 train_split: train
 val_split: auto       # auto: ValSplit.txt when present, else the test split
 test_split: test
-short_side: 128       # images are decoded and resized once to this shorter side (paper: 256)
+short_side: 112       # images are decoded and resized once to this shorter side (paper: 256)
 batch_size: 24        # training batch (the CPU default; experiment=paper: 32)
 eval_batch_size: 64
 num_workers: 0        # DataLoader workers (the cache makes loading cheap; 0 is fastest on 2 cores)

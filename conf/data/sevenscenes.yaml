@@ -4,4 +4,4 @@ defaults:
   - _self_
 source: 7scenes
 root: ???             # e.g. /data/7scenes/chess
-short_side: 256
+short_side: 112       # the CPU default, as the rendered benchmark (640x480 -> 149x112, crop 96x128); paper: 256

@@ -6,9 +6,12 @@
 # state-dict file, or to imagenet when torchvision's GoogLeNet weights are in the torch hub cache.
 defaults:
   - override /optimizer: sgd
+  - override /scheduler: step
   - override /trainer: gpu
 name: paper
 crop: 224
+augment: null        # the paper's augmentation is the random crop alone
+baseline: null
 data:
   short_side: 256
   batch_size: 32
@@ -17,6 +20,10 @@ data:
 model:
   backbone: googlenet
   pretrained: imagenet
+loss:                 # the paper's λ (Second Floor values)
+  color: {beta: 250.0}
+  depth: {beta: 300.0}
+  fused: {beta: 250.0}
 optimizer:
   lr: 1.0e-5          # the paper's base learning rate (with pretrained weights)
 scheduler:

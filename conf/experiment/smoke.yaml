@@ -2,9 +2,11 @@
 # Checks an install end to end in well under a minute on a CPU: all three stages with a tiny network
 # on tiny images. Runs on a small rendered benchmark, or on any 7-Scenes-layout folder: data.root=...
 name: smoke
+baseline: null               # no PoseNet baseline after the dual-stream stages (train one with model=posenet_rgb)
 crop: 48
 model:
   backbone: tiny
+  pretrained: null
   fusion_dim: 512
 data:
   short_side: 56

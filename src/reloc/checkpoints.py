@@ -49,6 +49,10 @@ def check_compatible(ckpt: dict, path, model_cfg: dict, inputs: dict, allow_fusi
         )
 
 
+#: the fusion head's pose prior (reloc.models.heads.set_pose_prior), kept from a stage-one checkpoint
+_FUSION_PRIOR = ("fusion.pose.xyz_mean", "fusion.pose.xyz_scale", "fusion.pose.wpqr.bias")
+
+
 def load_weights(module, path: str | Path, from_stages: tuple[str, ...]) -> dict:
     """Load a previous stage's weights into ``module`` (a stage LightningModule), after checking them.
 
@@ -64,8 +68,8 @@ def load_weights(module, path: str | Path, from_stages: tuple[str, ...]) -> dict
     trained_fusion = meta["stage"] != "separate"
     check_compatible(ckpt, path, module.hparams.model, module.inputs, allow_fusion_change=not trained_fusion)
     state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
-    if not trained_fusion:
-        state = {k: v for k, v in state.items() if not k.startswith("fusion.")}
+    if not trained_fusion:  # only the fusion regressor's pose prior (set before stage one; any fusion point)
+        state = {k: v for k, v in state.items() if not k.startswith("fusion.") or k in _FUSION_PRIOR}
     missing, unexpected = module.model.load_state_dict(state, strict=False)
     missing = [k for k in missing if trained_fusion or not k.startswith("fusion.")]
     if missing or unexpected:

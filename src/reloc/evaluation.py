@@ -643,8 +643,8 @@ def training_positions(dm) -> np.ndarray | None:
         else:  # the reader alone: its poses, without decoding and caching the images
             from reloc.data.readers import build_dataset
 
-            split = "all" if dm.reader_kind == "tum" else dm.splits["train"]
-            frames = build_dataset(dm.reader_kind, dm.scene_root, split, **dm.reader_kwargs).frames
+            root, split = dm.root_and_split("train")
+            frames = build_dataset(dm.reader_kind, root, split, **dm.reader_kwargs).frames
         return np.stack([np.asarray(f.pose[:3], dtype=np.float64) for f in frames]) if frames else None
     except Exception as e:  # only a figure's dashed line depends on it
         log.warning("no training trajectory for the figure: %s: %s", type(e).__name__, e)

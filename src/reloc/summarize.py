@@ -85,6 +85,8 @@ class Job:
     metrics: dict[str, float] = field(default_factory=dict)  # val/... and test/<head>/<condition>/median_*
     duration_s: float | None = None
     notes: list[str] = field(default_factory=list)
+    #: ``--config-dir D --config-name N`` when the job's primary config is not conf/train.yaml (a sweeps/ file)
+    config_args: list[str] = field(default_factory=list)
 
     @property
     def params(self) -> dict[str, str]:
@@ -97,7 +99,8 @@ class Job:
 
     def command(self) -> str:
         """The ``python -m reloc.train`` command line with this job's overrides."""
-        return " ".join(["python -m reloc.train", *(shlex.quote(o) for o in self.overrides)])
+        return " ".join(["python -m reloc.train", *map(shlex.quote, self.config_args),
+                         *(shlex.quote(o) for o in self.overrides)])
 
 
 @dataclass
@@ -216,6 +219,19 @@ def _stage_metrics(data: Any, notes: list[str], name: str) -> dict[str, float]:
     return out
 
 
+def _config_args(hydra_cfg) -> list[str]:
+    """``--config-dir``/``--config-name`` of a job whose primary config was another than ``train``."""
+    try:
+        name = hydra_cfg["hydra"]["job"]["config_name"]
+        sources = hydra_cfg["hydra"]["runtime"]["config_sources"]
+    except (TypeError, KeyError):
+        return []
+    if not name or name == "train":
+        return []
+    extra = [s["path"] for s in sources if isinstance(s, dict) and s.get("provider") == "command-line"]
+    return (["--config-dir", str(extra[0])] if extra else []) + ["--config-name", str(name)]
+
+
 def load_job(folder: str | Path, objective: Objective | None = None) -> Job:
     """Read one job folder; never raises on missing or damaged files (they become notes)."""
     folder = Path(folder)
@@ -225,6 +241,8 @@ def load_job(folder: str | Path, objective: Objective | None = None) -> Job:
         job.overrides = [str(o) for o in overrides]
     elif overrides is not None:
         job.notes.append("overrides.yaml is not a list")
+    if (folder / ".hydra" / "hydra.yaml").is_file():
+        job.config_args = _config_args(_read_yaml(folder / ".hydra" / "hydra.yaml", job.notes))
     status = read_status(folder)
     if status is None:
         job.status = "running"

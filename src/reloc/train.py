@@ -23,6 +23,7 @@ and writes ``status.json`` there; failed jobs are recorded and tolerated up to `
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import shutil
@@ -32,13 +33,14 @@ from typing import Any
 
 import hydra
 import lightning as L
+import numpy as np
 import torch
 from hydra.utils import instantiate
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher, _SubprocessScriptLauncher
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import DataLoader, TensorDataset
 
 from reloc.atomic import atomic_path, check_writable, write_json, write_text
@@ -142,6 +144,7 @@ class Runner:
             lr_scale=cfg.stages[name].lr_scale,
             fail_on_nonfinite=cfg.fail_on_nonfinite,
             short_side=cfg.data.get("short_side"),
+            augment=cfg.get("augment"),
             **extra,
         )
 
@@ -262,6 +265,9 @@ class Runner:
         if init is not None:
             meta = load_weights(module, init, from_stages=(PREVIOUS[name],))
             log.info("stage %s: starting from %s (a %s checkpoint)", name, init, meta["stage"])
+        elif cfg.get("standardize_targets", False):
+            poses = np.stack([np.asarray(f.pose, dtype=np.float64) for f in self.dm.dataset("train").frames])
+            module.set_pose_prior(torch.from_numpy(poses))
         stage_dir.mkdir(parents=True, exist_ok=True)
         resume = stage_dir / "last.ckpt"
         resume = resume if resume.is_file() and not final.is_file() else None
@@ -317,7 +323,36 @@ class Runner:
         else:
             init_from = self.cfg.stage.get("init_from", "auto") if self.cfg.get("stage") is not None else "auto"
             self.run_stage(name, requested=True, init_from=init_from)
+        if name in ("all", "finetune_all") and self.cfg.get("baseline"):
+            self.results["baseline"] = self.run_baseline(self.cfg.baseline)
         return self.results
+
+    def baseline_config(self, model: str) -> DictConfig:
+        """This run's config with ``model`` (a ``conf/model`` name, e.g. ``posenet_rgb``) on the same backbone,
+        weights and dropout, trained by ``+stage=single`` for as many steps on images as the dual-stream network
+        had (stages one and three) into ``<exp_dir>/baseline-<model>/``."""
+        path = CONF_DIR / "model" / f"{model}.yaml"
+        if not path.is_file():
+            raise ValueError(f"baseline={model}: no such model config {path}; use a conf/model name such as posenet_rgb")
+        cfg = copy.deepcopy(self.cfg)
+        with open_dict(cfg):
+            cfg.model = OmegaConf.merge(OmegaConf.load(path), {k: self.cfg.model[k] for k in ("backbone", "pretrained", "dropout")})
+            if cfg.model.name != "posenet":
+                raise ValueError(f"baseline={model}: a baseline is a PoseNet (conf/model/posenet_*.yaml), got {cfg.model.name}")
+            st = self.cfg.stages
+            cfg.stages.single.max_steps = int(st.separate.max_steps + st.finetune_all.max_steps)
+            cfg.stages.single.val_every = int(cfg.stages.single.max_steps)
+            cfg.paths.exp_dir = str(self.exp_dir / f"baseline-{model}")
+            cfg.stage = {"name": "single"}
+        return cfg
+
+    def run_baseline(self, model: str) -> dict:
+        cfg = self.baseline_config(str(model))
+        log.info("baseline: %s on the same backbone for %d steps (stages one + three) in %s", model,
+                 cfg.stages.single.max_steps, cfg.paths.exp_dir)
+        runner = Runner(cfg)
+        runner.dm = self.dm  # the same data (and cache)
+        return runner.run_stage("single")
 
 
 def results_table(results: dict[str, dict]) -> str:
@@ -331,6 +366,8 @@ def results_table(results: dict[str, dict]) -> str:
             rows.append((label, results[s]["test"]["fused"]))
     if "single" in results and "test" in results["single"]:
         rows.append(("PoseNet", results["single"]["test"]["pose"]))
+    if "baseline" in results and "test" in results["baseline"]:
+        rows.append(("PoseNet RGB, same budget", results["baseline"]["test"]["pose"]))
     if not rows:
         return "(no test results)"
     conds = ["all"] + [c for c in rows[0][1] if c != "all"]

@@ -10,8 +10,13 @@ Splits (documented choice):
 - ``test``: the test split, all conditions; each sample carries its ``condition`` so metrics are
   reported per condition.
 
-TUM RGB-D sequences are one split each: give ``root`` (train) and ``test_root`` (and optionally
-``val_root``) as separate sequence folders.
+TUM RGB-D sequences have no split files. Either give ``root`` (train) and ``test_root`` (and
+optionally ``val_root``) as separate sequence folders, each read whole; or give one ``root`` and
+``reader_kwargs.time_blocks`` (``conf/data/tum_blocks.yaml``) to split that recording by time
+(:class:`~reloc.data.readers.TUMRGBD`): ``train`` and ``test`` are the reader's time-block
+splits of ``root``, and ``val`` is ``test`` (``val_split: auto``; set ``val_split`` to name
+another). time_blocks with ``test_root`` or ``val_root`` is an error, and so is a TUM setting with
+neither ``test_root`` nor time_blocks (which would test on the training frames).
 
 With ``source: rendered`` the benchmark of ``synth`` is rendered on first use into ``render_dir``
 (default ``$RELOC_CACHE/rendered``); giving ``root`` instead reads that folder (any 7-Scenes-layout
@@ -105,16 +110,40 @@ class RelocDataModule(L.LightningDataModule):
             return "val" if self.reader_kind == "7scenes" and (Path(root) / "ValSplit.txt").is_file() else "test"
         return split
 
+    @property
+    def tum_time_blocks(self) -> bool:
+        """Whether this is one TUM sequence split by time (``reader_kwargs.time_blocks`` given)."""
+        return self.reader_kind == "tum" and self.reader_kwargs.get("time_blocks") is not None
+
+    def root_and_split(self, stage: str) -> tuple[Path, str]:
+        """The folder and reader split of ``stage`` (TUM: see the module docstring)."""
+        if self.tum_time_blocks:
+            if self.test_root or self.val_root:
+                given = "data.test_root" if self.test_root else "data.val_root"
+                raise ValueError(
+                    f"data.reader_kwargs.time_blocks splits the one TUM sequence data.root by time; {given} "
+                    f"(a separate sequence folder) cannot be combined with it: set {given}=null or drop "
+                    "data.reader_kwargs.time_blocks"
+                )
+            return self.scene_root, self._split_name(stage)
+        own_root = self.test_root or (stage == "val" and self.val_root)
+        if self.reader_kind == "tum" and stage != "train" and not own_root:
+            raise ValueError(
+                f"data.source=tum: the {stage} split needs data.test_root (a separate TUM sequence folder) or "
+                "data.reader_kwargs.time_blocks (a time-block split of data.root, e.g. data=tum_blocks); "
+                f"without either the {stage} frames would be the training frames"
+            )
+        root = {"train": self.scene_root, "val": self.val_root or self.test_root, "test": self.test_root}[stage]
+        root = Path(root) if root else self.scene_root
+        split = "all" if self.reader_kind == "tum" else self._split_name(stage)
+        return root, split
+
     def dataset(self, stage: str):
         """The (cached) dataset of ``stage`` in ``train``, ``val``, ``test``."""
         if stage not in self.datasets:
             from reloc.data.readers import build_dataset
 
-            root = {"train": self.scene_root, "val": self.val_root or self.test_root, "test": self.test_root}[stage]
-            root = Path(root) if root else self.scene_root
-            split = self._split_name(stage)
-            if self.reader_kind == "tum":
-                split = "all"
+            root, split = self.root_and_split(stage)
             ds = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
             if len(ds) == 0:
                 raise ValueError(f"{root}: split {split!r} of the {self.reader_kind} reader has no frames")
@@ -130,7 +159,11 @@ class RelocDataModule(L.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
-        for s in wanted.get(stage, ("train", "val", "test")):
+        stages = wanted.get(stage, ("train", "val", "test"))
+        for s in stages:  # configuration errors first, before any frame is decoded
+            if s not in self.datasets:
+                self.root_and_split(s)
+        for s in stages:
             self.dataset(s)
 
     # -- loaders ----------------------------------------------------------------------------

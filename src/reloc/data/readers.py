@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +51,9 @@ __all__ = [
     "SizeCheck",
     "SevenScenes",
     "TUMRGBD",
+    "TUM_TIME_BLOCKS",
+    "resolve_time_blocks",
+    "time_block_splits",
     "PoseNetText",
     "concat_datasets",
     "build_dataset",
@@ -454,6 +457,78 @@ def associate_nearest(a: np.ndarray, b: np.ndarray, max_dt: float) -> np.ndarray
     return np.where(dist <= max_dt, order[best], -1)
 
 
+#: defaults of :class:`TUMRGBD`'s ``time_blocks`` split (frames per block, held-out period, gap frames)
+TUM_TIME_BLOCKS = {"size": 20, "period": 4, "gap": 2}
+
+
+def resolve_time_blocks(time_blocks) -> dict[str, int] | None:
+    """Validate :class:`TUMRGBD`'s ``time_blocks`` (``None`` or a mapping ``{size, period, gap}``).
+
+    Missing keys take :data:`TUM_TIME_BLOCKS`; returns the resolved plain ``dict`` (or ``None``).
+    Raises ``ValueError`` naming ``time_blocks.<key>`` and the value for an unknown key, a value
+    that is not an integer, ``size < 1``, ``period < 2``, ``gap < 0`` or ``2 * gap >= size``.
+    """
+    if time_blocks is None:
+        return None
+    if not isinstance(time_blocks, Mapping):
+        raise ValueError(
+            f"time_blocks must be a mapping {{size: N, period: P, gap: G}} or null, got {time_blocks!r}"
+        )
+    unknown = [str(k) for k in time_blocks if k not in TUM_TIME_BLOCKS]
+    if unknown:
+        raise ValueError(
+            f"time_blocks.{unknown[0]}: unknown key (value {time_blocks[unknown[0]]!r}); "
+            f"valid keys: {', '.join(TUM_TIME_BLOCKS)}"
+        )
+    out = dict(TUM_TIME_BLOCKS)
+    for key in TUM_TIME_BLOCKS:
+        if key not in time_blocks:
+            continue
+        v = time_blocks[key]
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise ValueError(f"time_blocks.{key} must be an integer, got {v!r}")
+        out[key] = int(v)
+    size, period, gap = out["size"], out["period"], out["gap"]
+    if size < 1:
+        raise ValueError(f"time_blocks.size must be >= 1 (frames per block), got {size}")
+    if period < 2:
+        raise ValueError(f"time_blocks.period must be >= 2 (every period-th block is held out), got {period}")
+    if gap < 0:
+        raise ValueError(f"time_blocks.gap must be >= 0, got {gap}")
+    if 2 * gap >= size:
+        raise ValueError(
+            f"time_blocks.gap must be less than half of time_blocks.size={size} (2*gap < size, so a "
+            f"training block between two held-out blocks keeps a frame), got {gap}"
+        )
+    return out
+
+
+def time_block_splits(n: int, size: int, period: int, gap: int) -> dict[str, list[int]]:
+    """The ``train`` / ``test`` / ``val`` / ``all`` frame indices of :class:`TUMRGBD`'s time-block split.
+
+    Frames ``0 .. n-1`` (in time order) are cut into blocks of ``size`` (block ``b`` = frames
+    ``b*size .. b*size+size-1``, the last may be shorter); block ``b`` is held out when
+    ``b % period == period - 1``. Held-out frames are ``test`` (and ``val``, the same list); the
+    other frames are ``train``, less the ``gap`` frames of a training block nearest each held-out
+    neighbour (its last ``gap`` before one, its first ``gap`` after one).
+    """
+    held = [(i // size) % period == period - 1 for i in range(n)]
+    n_blocks = -(-n // size)
+    train = []
+    for i in range(n):
+        if held[i]:
+            continue
+        b, pos = divmod(i, size)
+        length = min(size, n - b * size)
+        before_held = b + 1 < n_blocks and (b + 1) % period == period - 1
+        after_held = b >= 1 and (b - 1) % period == period - 1
+        if (before_held and pos >= length - gap) or (after_held and pos < gap):
+            continue
+        train.append(i)
+    test = [i for i in range(n) if held[i]]
+    return {"train": train, "test": test, "val": list(test), "all": list(range(n))}
+
+
 class TUMRGBD(FrameDataset):
     """One TUM RGB-D sequence folder (e.g. ``rgbd_dataset_freiburg2_xyz/``).
 
@@ -470,13 +545,30 @@ class TUMRGBD(FrameDataset):
     TUM depth is registered to colour, so ``K`` is the colour camera's (and the depth camera's).
     Depth PNGs store ``depth_scale`` units per metre (5000).
 
-    Splits: a TUM sequence has no split files; the folder *is* the split. ``split`` (``all``,
-    ``train``, ``val`` or ``test``) only labels the reader (``self.split``): every associated frame
-    of the folder is read whatever its value, so pick a different sequence folder for each split
-    (e.g. train on ``freiburg1_room``, test on ``freiburg1_xyz``). To put several sequences into one
-    split, build one reader per folder and join them with :func:`concat_datasets`, or pass a list
-    of folders to :func:`build_dataset`. An optional ``condition.txt`` in ``root`` (one
-    word) sets the condition, else ``normal``. The sequence name is the folder name.
+    Splits: a TUM sequence has no split files. By default (``time_blocks=None``) the folder *is* the
+    split: ``split`` (``all``, ``train``, ``val`` or ``test``) only labels the reader
+    (``self.split``) and every associated frame of the folder is read whatever its value, so pick a
+    different sequence folder for each split (e.g. train on ``freiburg1_room``, test on
+    ``freiburg1_xyz``). To put several sequences into one split, build one reader per folder and
+    join them with :func:`concat_datasets`, or pass a list of folders to :func:`build_dataset`.
+
+    ``time_blocks={size: N, period: P, gap: G}`` (defaults 20, 4, 2 for missing keys; ``N >= 1``,
+    ``P >= 2``, ``0 <= G`` and ``2G < N``, else ``ValueError`` naming ``time_blocks.<key>``)
+    splits the one recording by time instead (:func:`time_block_splits`): the associated frames, in
+    time order, are cut into consecutive blocks of ``N`` frames (block ``b`` = frames
+    ``bN .. bN+N-1``; the last block may be shorter), and block ``b`` is *held out* when
+    ``b % P == P - 1``. Held-out blocks are the ``test`` split and also the ``val`` split (a
+    development split: val = test, there is no third set of frames). The other blocks are
+    ``train``, except that the ``G`` frames of a training block nearest each held-out block (its
+    ``G`` last frames before one, its ``G`` first after one) are dropped, so that no training frame
+    is a near-duplicate of a neighbouring test frame. ``split="all"`` keeps every frame. A split
+    that ends up empty (e.g. ``test`` of a recording shorter than ``(P-1)N + 1`` frames) raises
+    :class:`DataError`. Frames then carry ``extra["frame"]`` (position among the associated frames,
+    in time order) and ``extra["time_block"]``; ``self.time_blocks`` is the resolved dict (``None``
+    without).
+
+    An optional ``condition.txt`` in ``root`` (one word) sets the condition, else ``normal``. The
+    sequence name is the folder name (for every split).
     """
 
     SPLITS = ("all", "train", "val", "test")
@@ -488,15 +580,17 @@ class TUMRGBD(FrameDataset):
         max_dt: float = 0.02,
         depth_scale: float = 5000.0,
         split: str = "all",
+        time_blocks=None,
     ):
         root = _check_root(root, "TUM RGB-D")
         if split not in self.SPLITS:
             raise ValueError(
                 f"TUM RGB-D split must be one of {self.SPLITS} (got {split!r}); a TUM sequence folder is one "
-                "split as a whole: choose the folder per split"
+                "split as a whole (choose the folder per split), or is split by time with time_blocks="
             )
         if not max_dt > 0:
             raise ValueError(f"max_dt must be positive, got {max_dt}")
+        self.time_blocks = resolve_time_blocks(time_blocks)
         self.root, self.split, self.max_dt = root, split, max_dt
         seq = root.name
 
@@ -574,7 +668,25 @@ class TUMRGBD(FrameDataset):
             )
             for c, d, p, (i, j, k) in zip(colors, depths, poses, keep)
         ]
+        if self.time_blocks is not None:
+            frames = self._time_block_split(frames, root, split, self.time_blocks)
         super().__init__(frames, name=seq)
+
+    @staticmethod
+    def _time_block_split(frames: list[Frame], root: Path, split: str, tb: dict[str, int]) -> list[Frame]:
+        """The frames (in time order) of ``split`` under the time-block split ``tb``; see the class doc."""
+        size = tb["size"]
+        for n, f in enumerate(frames):
+            f.extra.update(frame=n, time_block=n // size)
+        chosen = time_block_splits(len(frames), size, tb["period"], tb["gap"])[split]
+        if not chosen:
+            n_blocks = -(-len(frames) // size)
+            raise DataError(
+                f"TUM RGB-D {root}: split {split!r} is empty under time_blocks={tb} ({len(frames)} associated "
+                f"frame(s) = {n_blocks} block(s) of {size}; block b is held out when b % {tb['period']} == "
+                f"{tb['period'] - 1}); use a smaller time_blocks.size or time_blocks.period, or a longer sequence"
+            )
+        return [frames[n] for n in chosen]
 
     @staticmethod
     def _intrinsics(intrinsics, root: Path, size: tuple[int, int]) -> np.ndarray:

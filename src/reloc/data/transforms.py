@@ -30,7 +30,12 @@ Pipeline, per batch:
    colour jitter (training only, applied after the crop) changes the colour only. Each sample of a batch
    gets its own random window.
 5. ``K`` is updated for the crop, ``cx -= x0``, ``cy -= y0``, so it describes the output pixels.
-6. colour to float, ``/255``, then normalised with ``mean``/``std`` (ImageNet by default).
+6. training only, when ``color_aug`` is set: photometric augmentation of the colour crops alone (the
+   depth stream never sees it), what a dark or a fast sequence does to a camera, each sample drawn on
+   its own: motion blur (``blur_p``, a ``blur_kernel`` line at a random angle), exposure
+   ``gain · x^gamma`` (:class:`kornia.augmentation.RandomGamma`, probability ``p``), saturation
+   (``saturation``), then sensor noise (Gaussian, ``noise_std``, probability ``noise_p``).
+7. colour to float, ``/255``, then normalised with ``mean``/``std`` (ImageNet by default).
 
 Output dict (``N = n_crops``; rows are ordered frame-major: frame 0's N crops, then frame 1's, ...):
 
@@ -65,6 +70,8 @@ __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "BatchPreprocessor",
+    "COLOR_AUG_KEYS",
+    "build_color_aug",
     "crop_intrinsics",
     "resized_shape",
     "scale_intrinsics",
@@ -114,6 +121,40 @@ def _pair(size: int | Sequence[int], name: str) -> tuple[int, int]:
     return size  # type: ignore[return-value]
 
 
+#: keys of ``color_aug`` (BatchPreprocessor) and what each does
+COLOR_AUG_KEYS = ("p", "gain", "gamma", "saturation", "noise_std", "noise_p", "blur_p", "blur_kernel")
+
+
+def build_color_aug(cfg) -> KA.AugmentationSequential | None:
+    """The colour-only photometric augmentation of ``color_aug`` (see the module docstring), or None."""
+    if not cfg:
+        return None
+    cfg = dict(cfg)
+    unknown = sorted(set(cfg) - set(COLOR_AUG_KEYS))
+    if unknown:
+        raise ValueError(f"augment: unknown keys {unknown}; expected some of {list(COLOR_AUG_KEYS)}")
+    ops: list[nn.Module] = []
+    blur_p = float(cfg.get("blur_p", 0.0))
+    if blur_p > 0:
+        k = int(cfg.get("blur_kernel", 5))
+        if k < 3 or k % 2 == 0:
+            raise ValueError(f"augment.blur_kernel must be an odd int >= 3, got {k}")
+        ops.append(KA.RandomMotionBlur(k, angle=(-180.0, 180.0), direction=(-1.0, 1.0), p=blur_p))
+    gain = tuple(float(v) for v in cfg.get("gain", (1.0, 1.0)))
+    gamma = tuple(float(v) for v in cfg.get("gamma", (1.0, 1.0)))
+    if len(gain) != 2 or len(gamma) != 2 or min(gain) <= 0 or min(gamma) <= 0:
+        raise ValueError(f"augment.gain and augment.gamma must be [low, high] of positive numbers, got {gain}, {gamma}")
+    if gain != (1.0, 1.0) or gamma != (1.0, 1.0):
+        ops.append(KA.RandomGamma(gamma=gamma, gain=gain, p=float(cfg.get("p", 1.0))))
+    sat = float(cfg.get("saturation", 0.0))
+    if sat > 0:
+        ops.append(KA.ColorJiggle(saturation=sat, p=float(cfg.get("p", 1.0))))
+    noise = float(cfg.get("noise_std", 0.0))
+    if noise > 0:
+        ops.append(KA.RandomGaussianNoise(std=noise, p=float(cfg.get("noise_p", 0.5))))
+    return KA.AugmentationSequential(*ops, data_keys=["input"]) if ops else None
+
+
 def _jitter_args(color_jitter) -> tuple[float, float, float, float] | None:
     if color_jitter is None or color_jitter is False:
         return None
@@ -145,6 +186,8 @@ class BatchPreprocessor(nn.Module):
             as metres); ``None`` skips the check (it costs one device sync per batch).
         normal_sigma: Gaussian smoothing (pixels) of the depth used for normals (``normals``, ``mnd``);
             see :func:`reloc.encodings.encode_depth`. ``0`` (default) uses the raw depth.
+        color_aug: photometric augmentation of the colour crops in training (step 6 of the module
+            docstring; keys :data:`COLOR_AUG_KEYS`), or ``None`` (off).
     """
 
     def __init__(
@@ -159,8 +202,10 @@ class BatchPreprocessor(nn.Module):
         resize_short_side: int | None = None,
         max_plausible_depth: float | None = 100.0,
         normal_sigma: float = 0.0,
+        color_aug=None,
     ):
         super().__init__()
+        self.color_aug = build_color_aug(color_aug)
         self.crop_size = _pair(crop_size, "crop_size")
         self.encoding = None if encoding is None else check_method(encoding)
         if not max_depth > 0:
@@ -310,6 +355,8 @@ class BatchPreprocessor(nn.Module):
             if key in ("color", "depth", "K"):
                 continue
             out[key] = _repeat_rows(value, B, n_crops)
+        if train and self.color_aug is not None:
+            color = self.color_aug(color.clamp(0.0, 1.0))
         out["color"] = normalize(color.clamp(0.0, 1.0), self.mean.to(color), self.std.to(color))
         if masks is not None:
             out["depth"] = masks[:, :1]

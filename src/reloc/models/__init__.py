@@ -47,6 +47,7 @@ from .heads import (
     dropout_active,
     dropout_modules,
     set_dropout,
+    set_pose_prior,
 )
 from .posenet import PoseNet, predict_pose
 from .pretrained import (
@@ -71,6 +72,7 @@ __all__ = [
     "FusionHead",
     "PoseRegressor",
     "set_dropout",
+    "set_pose_prior",
     "dropout_active",
     "dropout_modules",
     "predict_pose",

@@ -24,6 +24,14 @@ to train mode for Monte Carlo sampling (BatchNorm stays in eval mode).
 Initialisation of the pose layers: weights ~ N(0, 0.01²); position bias 0; quaternion bias
 ``(1, 0, 0, 0)`` so that an untrained network predicts the identity rotation rather than a
 near-zero quaternion (normalising that would be ill-conditioned).
+
+Pose prior (:func:`set_pose_prior`, the training default ``standardize_targets: true``): every
+regressor predicts the position *standardised* by the training set's statistics, and un-standardises
+it itself, ``xyz = mean + scale · FC(x)`` (``mean``, ``scale``: buffers saved with the weights), so
+every output of the network is in metres while the layer works at unit scale; the quaternion bias
+starts at the training set's mean orientation. Without it (``mean = 0``, ``scale = 1``) a layer
+trained with Adam at 1e-4 moves its outputs by about 1e-4 a step and needs thousands of steps to
+reach a scene's coordinates or its cameras' typical rotation.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ from torch.nn.modules.dropout import _DropoutNd
 
 __all__ = [
     "PoseRegressor",
+    "set_pose_prior",
     "AuxPool",
     "AuxPoseHead",
     "FinalPoseHead",
@@ -54,7 +63,15 @@ class PoseRegressor(nn.Module):
         super().__init__()
         self.xyz = nn.Linear(in_features, 3)
         self.wpqr = nn.Linear(in_features, 4)
+        # position = xyz_mean + xyz_scale * xyz(x) (the identity until set_pose_prior)
+        self.register_buffer("xyz_mean", torch.zeros(3))
+        self.register_buffer("xyz_scale", torch.ones(3))
         self.reset_parameters()
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        for name, default in (("xyz_mean", 0.0), ("xyz_scale", 1.0)):  # checkpoints from before the pose prior
+            state_dict.setdefault(prefix + name, torch.full((3,), default))
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     def reset_parameters(self) -> None:
         nn.init.normal_(self.xyz.weight, std=0.01)
@@ -64,7 +81,31 @@ class PoseRegressor(nn.Module):
             self.wpqr.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.cat([self.xyz(x), self.wpqr(x)], dim=-1)
+        return torch.cat([self.xyz(x) * self.xyz_scale + self.xyz_mean, self.wpqr(x)], dim=-1)
+
+
+@torch.no_grad()
+def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05) -> dict[str, list[float]]:
+    """Set every :class:`PoseRegressor` of ``model`` to the statistics of training ``poses`` ``(N, 7)``.
+
+    Position: ``xyz_mean`` = the mean training position, ``xyz_scale`` = its per-axis standard deviation
+    (at least ``min_scale`` metres, so an axis the camera hardly moves along keeps a usable scale).
+    Orientation: the quaternion bias = the sign-aligned mean training quaternion. Returns the values set.
+    """
+    from ..geometry import mean_pose
+
+    poses = torch.as_tensor(poses, dtype=torch.float64)
+    if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) == 0:
+        raise ValueError(f"expected training poses (N, 7) with N >= 1, got {tuple(poses.shape)}")
+    mean, _, _ = mean_pose(poses)
+    xyz_mean = poses[:, :3].mean(0)
+    xyz_scale = poses[:, :3].std(0, unbiased=False).clamp_min(min_scale) if len(poses) > 1 else torch.ones(3)
+    regressors = [m for m in model.modules() if isinstance(m, PoseRegressor)]
+    for r in regressors:
+        r.xyz_mean.copy_(xyz_mean)
+        r.xyz_scale.copy_(xyz_scale)
+        r.wpqr.bias.copy_(mean[3:])
+    return {"xyz_mean": xyz_mean.tolist(), "xyz_scale": xyz_scale.tolist(), "quaternion": mean[3:].tolist()}
 
 
 class AuxPool(nn.Module):

@@ -8,6 +8,7 @@ stage can check it before loading.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import warnings
 from typing import Any
@@ -15,7 +16,7 @@ from typing import Any
 import lightning as L
 import torch
 from lightning.pytorch.utilities.warnings import PossibleUserWarning
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.data.transforms import BatchPreprocessor
 from reloc.encodings import CHANNELS
@@ -30,7 +31,7 @@ HEADS_DUAL = ("color", "depth", "fused")
 
 def to_container(cfg: Any) -> Any:
     """Plain Python containers for configs (checkpoints store these, not OmegaConf objects)."""
-    if isinstance(cfg, DictConfig):
+    if isinstance(cfg, (DictConfig, ListConfig)):
         return OmegaConf.to_container(cfg, resolve=True)
     return cfg
 
@@ -88,6 +89,8 @@ class PoseStage(L.LightningModule):
         short_side: the shorter image side the data were resized to before cropping (``data.short_side``);
             recorded in the checkpoint so that :class:`reloc.relocalizer.Relocalizer` resizes raw frames alike.
         fail_on_nonfinite: NaN/Inf loss stops the run (True) or skips the batch (False, counted).
+        augment: colour-only photometric augmentation in training (``conf/train.yaml`` ``augment``;
+            :func:`reloc.data.transforms.build_color_aug`), or ``None``.
     """
 
     stage_name = "base"
@@ -103,18 +106,22 @@ class PoseStage(L.LightningModule):
         lr_scale: float = 1.0,
         fail_on_nonfinite: bool = True,
         short_side: int | None = None,
+        augment: Any = None,
     ):
         super().__init__()
         model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
+        augment, crop = to_container(augment), to_container(crop)
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
                                    "lr_scale": lr_scale, "stage": self.stage_name,
-                                   "short_side": None if short_side is None else int(short_side)})
+                                   "short_side": None if short_side is None else int(short_side),
+                                   "augment": augment})
         self.inputs = model_inputs(model, encoding)
         self.preprocess = BatchPreprocessor(
             crop_size=crop,
             encoding=self.inputs["encoding"],
             max_depth=encoding.get("max_depth", 10.0),
             normal_sigma=encoding.get("normal_sigma", 0.0),
+            color_aug=augment,
         )
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
@@ -132,6 +139,17 @@ class PoseStage(L.LightningModule):
         if norm:
             self.preprocess.mean.copy_(torch.tensor(norm["mean"]))
             self.preprocess.std.copy_(torch.tensor(norm["std"]))
+
+    def set_pose_prior(self, poses) -> dict:
+        """Standardise the position outputs and start the quaternion biases at the training poses'
+        statistics (:func:`reloc.models.heads.set_pose_prior`); stored with the weights."""
+        from reloc.models import set_pose_prior
+
+        prior = set_pose_prior(self.model, poses)
+        log.info("stage %s: pose prior from %d training poses: position mean %s m, scale %s m, mean quaternion %s",
+                 self.stage_name, len(poses), *(["%s" % [round(v, 3) for v in prior[k]]
+                                                 for k in ("xyz_mean", "xyz_scale", "quaternion")]))
+        return prior
 
     def on_train_start(self) -> None:
         if self.trainer.world_size > 1:
@@ -296,7 +314,15 @@ class PoseStage(L.LightningModule):
                 g["initial_lr"] = g["lr"]
         if self.scheduler_factory is None:
             return opt
-        sched = self.scheduler_factory(opt)
+        factory = self.scheduler_factory
+        func = getattr(factory, "func", factory)
+        if "total_steps" in inspect.signature(func).parameters:  # schedules that span the stage (reloc.stages.schedules)
+            steps = self.trainer.max_steps if self._trainer is not None else -1
+            if steps is None or steps < 1:
+                raise ValueError(f"stage {self.stage_name}: scheduler {getattr(func, '__name__', func)} needs max_steps")
+            sched = factory(opt, total_steps=steps)
+        else:
+            sched = factory(opt)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # -- checkpoint metadata --------------------------------------------------------------
