@@ -33,6 +33,10 @@ augment:
   noise_p: 0.5
   blur_p: 0.2
   blur_kernel: 7
+# Depth-only sensor faults in training, on the metric depth before it is encoded (null: off); for example
+# {hole_p: 0.5, hole_scale: [0.02, 0.2], occluder_p: 0.3, occluder_depth: [0.6, 2.0], dropout: 0.02}: boxes of
+# missing depth, of something near the sensor, and missing pixels. Measured worse at the CPU budget (docs/results.md)
+depth_augment: null
 fail_on_nonfinite: true  # NaN/Inf loss: true stops naming the step and batch; false skips the batch and counts it
 # After a dual-stream run that ends with stage three: train this PoseNet (a conf/model name) on the same
 # backbone for the steps of stages one + three, into <exp_dir>/baseline-<model>/, and print it beside the
@@ -54,7 +58,7 @@ stages:
     feature_batch_size: 128 # batch size of the feature-space training
   finetune_all:
     max_steps: 60           # paper: ~20k
-    lr_scale: 0.8           # the paper's 0.8x base learning rate in stage three
+    lr_scale: 0.1           # the paper's 0.8x is for SGD; with Adam 0.1x (docs/results.md; experiment=paper: 0.8)
     val_every: 60
   single:
     max_steps: 200          # PoseNet baselines (one network, one stage)

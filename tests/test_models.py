@@ -408,3 +408,78 @@ def test_imagenet_from_local_cache(tmp_path, monkeypatch):
     w = bb.features[0][0].weight.detach()
     assert torch.equal(w[:, :3], sd["features.0.0.weight"])
     assert torch.allclose(w[:, 3], sd["features.0.0.weight"].mean(dim=1))
+
+
+@pytest.mark.parametrize("fusion", ["final", "regression1", "regression2"])
+def test_warm_started_fusion_reproduces_the_stream_regressors(fusion):
+    """fusion_init=color: the fused pose equals the colour stream's exactly; mean: the mean of both streams'."""
+    model = build_model({"name": "dual_stream", "backbone": SMALL, "fusion": fusion, "fusion_dim": 4096,
+                         "depth_channels": 1}).eval()
+    with torch.no_grad():
+        for m in model.modules():  # pose layers that depend on the input, and position outputs not at the origin
+            if hasattr(m, "xyz_mean"):
+                m.xyz.weight.normal_(std=0.5)
+                m.wpqr.weight.normal_(std=0.5)
+                m.xyz_mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
+                m.xyz_scale.copy_(torch.tensor([0.3, 0.2, 0.1]))
+        color, depth = _x(3), _x(1)
+        aux = 0 if fusion == "regression1" else 1
+        stream = (lambda out: out["pose"]) if fusion == "final" else (lambda out: out["aux"][aux])
+        before = model(color, depth, aux=True)
+        model.warm_start_fusion((1.0, 0.0))
+        after = model(color, depth, aux=True)
+        assert not torch.allclose(before["pose"], stream(before["color"]), atol=1e-3)
+        torch.testing.assert_close(after["pose"], stream(after["color"]), rtol=0, atol=1e-5)
+        model.warm_start_fusion((0.5, 0.5))
+        mean = model(color, depth, aux=True)
+        torch.testing.assert_close(mean["pose"], (stream(mean["color"]) + stream(mean["depth"])) / 2, rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="fusion_dim >= "):
+        build_model({"name": "dual_stream", "backbone": SMALL, "fusion_dim": 64}).warm_start_fusion()
+
+
+def test_pose_prior_standardises_positions_inside_the_network():
+    from reloc.models import set_pose_prior
+
+    poses = torch.tensor([[1.0, 2.0, 0.5, 1, 0, 0, 0], [3.0, 2.2, 0.5, 1, 0, 0, 0], [2.0, 1.8, 0.5, 0.8, 0.6, 0, 0]])
+    m = PoseNet(SMALL, in_channels=3).eval()
+    prior = set_pose_prior(m, poses)
+    assert prior["xyz_mean"] == pytest.approx([2.0, 2.0, 0.5])
+    # per-axis std (population), at least 5 cm on an axis the camera does not move along
+    assert prior["xyz_scale"] == pytest.approx([(2 / 3) ** 0.5, (0.08 / 3) ** 0.5, 0.05], rel=1e-5)
+    with torch.no_grad():
+        for reg in (m.head.pose, m.aux1.pose, m.aux2.pose):
+            assert torch.equal(reg.xyz_mean, torch.tensor(prior["xyz_mean"]))
+            reg.xyz.weight.zero_()
+            reg.xyz.bias.copy_(torch.tensor([1.0, -1.0, 0.0]))  # one standard deviation off in x and y
+            reg.wpqr.weight.zero_()
+        out = m(_x(3), aux=True)
+    expected = torch.tensor(prior["xyz_mean"]) + torch.tensor([1.0, -1.0, 0.0]) * torch.tensor(prior["xyz_scale"])
+    torch.testing.assert_close(out["pose"][:, :3], expected.expand(B, 3))  # metres, un-standardised by the layer
+    q = torch.nn.functional.normalize(out["pose"][:, 3:], dim=1)
+    assert (q[:, 0] > 0.9).all() and (q[:, 1] > 0.1).all()  # the mean training orientation (all three rotations)
+    # the prior travels with the weights; a state dict from before the prior loads as the identity
+    sd = m.state_dict()
+    assert "head.pose.xyz_mean" in sd and "head.pose.xyz_scale" in sd
+    old = {k: v for k, v in sd.items() if not k.endswith(("xyz_mean", "xyz_scale"))}
+    fresh = PoseNet(SMALL, in_channels=3)
+    fresh.load_state_dict(old, strict=True)
+    assert torch.equal(fresh.head.pose.xyz_mean, torch.zeros(3)) and torch.equal(fresh.head.pose.xyz_scale, torch.ones(3))
+
+
+def test_warmup_cosine_schedule():
+    from reloc.stages.schedules import warmup_cosine
+
+    opt = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
+    sched = warmup_cosine(opt, total_steps=100, warmup_fraction=0.1, final_factor=0.01)
+    lrs = []
+    for _ in range(100):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == pytest.approx(1 / 11) and lrs[9] == pytest.approx(10 / 11)  # linear warm-up
+    assert lrs[10] == pytest.approx(1.0) and max(lrs) == pytest.approx(1.0)
+    assert lrs[55] == pytest.approx(0.01 + 0.99 * 0.5, abs=0.01)  # half-way down the cosine
+    assert opt.param_groups[0]["lr"] == pytest.approx(0.01)  # at total_steps
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
+    with pytest.raises(ValueError, match="total_steps"):
+        warmup_cosine(opt, total_steps=0)

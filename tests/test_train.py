@@ -45,8 +45,9 @@ def test_stages_chain_across_invocations(scene, tmp_path):
 
     train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
     ckpt = torch.load(exp / "finetune_all" / "final.ckpt", map_location="cpu", weights_only=False)
-    base_lr = 1.0e-4
-    assert ckpt["optimizer_states"][0]["param_groups"][0]["initial_lr"] == pytest.approx(0.8 * base_lr)
+    cfg = cfg_for(scene, tmp_path)
+    base_lr, scale = cfg.optimizer.lr, cfg.stages.finetune_all.lr_scale
+    assert scale < 1 and ckpt["optimizer_states"][0]["param_groups"][0]["initial_lr"] == pytest.approx(scale * base_lr)
     s3 = ckpt["state_dict"]
     assert any(not torch.equal(s2[k], s3[k]) for k in streams), "stage three must train the streams again"
     metrics = json.loads((exp / "finetune_all" / "metrics.json").read_text())

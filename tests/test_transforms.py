@@ -332,3 +332,60 @@ def test_input_checks():
     assert torch.isfinite(out["depth_enc"]).all()
     # the plausibility check can be switched off
     BatchPreprocessor(crop_size=16, encoding="single", max_plausible_depth=None)(bad(depth=good["depth"] * 1000))
+
+
+COLOR_AUG = dict(p=1.0, gain=[0.2, 0.4], gamma=[1.2, 1.5], saturation=0.2, noise_std=0.03, noise_p=1.0, blur_p=1.0,
+                 blur_kernel=5)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_colour_augmentation_darkens_colour_only_and_only_in_training(device):
+    batch = make_batch(B=4, device=device)
+    batch["color"] = torch.randint(60, 200, batch["color"].shape, generator=torch.Generator().manual_seed(1),
+                                   dtype=torch.uint8).to(device)
+    plain = BatchPreprocessor(crop_size=(24, 32), encoding="mnd").to(device)
+    aug = BatchPreprocessor(crop_size=(24, 32), encoding="mnd", color_aug=COLOR_AUG).to(device)
+    torch.manual_seed(3)
+    a = aug(batch, train=True)
+    torch.manual_seed(3)
+    b = plain(batch, train=True)
+    assert torch.equal(a["crop_box"], b["crop_box"])  # the same windows: augmentation comes after the crop
+    assert torch.equal(a["depth"], b["depth"]) and torch.equal(a["depth_enc"], b["depth_enc"])  # depth untouched
+    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1)
+    bright_a, bright_b = (a["color"] * std + mean).mean(), (b["color"] * std + mean).mean()
+    assert bright_a < 0.6 * bright_b  # gain 0.2-0.4 with gamma > 1: a much darker image
+    torch.testing.assert_close(aug(batch, train=False)["color"], plain(batch, train=False)["color"])
+    with pytest.raises(ValueError, match=r"augment: unknown keys \['brightness'\]"):
+        BatchPreprocessor(crop_size=8, color_aug={"brightness": 0.3})
+    with pytest.raises(ValueError, match="blur_kernel"):
+        BatchPreprocessor(crop_size=8, color_aug={"blur_p": 0.5, "blur_kernel": 4})
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_depth_augmentation_corrupts_depth_only_and_only_in_training(device):
+    batch = make_batch(B=6, device=device)
+    plain = BatchPreprocessor(crop_size=(24, 32), encoding="mnd").to(device)
+    aug = BatchPreprocessor(crop_size=(24, 32), encoding="mnd",
+                            depth_aug=dict(hole_p=1.0, hole_scale=[0.1, 0.2], occluder_p=1.0,
+                                           occluder_depth=[0.6, 0.7], dropout=0.05)).to(device)
+    torch.manual_seed(5)
+    d = aug.corrupt_depth(batch["depth"])
+    holes = (d == 0).float().mean().item()
+    near = ((d >= 0.6) & (d <= 0.7)).float().mean().item()  # the frame's own depths are all >= 1 m
+    assert 0.05 < holes < 0.35 and 0.05 < near < 0.25, (holes, near)
+    kept = (d > 0) & (d < 0.6) | (d > 0.7)
+    assert torch.equal(d[kept], batch["depth"][kept])  # everything else is the measured depth
+    a = aug(batch, train=True)
+    mean = torch.tensor(IMAGENET_MEAN, device=device).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=device).view(3, 1, 1)
+    lost = 0
+    for k, (x0, y0, x1, y1) in enumerate(a["crop_box"].tolist()):  # colour is the plain crop, depth is not
+        ref = (batch["color"][k, :, y0:y1, x0:x1].float() / 255 - mean) / std
+        torch.testing.assert_close(a["color"][k], ref)
+        lost += int((a["depth"][k] != batch["depth"][k, :, y0:y1, x0:x1]).sum())
+    assert lost > 0
+    for k in ("depth", "depth_enc", "color"):  # evaluation sees the frame as measured
+        assert torch.equal(aug(batch, train=False)[k], plain(batch, train=False)[k])
+    with pytest.raises(ValueError, match=r"depth_augment\.hole_p"):
+        BatchPreprocessor(crop_size=8, depth_aug={"hole_p": 2})

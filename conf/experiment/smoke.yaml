@@ -8,6 +8,8 @@ model:
   backbone: tiny
   pretrained: null
   fusion_dim: 512
+  feat_dim: 256              # the streams' feature sizes: their concatenation (512) fits the fusion layer,
+  aux_fc_dim: 256            # so fusion_init=color can start it as the colour stream's regressor
 data:
   short_side: 56
   batch_size: 8

@@ -2,5 +2,5 @@
 kind: euclidean              # euclidean (paper) | l1 | learned (Kendall 2017 homoscedastic weighting)
 aux_weights: [0.3, 0.3, 1.0] # weights of the regression-1, regression-2 and final heads in training
 color: {pos_weight: 1.0, beta: 25.0}   # colour stream and RGB / early-fusion PoseNets (paper: 1, 250; docs/results.md)
-depth: {pos_weight: 1.2, beta: 30.0}   # depth stream and depth-only PoseNets (paper: 1.2, 300)
+depth: {pos_weight: 1.2, beta: 300.0}  # depth stream and depth-only PoseNets (paper: 1.2, 300)
 fused: {pos_weight: 1.0, beta: 25.0}   # the dual-stream output (stages two and three)

@@ -145,6 +145,7 @@ class Runner:
             fail_on_nonfinite=cfg.fail_on_nonfinite,
             short_side=cfg.data.get("short_side"),
             augment=cfg.get("augment"),
+            depth_augment=cfg.get("depth_augment"),
             **extra,
         )
 
@@ -265,6 +266,8 @@ class Runner:
         if init is not None:
             meta = load_weights(module, init, from_stages=(PREVIOUS[name],))
             log.info("stage %s: starting from %s (a %s checkpoint)", name, init, meta["stage"])
+            if name == "finetune_fc" and meta["stage"] == "separate":  # fusion layers not trained yet
+                module.init_fusion(str(cfg.model.get("fusion_init", "random")))
         elif cfg.get("standardize_targets", False):
             poses = np.stack([np.asarray(f.pose, dtype=np.float64) for f in self.dm.dataset("train").frames])
             module.set_pose_prior(torch.from_numpy(poses))

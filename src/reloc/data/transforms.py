@@ -123,6 +123,31 @@ def _pair(size: int | Sequence[int], name: str) -> tuple[int, int]:
 
 #: keys of ``color_aug`` (BatchPreprocessor) and what each does
 COLOR_AUG_KEYS = ("p", "gain", "gamma", "saturation", "noise_std", "noise_p", "blur_p", "blur_kernel")
+#: keys of ``depth_aug``: holes (``hole_p``, boxes of ``hole_scale`` of the frame set invalid), near occluders
+#: (``occluder_p``, boxes at ``occluder_depth`` metres) and per-pixel dropout (``dropout``)
+DEPTH_AUG_KEYS = ("hole_p", "hole_scale", "occluder_p", "occluder_depth", "dropout")
+
+
+def build_depth_aug(cfg) -> dict | None:
+    """The checked ``depth_aug`` settings (see :meth:`BatchPreprocessor.corrupt_depth`), or None (off)."""
+    if not cfg:
+        return None
+    cfg = dict(cfg)
+    unknown = sorted(set(cfg) - set(DEPTH_AUG_KEYS))
+    if unknown:
+        raise ValueError(f"depth_augment: unknown keys {unknown}; expected some of {list(DEPTH_AUG_KEYS)}")
+    out = {"hole_p": float(cfg.get("hole_p", 0.0)), "occluder_p": float(cfg.get("occluder_p", 0.0)),
+           "dropout": float(cfg.get("dropout", 0.0)),
+           "hole_scale": tuple(float(v) for v in cfg.get("hole_scale", (0.02, 0.15))),
+           "occluder_depth": tuple(float(v) for v in cfg.get("occluder_depth", (0.6, 2.0)))}
+    for k in ("hole_p", "occluder_p", "dropout"):
+        if not 0 <= out[k] <= 1:
+            raise ValueError(f"depth_augment.{k} must be a probability in [0, 1], got {out[k]}")
+    for k in ("hole_scale", "occluder_depth"):
+        lo_hi = out[k]
+        if len(lo_hi) != 2 or not 0 < lo_hi[0] <= lo_hi[1]:
+            raise ValueError(f"depth_augment.{k} must be [low, high] with 0 < low <= high, got {list(lo_hi)}")
+    return out
 
 
 def build_color_aug(cfg) -> KA.AugmentationSequential | None:
@@ -188,6 +213,8 @@ class BatchPreprocessor(nn.Module):
             see :func:`reloc.encodings.encode_depth`. ``0`` (default) uses the raw depth.
         color_aug: photometric augmentation of the colour crops in training (step 6 of the module
             docstring; keys :data:`COLOR_AUG_KEYS`), or ``None`` (off).
+        depth_aug: sensor faults of the metric depth in training, before it is encoded (holes, near
+            occluders, pixel dropout; keys :data:`DEPTH_AUG_KEYS`), or ``None`` (off).
     """
 
     def __init__(
@@ -203,9 +230,11 @@ class BatchPreprocessor(nn.Module):
         max_plausible_depth: float | None = 100.0,
         normal_sigma: float = 0.0,
         color_aug=None,
+        depth_aug=None,
     ):
         super().__init__()
         self.color_aug = build_color_aug(color_aug)
+        self.depth_aug = build_depth_aug(depth_aug)
         self.crop_size = _pair(crop_size, "crop_size")
         self.encoding = None if encoding is None else check_method(encoding)
         if not max_depth > 0:
@@ -233,6 +262,26 @@ class BatchPreprocessor(nn.Module):
         self.train_aug = KA.AugmentationSequential(*train_ops, data_keys=["input", "mask"])
         self.sample_aug = KA.AugmentationSequential(KA.RandomCrop(self.crop_size), data_keys=["input", "mask"])
         self.eval_aug = KA.AugmentationSequential(KA.CenterCrop(self.crop_size), data_keys=["input", "mask"])
+
+    def corrupt_depth(self, depth: torch.Tensor) -> torch.Tensor:
+        """Training-time depth faults (``depth_aug``), per sample: with probability ``hole_p`` a box of
+        ``hole_scale`` of the frame loses its depth (0, as a Kinect's holes), with ``occluder_p`` a box gets
+        a constant depth in ``occluder_depth`` metres (something close in front of the sensor), and a
+        ``dropout`` fraction of the pixels is lost. What a fast or a crowded sequence does to the depth."""
+        a = self.depth_aug
+        B, _, H, W = depth.shape
+        out = depth.clone()
+        dev = depth.device
+        if a["hole_p"] > 0:
+            hole = _boxes(B, H, W, a["hole_scale"], dev) & (torch.rand(B, device=dev) < a["hole_p"])[:, None, None]
+            out[:, 0][hole] = 0.0
+        if a["occluder_p"] > 0:
+            occ = _boxes(B, H, W, a["hole_scale"], dev) & (torch.rand(B, device=dev) < a["occluder_p"])[:, None, None]
+            near = torch.empty(B, device=dev).uniform_(*a["occluder_depth"])[:, None, None].expand(B, H, W)
+            out[:, 0][occ] = near[occ].to(out.dtype)
+        if a["dropout"] > 0:
+            out[:, 0][torch.rand(B, H, W, device=dev) < a["dropout"]] = 0.0
+        return out
 
     @property
     def depth_channels(self) -> int:
@@ -318,6 +367,9 @@ class BatchPreprocessor(nn.Module):
         if ch > H or cw > W:
             raise ValueError(f"crop_size {self.crop_size} does not fit in the {H}x{W} frame")
 
+        if train and depth is not None and self.depth_aug is not None:
+            depth = self.corrupt_depth(depth)
+
         # Encode the full frame, then crop (see the module docstring).
         masks = None
         if depth is not None:
@@ -366,6 +418,20 @@ class BatchPreprocessor(nn.Module):
         out["crop_box"] = crop_box
         out["frame_index"] = frame_index
         return out
+
+
+def _boxes(n: int, H: int, W: int, scale: tuple[float, float], device) -> torch.Tensor:
+    """``(n, H, W)`` bool masks of one random axis-aligned box each, covering ``scale`` of the frame's area."""
+    area = torch.empty(n, device=device).uniform_(*scale) * H * W
+    aspect = torch.exp(torch.empty(n, device=device).uniform_(-1.0, 1.0))
+    h = (area / aspect).sqrt().clamp(1, H)
+    w = (area * aspect).sqrt().clamp(1, W)
+    y0 = torch.rand(n, device=device) * (H - h)
+    x0 = torch.rand(n, device=device) * (W - w)
+    ys = torch.arange(H, device=device)[None, :, None]
+    xs = torch.arange(W, device=device)[None, None, :]
+    return ((ys >= y0[:, None, None]) & (ys < (y0 + h)[:, None, None])
+            & (xs >= x0[:, None, None]) & (xs < (x0 + w)[:, None, None]))
 
 
 def _repeat_rows(value, B: int, n: int):

@@ -126,6 +126,42 @@ class DualStream(nn.Module):
         """Normalised fused ``(B, 7)`` poses (no gradient; train/eval mode left as it is)."""
         return predict_pose(self.forward(color, depth, aux=False))
 
+    @torch.no_grad()
+    def warm_start_fusion(self, weights: tuple[float, float] = (1.0, 0.0)) -> None:
+        """Start the fusion layers as a blend of the two streams' own pose regressors.
+
+        The fusion FC becomes the identity on the concatenated features (they are post-ReLU, so the ReLU
+        after it passes them unchanged; extra units, when ``fusion_dim`` is larger, start at zero) and the
+        fused pose layer becomes ``weights[0]`` x the colour stream's regressor plus ``weights[1]`` x the
+        depth stream's, on their halves of the features. With the default ``(1, 0)`` the fused output
+        starts exactly as the colour stream's pose (dropout aside), so training the fusion layers starts
+        from that stream's accuracy and learns what the depth features add, instead of fitting a
+        16-million-weight layer from random weights to a few hundred frames.
+        """
+        if self.fusion.fc.out_features < self.concat_dim:
+            raise ValueError(f"warm_start_fusion needs fusion_dim >= {self.concat_dim}, got {self.fusion.fc.out_features}")
+        if self.fusion_point == "final":
+            regs = [s.head.pose for s in (self.color_stream, self.depth_stream)]
+        else:  # regression1/2: the auxiliary heads whose FC features are concatenated
+            aux = "aux1" if self.fusion_point == "regression1" else "aux2"
+            regs = [getattr(s, aux).pose for s in (self.color_stream, self.depth_stream)]
+        fc, pose = self.fusion.fc, self.fusion.pose
+        fc.weight.zero_()
+        fc.weight[: self.concat_dim].copy_(torch.eye(self.concat_dim))
+        fc.bias.zero_()
+        start = 0
+        for layer in ("xyz", "wpqr"):
+            getattr(pose, layer).weight.zero_()
+            getattr(pose, layer).bias.zero_()
+        for w, reg in zip(weights, regs):
+            n = reg.xyz.in_features
+            for layer in ("xyz", "wpqr"):
+                getattr(pose, layer).weight[:, start : start + n].copy_(w * getattr(reg, layer).weight)
+                getattr(pose, layer).bias.add_(w * getattr(reg, layer).bias)
+            start += n
+        pose.xyz_mean.copy_(regs[0].xyz_mean)
+        pose.xyz_scale.copy_(regs[0].xyz_scale)
+
     # -- freezing ------------------------------------------------------------------------------
 
     def freeze_streams(self, frozen: bool = True) -> DualStream:

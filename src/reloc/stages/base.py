@@ -85,12 +85,14 @@ class PoseStage(L.LightningModule):
         optimizer: a partial optimiser (``conf/optimizer``, ``_partial_: true``) or its config.
         scheduler: a partial LR scheduler or ``None``.
         crop: crop size taken on the device.
-        lr_scale: multiplies the optimiser's learning rate (stage three: 0.8).
+        lr_scale: multiplies the optimiser's learning rate (stage three: 0.1 with Adam; the paper's SGD: 0.8).
         short_side: the shorter image side the data were resized to before cropping (``data.short_side``);
             recorded in the checkpoint so that :class:`reloc.relocalizer.Relocalizer` resizes raw frames alike.
         fail_on_nonfinite: NaN/Inf loss stops the run (True) or skips the batch (False, counted).
         augment: colour-only photometric augmentation in training (``conf/train.yaml`` ``augment``;
             :func:`reloc.data.transforms.build_color_aug`), or ``None``.
+        depth_augment: depth-only sensor faults in training (``depth_augment``;
+            :meth:`reloc.data.transforms.BatchPreprocessor.corrupt_depth`), or ``None``.
     """
 
     stage_name = "base"
@@ -107,14 +109,15 @@ class PoseStage(L.LightningModule):
         fail_on_nonfinite: bool = True,
         short_side: int | None = None,
         augment: Any = None,
+        depth_augment: Any = None,
     ):
         super().__init__()
         model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
-        augment, crop = to_container(augment), to_container(crop)
+        augment, crop, depth_augment = to_container(augment), to_container(crop), to_container(depth_augment)
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
                                    "lr_scale": lr_scale, "stage": self.stage_name,
                                    "short_side": None if short_side is None else int(short_side),
-                                   "augment": augment})
+                                   "augment": augment, "depth_augment": depth_augment})
         self.inputs = model_inputs(model, encoding)
         self.preprocess = BatchPreprocessor(
             crop_size=crop,
@@ -122,6 +125,7 @@ class PoseStage(L.LightningModule):
             max_depth=encoding.get("max_depth", 10.0),
             normal_sigma=encoding.get("normal_sigma", 0.0),
             color_aug=augment,
+            depth_aug=depth_augment,
         )
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler

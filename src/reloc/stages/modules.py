@@ -6,7 +6,7 @@
   on top of frozen streams (no gradient, batch-norm statistics frozen: the stream weights saved in its
   checkpoint are bit-identical to stage one's). Because the streams are frozen their features are
   computed once (``feature_crops`` random crops per training frame) and the fusion layers train on those.
-- :class:`FinetuneAllStage` (stage three): everything trainable again at ``lr_scale`` (0.8) times the
+- :class:`FinetuneAllStage` (stage three): everything trainable again at ``lr_scale`` (0.1 with Adam, the paper's SGD 0.8) times the
   base learning rate.
 - :class:`SingleStage`: one network (the PoseNet baselines: RGB, early-fusion RGB-D, depth only).
 """
@@ -26,12 +26,14 @@ log = logging.getLogger(__name__)
 
 
 #: model keys that only the dual-stream network has
-DUAL_ONLY_KEYS = ("fusion", "fusion_dim", "fusion_dropout", "concat_dropout", "same_init")
+DUAL_ONLY_KEYS = ("fusion", "fusion_dim", "fusion_dropout", "concat_dropout", "same_init", "fusion_init")
+#: model.fusion_init → the blend of the (colour, depth) stream regressors the fusion layers start from
+FUSION_INITS = {"random": None, "color": (1.0, 0.0), "mean": (0.5, 0.5)}
 
 
 def _dual_model_cfg(model: dict, inputs: dict) -> dict:
     cfg = dict(model)
-    for k in ("depth_encoding", "input", "same_init"):
+    for k in ("depth_encoding", "input", "same_init", "fusion_init"):
         cfg.pop(k, None)
     cfg.update(color_channels=inputs["color_channels"], depth_channels=inputs["depth_channels"])
     return cfg
@@ -97,6 +99,17 @@ class FinetuneFCStage(_DualStage):
         super().__init__(*args, **kwargs)
         # no gradients, and kept in eval mode by train(): dropout off, batch-norm statistics not updated
         self.model.freeze_streams(True)
+
+    def init_fusion(self, kind: str) -> None:
+        """Start the (untrained) fusion layers as ``model.fusion_init`` says: ``random`` (their own
+        initialisation), ``color`` (exactly the colour stream's regressor) or ``mean`` (the mean of both
+        streams' regressors); see :meth:`reloc.models.DualStream.warm_start_fusion`."""
+        if kind not in FUSION_INITS:
+            raise ValueError(f"model.fusion_init: expected one of {sorted(FUSION_INITS)}, got {kind!r}")
+        if FUSION_INITS[kind] is not None:
+            self.model.warm_start_fusion(FUSION_INITS[kind])
+            log.info("stage %s: fusion layers start as the %s stream regressor%s", self.stage_name,
+                     "colour" if kind == "color" else "mean of both", "" if kind == "color" else "s")
 
     def training_step(self, batch, batch_idx: int):
         if isinstance(batch, dict) and "color" in batch:  # images (features not precomputed)
