@@ -55,6 +55,7 @@ def build_module(crop: int, backbone: str) -> FinetuneAllStage:
     """The stage-three dual-stream module (MND depth, untrained weights) at crop ``crop``."""
     model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "dual_stream.yaml"))
     model["backbone"] = backbone
+    model["pretrained"] = None  # untrained weights: the timing does not depend on them
     loss = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "loss" / "euclidean.yaml"))
     enc = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "encoding" / "mnd.yaml"))
     return FinetuneAllStage(model=model, encoding=enc, loss=loss, crop=crop, short_side=short_side_of(crop)).eval()
@@ -217,7 +218,8 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--sizes", type=int, nargs="+", default=[112, 224], help="crop sizes (short side crop/0.875)")
     ap.add_argument("--runs", type=int, default=50, help="timed calls per measurement")
     ap.add_argument("--warmup", type=int, default=5, help="untimed calls first")
-    ap.add_argument("--backbone", default="googlenet", help="googlenet (the paper's) or any reloc backbone, e.g. tiny")
+    ap.add_argument("--backbone", default="efficientnet_lite0",
+                    help="any reloc backbone: efficientnet_lite0 (the CPU default), googlenet (the paper's), tiny")
     ap.add_argument("--frame", type=_frame, default=(640, 480), help="raw frame size WxH for Relocalizer.predict")
     ap.add_argument("--devices", nargs="+", default=None, help="cpu and/or cuda (default: cpu, and cuda if available)")
     ap.add_argument("--onnx-exporter", default="auto", choices=("auto", "dynamo", "legacy"))

@@ -62,11 +62,12 @@ def main() -> None:
     ap.add_argument("--crops", type=int, nargs="+", default=[112, 224])
     ap.add_argument("--batch", type=int, default=24)
     ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--backbone", default="googlenet")
+    ap.add_argument("--backbone", default="efficientnet_lite0", help="any reloc backbone (the paper's: googlenet)")
     args = ap.parse_args()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "dual_stream.yaml"))
     model["backbone"] = args.backbone
+    model["pretrained"] = None  # untrained weights: the timing does not depend on them
     loss = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "loss" / "euclidean.yaml"))
     enc = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "encoding" / "mnd.yaml"))
     rows = []

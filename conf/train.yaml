@@ -33,10 +33,17 @@ augment:
   noise_p: 0.5
   blur_p: 0.2
   blur_kernel: 7
-# Depth-only sensor faults in training, on the metric depth before it is encoded (null: off); for example
-# {hole_p: 0.5, hole_scale: [0.02, 0.2], occluder_p: 0.3, occluder_depth: [0.6, 2.0], dropout: 0.02}: boxes of
-# missing depth, of something near the sensor, and missing pixels. Measured worse at the CPU budget (docs/results.md)
-depth_augment: null
+# Depth-only sensor faults in training, on the metric depth before it is encoded (null: off): boxes of missing
+# depth (holes) and of something near the sensor (occluders), and missing pixels, in the stages listed. Only in
+# the fusion stages: the fusion layers learn when the depth stream cannot be trusted (fast motion, people in
+# view), while stage one trains the depth stream on the depth as measured (faults there made it worse)
+depth_augment:
+  stages: [finetune_fc, finetune_all]
+  hole_p: 0.5
+  hole_scale: [0.02, 0.2]
+  occluder_p: 0.3
+  occluder_depth: [0.6, 2.0]
+  dropout: 0.02
 fail_on_nonfinite: true  # NaN/Inf loss: true stops naming the step and batch; false skips the batch and counts it
 # After a dual-stream run that ends with stage three: train this PoseNet (a conf/model name) on the same
 # backbone for the steps of stages one + three, into <exp_dir>/baseline-<model>/, and print it beside the

@@ -33,9 +33,9 @@ TINY = [
     "trainer.enable_progress_bar=false",
     "trainer.enable_model_summary=false",
     *(f"stages.{s}.{k}=2" for s in ("separate", "finetune_fc", "finetune_all", "single") for k in ("max_steps", "val_every")),
-    "model.fusion_dim=64",
-    "+model.feat_dim=128",
-    "+model.aux_fc_dim=64",
+    "model.fusion_dim=256",  # >= the concatenated features (fusion_init=color starts it as the colour head)
+    "model.feat_dim=128",
+    "model.aux_fc_dim=64",
 ]
 
 

@@ -100,7 +100,9 @@ def test_optuna_lambda_sweep_with_a_failed_trial(scene, tmp_path):
     assert optuna["best_value"] == pytest.approx(recomputed[best])
     assert optuna["best_params"]["loss.depth.beta"] == pytest.approx(float(overrides(sweep / best)["loss.depth.beta"]))
     md = (sweep / "summary.md").read_text()
-    assert f"python -m reloc.train loss.color.beta={overrides(sweep / best)['loss.color.beta']} " in md
+    # the command trains the best job again: the sweep's own primary config (sweeps/lambda_optuna.yaml), then its overrides
+    assert (f"python -m reloc.train --config-dir {SWEEPS} --config-name lambda_optuna "
+            f"loss.color.beta={overrides(sweep / best)['loss.color.beta']} ") in md
     assert "- job 1 (failed): ValueError: fusion must be one of" in md
     assert (sweep / "objective.png").stat().st_size > 0
 

@@ -65,9 +65,11 @@ def test_stage_three_starts_from_stage_two_weights(scene, tmp_path):
     for k, v in module.state_dict().items():
         if k.startswith("model."):
             assert torch.equal(v, s2[k]), k
+    module.trainer = runner.build_trainer("finetune_all", tmp_path / "s3")  # the schedule spans the stage's steps
     opt = module.configure_optimizers()
     opt = opt["optimizer"] if isinstance(opt, dict) else opt
-    assert opt.param_groups[0]["lr"] == pytest.approx(0.8e-4)
+    cfg = runner.cfg
+    assert opt.param_groups[0]["initial_lr"] == pytest.approx(cfg.stages.finetune_all.lr_scale * cfg.optimizer.lr)
 
 
 def test_missing_previous_stage_is_trained_first(scene, tmp_path, caplog):
@@ -197,3 +199,15 @@ def test_smoke_renders_a_small_benchmark(tmp_path):
     m = json.loads((tmp_path / "smoke" / "finetune_all" / "metrics.json").read_text())
     assert set(m["test"]["fused"]) == {"all", "normal", "night", "fast", "dynamic"}
     assert m["test"]["fused"]["all"]["n"] == 4 * 16
+
+
+def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
+    runner = Runner(cfg_for(scene, tmp_path))
+    assert runner.depth_augment("separate") is None  # stage one trains the depth stream on measured depth
+    for stage in ("finetune_fc", "finetune_all"):
+        da = runner.depth_augment(stage)
+        assert da is not None and "stages" not in da and da["hole_p"] > 0
+        assert runner.build_module(stage).preprocess.depth_aug is not None
+    assert runner.build_module("separate").preprocess.depth_aug is None
+    off = Runner(cfg_for(scene, tmp_path, "depth_augment=null"))
+    assert off.depth_augment("finetune_fc") is None

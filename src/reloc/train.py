@@ -145,9 +145,19 @@ class Runner:
             fail_on_nonfinite=cfg.fail_on_nonfinite,
             short_side=cfg.data.get("short_side"),
             augment=cfg.get("augment"),
-            depth_augment=cfg.get("depth_augment"),
+            depth_augment=self.depth_augment(name),
             **extra,
         )
+
+    def depth_augment(self, name: str) -> dict | None:
+        """``depth_augment`` for stage ``name``: its settings without ``stages``, or None where it is off or
+        ``depth_augment.stages`` does not name this stage."""
+        da = self.cfg.get("depth_augment")
+        if not da:
+            return None
+        da = OmegaConf.to_container(da, resolve=True)
+        stages = da.pop("stages", None)
+        return da if stages is None or name in stages else None
 
     def build_trainer(self, name: str, stage_dir: Path) -> L.Trainer:
         cfg = self.cfg

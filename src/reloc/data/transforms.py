@@ -177,7 +177,12 @@ def build_color_aug(cfg) -> KA.AugmentationSequential | None:
     noise = float(cfg.get("noise_std", 0.0))
     if noise > 0:
         ops.append(KA.RandomGaussianNoise(std=noise, p=float(cfg.get("noise_p", 0.5))))
-    return KA.AugmentationSequential(*ops, data_keys=["input"]) if ops else None
+    if not ops:
+        return None
+    aug = KA.AugmentationSequential(*ops, data_keys=["input"])
+    for m in aug.modules():  # Kornia keeps its sampling ranges as buffers: not part of a checkpoint's weights
+        m._non_persistent_buffers_set.update(m._buffers)
+    return aug
 
 
 def _jitter_args(color_jitter) -> tuple[float, float, float, float] | None:
