@@ -385,8 +385,8 @@ def test_weight_config_compares_what_changes_the_weights():
                "trainer.enable_progress_bar=false", "evaluate_at_end=false", "stages.separate.max_steps=1",
                "encoding=jet")  # an RGB PoseNet reads no depth
     assert diff(rgb, same, "single") == []
-    assert diff(rgb, cfg("model=posenet_rgb", "optimizer.lr=0.001"), "single") == [
-        "optimizer.lr: trained with 0.0001, now 0.001"]
+    assert diff(rgb, cfg("model=posenet_rgb", "optimizer.lr=0.01"), "single") == [
+        "optimizer.lr: trained with 0.001, now 0.01"]
     dual = cfg()
     assert diff(dual, cfg("stages.single.max_steps=1", "stages.finetune_all.max_steps=1"), "finetune_fc") == []
     assert diff(dual, cfg("stages.separate.max_steps=1"), "finetune_all") == [

@@ -128,14 +128,22 @@ COLOR_AUG_KEYS = ("p", "gain", "gamma", "saturation", "noise_std", "noise_p", "b
 DEPTH_AUG_KEYS = ("hole_p", "hole_scale", "occluder_p", "occluder_depth", "dropout")
 
 
-def build_depth_aug(cfg) -> dict | None:
-    """The checked ``depth_aug`` settings (see :meth:`BatchPreprocessor.corrupt_depth`), or None (off)."""
+def _aug_settings(cfg, keys: tuple[str, ...], what: str) -> dict | None:
+    """``cfg`` as a plain dict (None when empty), every key one of ``keys`` (else a ValueError naming ``what``)."""
     if not cfg:
         return None
     cfg = dict(cfg)
-    unknown = sorted(set(cfg) - set(DEPTH_AUG_KEYS))
+    unknown = sorted(set(cfg) - set(keys))
     if unknown:
-        raise ValueError(f"depth_augment: unknown keys {unknown}; expected some of {list(DEPTH_AUG_KEYS)}")
+        raise ValueError(f"{what}: unknown keys {unknown}; expected some of {list(keys)}")
+    return cfg
+
+
+def build_depth_aug(cfg) -> dict | None:
+    """The checked ``depth_aug`` settings (see :meth:`BatchPreprocessor.corrupt_depth`), or None (off)."""
+    cfg = _aug_settings(cfg, DEPTH_AUG_KEYS, "depth_augment")
+    if cfg is None:
+        return None
     out = {"hole_p": float(cfg.get("hole_p", 0.0)), "occluder_p": float(cfg.get("occluder_p", 0.0)),
            "dropout": float(cfg.get("dropout", 0.0)),
            "hole_scale": tuple(float(v) for v in cfg.get("hole_scale", (0.02, 0.15))),
@@ -152,12 +160,9 @@ def build_depth_aug(cfg) -> dict | None:
 
 def build_color_aug(cfg) -> KA.AugmentationSequential | None:
     """The colour-only photometric augmentation of ``color_aug`` (see the module docstring), or None."""
-    if not cfg:
+    cfg = _aug_settings(cfg, COLOR_AUG_KEYS, "augment")
+    if cfg is None:
         return None
-    cfg = dict(cfg)
-    unknown = sorted(set(cfg) - set(COLOR_AUG_KEYS))
-    if unknown:
-        raise ValueError(f"augment: unknown keys {unknown}; expected some of {list(COLOR_AUG_KEYS)}")
     ops: list[nn.Module] = []
     blur_p = float(cfg.get("blur_p", 0.0))
     if blur_p > 0:
