@@ -11,6 +11,7 @@ defaults:
 name: paper
 crop: 224
 augment: null        # the paper's augmentation is the random crop alone
+depth_augment: null
 baseline: null
 data:
   short_side: 256
@@ -20,6 +21,7 @@ data:
 model:
   backbone: googlenet
   pretrained: imagenet
+  fusion_init: random # the paper trains the fusion layers from their own initialisation
 loss:                 # the paper's λ (Second Floor values)
   color: {beta: 250.0}
   depth: {beta: 300.0}
