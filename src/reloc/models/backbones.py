@@ -18,8 +18,8 @@ name                      reg1                   reg2                   final
 ``mobilenet_v3_large``    features[10], 80 ch    features[12], 112 ch   features[16], 960
 ``efficientnet_lite0``    block 7 (end of        block 10 (end of       head conv, 1280
                           stage 4), 80 ch        stage 5), 112 ch
-``efficientnet_lite1``    block 9, 80 ch         block 13, 112 ch       head conv, 1280
-``efficientnet_lite2``    block 9, 88 ch         block 13, 120 ch       head conv, 1280
+``efficientnet_lite1``    block 10, 80 ch        block 14, 112 ch       head conv, 1280
+``efficientnet_lite2``    block 10, 88 ch        block 14, 120 ch       head conv, 1280
 ``tiny``                  96 ch                  128 ch                 192
 ========================  =====================  =====================  ==============
 
