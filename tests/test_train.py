@@ -211,3 +211,19 @@ def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
     assert runner.build_module("separate").preprocess.depth_aug is None
     off = Runner(cfg_for(scene, tmp_path, "depth_augment=null"))
     assert off.depth_augment("finetune_fc") is None
+
+
+def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
+    """baseline=posenet_rgb after the dual-stream stages: a PoseNet RGB on the same backbone for the steps of
+    stages one and three, in its own folder, printed as the table's last row."""
+    cfg = cfg_for(scene, tmp_path, "baseline=posenet_rgb", "stages.separate.max_steps=4", "stages.separate.val_every=4",
+                  "stages.finetune_fc.max_steps=2", "stages.finetune_fc.val_every=2",
+                  "stages.finetune_all.max_steps=2", "stages.finetune_all.val_every=2")
+    train(cfg)
+    base = tmp_path / "smoke" / "baseline-posenet_rgb" / "single"
+    metrics = json.loads((base / "metrics.json").read_text())
+    assert metrics["steps"] == 4 + 2 and set(metrics["test"]) == {"pose"}
+    ckpt = torch.load(base / "final.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["reloc"]["model"]["backbone"] == cfg.model.backbone and ckpt["reloc"]["model"]["input"] == "rgb"
+    out = capsys.readouterr().out
+    assert "PoseNet RGB, same budget" in out.splitlines()[-3]  # the last row, above the frame counts

@@ -365,7 +365,7 @@ class Runner:
                  cfg.stages.single.max_steps, cfg.paths.exp_dir)
         runner = Runner(cfg)
         runner.dm = self.dm  # the same data (and cache)
-        return runner.run_stage("single")
+        return {**runner.run_stage("single"), "baseline": str(model)}
 
 
 def results_table(results: dict[str, dict]) -> str:
@@ -380,7 +380,8 @@ def results_table(results: dict[str, dict]) -> str:
     if "single" in results and "test" in results["single"]:
         rows.append(("PoseNet", results["single"]["test"]["pose"]))
     if "baseline" in results and "test" in results["baseline"]:
-        rows.append(("PoseNet RGB, same budget", results["baseline"]["test"]["pose"]))
+        name = {"posenet_rgb": "PoseNet RGB"}.get(results["baseline"].get("baseline"), results["baseline"].get("baseline"))
+        rows.append((f"{name}, same budget", results["baseline"]["test"]["pose"]))
     if not rows:
         return "(no test results)"
     conds = ["all"] + [c for c in rows[0][1] if c != "all"]
