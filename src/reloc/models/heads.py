@@ -97,9 +97,9 @@ def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05) -> 
     poses = torch.as_tensor(poses, dtype=torch.float64)
     if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) == 0:
         raise ValueError(f"expected training poses (N, 7) with N >= 1, got {tuple(poses.shape)}")
-    mean, _, _ = mean_pose(poses)
-    xyz_mean = poses[:, :3].mean(0)
-    xyz_scale = poses[:, :3].std(0, unbiased=False).clamp_min(min_scale) if len(poses) > 1 else torch.ones(3)
+    mean, _, _ = mean_pose(poses)  # arithmetic mean position, sign-aligned mean quaternion
+    xyz_mean = mean[:3]
+    xyz_scale = poses[:, :3].std(0, unbiased=False).clamp_min(min_scale)
     regressors = [m for m in model.modules() if isinstance(m, PoseRegressor)]
     for r in regressors:
         r.xyz_mean.copy_(xyz_mean)
