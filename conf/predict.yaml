@@ -19,7 +19,8 @@ short_side: null    # resize frames to this short side before the crop; null: th
 head: null          # null: the primary head (fused | pose | stage one: color); or color | depth of a dual-stream checkpoint
 out_dir: null       # null: <checkpoint folder>/predict-<input folder or split>[-bayes<N>][-<checkpoint name unless final>]
 batch_size: null    # frames per network pass; null: data.eval_batch_size
-num_workers: null   # DataLoader workers decoding and resizing frames; null: data.num_workers
+num_workers: 1      # DataLoader workers decoding and resizing frames while the network runs (0: in turn); null: data.num_workers
+backend: auto       # auto (ONNX Runtime on a CPU, else eager PyTorch; sampling: eager) | eager | torchscript | onnx (reloc.backends)
 bayesian:
   samples: 0        # 0/1: deterministic (centre crop, dropout off); N > 1: N random crops, dropout on (paper: 30)
   dropout: true     # keep dropout active while sampling (false: random crops only)

@@ -4,6 +4,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from torch.utils.data import default_collate
 
 from fakedata import write_seven_scenes, write_depth_png, write_tum, fake_depth
 from reloc.data.cache import CachedFrames, resized_shape
@@ -152,3 +153,78 @@ def test_datamodule_tum_needs_test_root_or_time_blocks(tmp_path):
     dm = _tum_dm(a, tmp_path, test_root=str(b), reader_kwargs={"time_blocks": {"size": 1, "period": 2, "gap": 0}})
     with pytest.raises(ValueError, match=r"data\.test_root.*cannot be combined.*time_blocks"):
         dm.dataset("train")
+
+
+# ------------------------------------------------------------------------- encode once
+
+
+def test_cached_encoding_gives_the_network_inputs_of_encoding_on_the_fly(scene, tmp_path):
+    """The encode-once arrays give the inputs of encoding every batch: same crops, the encoding within its
+    uint16 step (1/131070 plus float32 rounding), colour and metric depth bit-identical; each spec has its
+    own file, built once."""
+    from reloc.data.transforms import BatchPreprocessor
+    from reloc.encodings import EncodingSpec
+
+    cache = CachedFrames(SevenScenes(scene, "all"), tmp_path / "cache", short_side=36)
+    pre = BatchPreprocessor(crop_size=(28, 36), encoding="mnd", max_depth=6.0, normal_sigma=1.0,
+                            color_aug={"p": 1.0, "gain": [0.5, 1.2], "noise_std": 0.02})
+    raw = default_collate([cache[i] for i in range(len(cache))])
+    cache.use_encoding(pre.encoding_spec)
+    pre_encoded = default_collate([cache[i] for i in range(len(cache))])
+    assert pre_encoded["depth_enc"].dtype == torch.uint16 and pre_encoded["depth_enc"].shape == (7, 3, 36, 48)
+    assert pre_encoded["depth_enc_spec"] == ["mnd-max6-sigma1"] * 7
+    for train in (False, True):
+        torch.manual_seed(3)
+        want = pre(raw, train=train)
+        torch.manual_seed(3)
+        got = pre(pre_encoded, train=train)
+        assert sorted(got) == sorted(want) and "depth_enc_spec" not in got
+        assert torch.equal(got["crop_box"], want["crop_box"]) and torch.equal(got["color"], want["color"])
+        assert torch.equal(got["depth"], want["depth"]) and torch.equal(got["K"], want["K"])
+        diff = (got["depth_enc"] - want["depth_enc"]).abs().max().item()
+        assert diff <= 1e-5 and want["depth_enc"].abs().max() > 0.3  # a real encoding, reproduced
+    files = sorted(p.name for p in cache.dir.glob("enc-*.u16"))
+    assert files == ["enc-v1-mnd-max6-sigma1.u16"]
+    stamp = (cache.dir / files[0]).stat().st_mtime_ns
+    cache.use_encoding(EncodingSpec("mnd", 6.0, 1.0))  # the same spec again: read, not rebuilt
+    assert (cache.dir / files[0]).stat().st_mtime_ns == stamp
+    # other settings: never the old file; a model with other settings refuses a batch of another spec
+    cache.use_encoding(EncodingSpec("mnd", 6.0, 0.0))
+    assert len(list(cache.dir.glob("enc-*.u16"))) == 2
+    other = default_collate([cache[i] for i in range(2)])
+    with pytest.raises(ValueError, match=r"precomputed depth encoding is 'mnd-max6-sigma0', but this model encodes "
+                                         r"'mnd-max6-sigma1'"):
+        pre(other, train=False)
+    cache.use_encoding(None)
+    assert "depth_enc" not in cache[0]
+
+
+def test_depth_faults_encode_the_corrupted_depth_not_the_cache(scene, tmp_path):
+    """With depth_aug in training the preprocessor encodes the corrupted depth itself (the cached encoding is of
+    the intact frame); in evaluation it uses the cache."""
+    from reloc.data.transforms import BatchPreprocessor
+
+    cache = CachedFrames(SevenScenes(scene, "all"), tmp_path / "cache", short_side=36)
+    pre = BatchPreprocessor(crop_size=(28, 36), encoding="mnd", depth_aug={"hole_p": 1.0, "hole_scale": [0.3, 0.4]})
+    raw = default_collate([cache[i] for i in range(4)])
+    cache.use_encoding(pre.encoding_spec)
+    pre_encoded = default_collate([cache[i] for i in range(4)])
+    torch.manual_seed(1)
+    want = pre(raw, train=True)
+    torch.manual_seed(1)
+    got = pre(pre_encoded, train=True)
+    assert torch.equal(got["depth_enc"], want["depth_enc"])  # encoded here, from the same corrupted depth
+    assert (want["depth"] == 0).float().mean() > (pre(raw, train=False)["depth"] == 0).float().mean()
+    assert (pre(pre_encoded, train=False)["depth_enc"] - pre(raw, train=False)["depth_enc"]).abs().max() <= 1e-5
+
+
+def test_data_module_precomputes_the_models_encoding(scene, tmp_path):
+    from reloc.data.datamodule import RelocDataModule
+    from reloc.encodings import EncodingSpec
+
+    dm = RelocDataModule(source="7scenes", root=str(scene), short_side=36, batch_size=2, cache_dir=str(tmp_path / "c"))
+    dm.use_encoding(EncodingSpec("normals", 10.0, 0.0))
+    batch = next(iter(dm.test_dataloader()))
+    assert batch["depth_enc"].shape == (2, 3, 36, 48) and batch["depth_enc_spec"][0] == "normals-max10-sigma0"
+    dm.use_encoding(None)  # an RGB-only model: nothing precomputed, in every split already built
+    assert "depth_enc" not in next(iter(dm.test_dataloader()))

@@ -272,3 +272,43 @@ def test_not_a_checkpoint_and_a_checkpoint_without_short_side(run, tmp_path):
     reloc = Relocalizer.from_checkpoint(old, short_side=56, device="cpu")
     paths, expected = csv_poses(run.out / "posenet" / "single" / "eval-test" / "predictions.csv")
     np.testing.assert_allclose(reloc.predict(read_frames(paths[:1])[0]).pose, expected[:1], atol=1e-5, rtol=0)
+
+
+# ------------------------------------------------------------------------- backends (reloc.backends)
+
+
+def test_backends_give_the_eager_poses(run, tmp_path, monkeypatch):
+    """TorchScript and ONNX Runtime run the same network: the poses of eager PyTorch (bit for bit what
+    reloc.evaluate wrote) within float32 rounding; ``auto`` is ONNX on the CPU; the ONNX export is cached."""
+    monkeypatch.setenv("RELOC_CACHE", str(tmp_path / "cache"))
+    ckpt = run.exp / "finetune_all" / "final.ckpt"
+    paths, expected = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
+    colors, depths = read_frames(paths)
+    K = seven_scenes_K(SIZE)
+    eager = Relocalizer.from_checkpoint(ckpt, device="cpu", backend="eager")
+    ref = eager.predict(colors, depths, K).pose
+    np.testing.assert_allclose(ref, expected, atol=1e-6, rtol=0)
+    for backend in ("torchscript", "onnx", "auto"):
+        r = Relocalizer.from_checkpoint(ckpt, device="cpu", backend=backend)
+        assert r.backend_name == ("onnx" if backend == "auto" else backend) == r.describe()["backend"]
+        got = r.predict(colors, depths, K).pose
+        np.testing.assert_allclose(got[:, :3], ref[:, :3], atol=1e-4, rtol=0)
+        np.testing.assert_allclose(got[:, 3:], ref[:, 3:], atol=1e-3, rtol=0)
+        np.testing.assert_allclose(np.linalg.norm(got[:, 3:], axis=1), 1.0, atol=1e-9)
+        np.testing.assert_allclose(r.predict(colors[0], depths[0], K).pose, got[0], atol=1e-6)  # batch 1 too
+    cached = list((tmp_path / "cache" / "onnx").glob("*.onnx"))
+    assert len(cached) == 1  # "onnx" and "auto" share one export of this checkpoint and head
+    stamp = cached[0].stat().st_mtime_ns
+    Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx")
+    assert cached[0].stat().st_mtime_ns == stamp  # loaded, not exported again
+    Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx", head="color")
+    assert len(list((tmp_path / "cache" / "onnx").glob("*.onnx"))) == 2  # another head: its own export
+
+
+def test_backend_choices_are_checked(run):
+    ckpt = run.exp / "finetune_all" / "final.ckpt"
+    with pytest.raises(ValueError, match=r"backend='tensorrt': expected one of auto, eager, torchscript, onnx"):
+        Relocalizer.from_checkpoint(ckpt, device="cpu", backend="tensorrt")
+    with pytest.raises(ValueError, match=r"backend='onnx': Bayesian sampling \(samples=5\) runs dropout"):
+        Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx", samples=5)
+    assert Relocalizer.from_checkpoint(ckpt, device="cpu", samples=5).backend_name == "eager"  # auto while sampling

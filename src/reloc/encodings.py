@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import torch
 from kornia.color import ColorMap, apply_colormap
@@ -52,6 +53,8 @@ from torch import nn
 
 __all__ = [
     "CHANNELS",
+    "ENCODING_VERSION",
+    "EncodingSpec",
     "METHODS",
     "DepthEncoder",
     "channels",
@@ -64,6 +67,9 @@ __all__ = [
 #: output channels of each encoding method
 CHANNELS: dict[str, int] = {"single": 1, "triple": 3, "normals": 3, "jet": 3, "mnd": 3}
 METHODS: tuple[str, ...] = tuple(CHANNELS)
+
+#: bump when an encoding's arithmetic changes: encodings cached by an older version are then not read
+ENCODING_VERSION = 1
 
 #: palette size of the ``jet`` encoding (the paper colours 8-bit intensities)
 JET_COLORS = 256
@@ -183,6 +189,38 @@ def encode_depth(
     else:  # mnd
         out = torch.cat([mapped[:, :2], scaled], dim=1)
     return torch.where(trusted, out, torch.zeros_like(out)).clamp(0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class EncodingSpec:
+    """Everything that determines a frame's encoded depth besides the frame: what a cached encoding is
+    keyed by (:meth:`reloc.data.cache.CachedFrames.use_encoding`). ``key`` is the spec as text, e.g.
+    ``mnd-max10-sigma1``; two specs with the same key give the same encoding of every frame."""
+
+    method: str
+    max_depth: float = 10.0
+    normal_sigma: float = 0.0
+
+    def __post_init__(self):
+        check_method(self.method)
+        if not self.max_depth > 0:
+            raise ValueError(f"expected max_depth > 0, got {self.max_depth}")
+        if not self.normal_sigma >= 0:
+            raise ValueError(f"expected normal_sigma >= 0, got {self.normal_sigma}")
+        object.__setattr__(self, "max_depth", float(self.max_depth))
+        object.__setattr__(self, "normal_sigma", float(self.normal_sigma))
+
+    @property
+    def key(self) -> str:
+        return f"{self.method}-max{self.max_depth:g}-sigma{self.normal_sigma:g}"
+
+    @property
+    def channels(self) -> int:
+        return CHANNELS[self.method]
+
+    def encode(self, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """:func:`encode_depth` with these settings."""
+        return encode_depth(depth, K, self.method, self.max_depth, self.normal_sigma)
 
 
 class DepthEncoder(nn.Module):

@@ -45,6 +45,7 @@ from omegaconf import DictConfig
 from reloc.atomic import check_writable
 from reloc.checkpoints import CheckpointError, read_checkpoint
 from reloc.cli import errors_logged, task_overrides
+from reloc.data.datamodule import precomputed_encoding
 from reloc.evaluation import (
     EvaluationError,
     check_ground_truth,
@@ -172,6 +173,7 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     out_dir = check_writable(out_dir.resolve(), "set out_dir=... to a writable folder")
 
     dm = instantiate(cfg.data, _recursive_=False)
+    dm.use_encoding(precomputed_encoding(module, cfg.encoding.get("precompute", True)))
     ds = dm.dataset(split)
     if module.inputs.get("encoding"):
         ds.require_depth(f"the {module.stage_name!r} checkpoint {ckpt} (depth encoding {module.inputs['encoding']!r})")

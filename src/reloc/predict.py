@@ -46,10 +46,13 @@ name unless final>]``), each written atomically:
   pred_qz`` (unit quaternion, ``qw >= 0``), with ``bayesian.samples > 1`` also ``position_std_m,
   orientation_std_deg``; :func:`reloc.evaluation.read_predictions` reads it.
 - ``predict.json``: provenance (checkpoint, stage, head, inputs, short side, crop, samples, device,
-  input, frame count, files).
+  backend, input, frame count, files) and ``frames_per_second`` (reading, decoding and relocalizing,
+  also printed).
 
-Frames are decoded and resized in a DataLoader (``batch_size``, ``num_workers``: default the data
-config's ``eval_batch_size`` / ``num_workers``) and go through the network in batches.
+Frames are decoded and resized in a DataLoader (``batch_size``: default the data config's
+``eval_batch_size``; ``num_workers``: default 1, so the next batch is read and decoded while the network
+runs on this one) and go through the network in batches, by the ``backend`` (:mod:`reloc.backends`;
+``auto``: ONNX Runtime on a CPU).
 """
 
 from __future__ import annotations
@@ -418,7 +421,7 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
     reloc = Relocalizer.from_checkpoint(ckpt, device=device, samples=samples, dropout=bool(bcfg.get("dropout", True)),
                                         short_side=cfg.get("short_side"), head=cfg.get("head"),
-                                        max_rows=bcfg.get("max_rows"))
+                                        max_rows=bcfg.get("max_rows"), backend=str(cfg.get("backend", "auto")))
     src = cfg.get("input")
     if src:
         frames, fmt = list_frames(str(src), str(cfg.get("input_format", "auto")), need_depth=reloc.needs_depth,
@@ -437,13 +440,17 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     L.seed_everything(int(cfg.get("seed", 0)), verbose=False)  # the random crops of Bayesian sampling
     log.info("predicting %d frames of %s (%s) with %s on %s", len(frames), where, fmt, reloc, device)
     data = cfg.data
+    tp = time.perf_counter()
     result = predict_frames(reloc, frames, batch_size=int(cfg.get("batch_size") or data.get("eval_batch_size") or 32),
                             num_workers=int(cfg.get("num_workers") if cfg.get("num_workers") is not None
                                             else data.get("num_workers", 0)))
+    fps = len(frames) / max(time.perf_counter() - tp, 1e-9)
     meta = reloc.describe()
-    meta.update({"input": where, "input_format": fmt, "seconds": round(time.perf_counter() - t0, 3)})
+    meta.update({"input": where, "input_format": fmt, "seconds": round(time.perf_counter() - t0, 3),
+                 "frames_per_second": round(fps, 2)})
     payload = write_predictions(out_dir, frames, result, meta)
-    print(f"\nPredicted {len(frames)} frames of {where} with {ckpt} ({reloc.head} head) -> {out_dir}\n", flush=True)
+    print(f"\nPredicted {len(frames)} frames of {where} with {ckpt} ({reloc.head} head, {reloc.backend_name} backend) "
+          f"at {fps:.1f} frames/s (reading, decoding and relocalizing) -> {out_dir}\n", flush=True)
     return payload
 
 

@@ -35,8 +35,10 @@ Preprocessing is exactly what evaluation does (``python -m reloc.evaluate``), so
 ``short_side`` by :func:`reloc.data.cache.resize_frame` (PIL bilinear colour, nearest depth, ``K`` scaled
 on the half-pixel grid), as the data module's cache does; then the stage module's
 :class:`~reloc.data.transforms.BatchPreprocessor` (``train=False``: Kornia depth encoding of the whole
-frame, the centre crop, colour normalisation), then the network (eval mode, no gradients), with the
-same arithmetic as :func:`reloc.evaluation.run_model`. ``samples > 1`` is :func:`reloc.bayesian.predict`
+frame, the centre crop, colour normalisation), then the network, run by a backend (:mod:`reloc.backends`;
+``backend=``): ``eager`` has the same arithmetic as :func:`reloc.evaluation.run_model` (bit for bit), ``onnx``
+(ONNX Runtime, what ``auto`` picks on a CPU: about 3x faster there) and ``torchscript`` (frozen, batch norm
+folded) agree with it within float32 rounding. ``samples > 1`` is :func:`reloc.bayesian.predict`
 (dropout active when ``dropout``, that many random crops per frame, averaged; the random crops and
 dropout masks come from torch's global RNG, so ``torch.manual_seed`` makes them reproducible).
 
@@ -61,12 +63,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from reloc.bayesian import forward_samples
+from reloc.backends import build_backend, resolve_backend
 from reloc.bayesian import predict as bayesian_predict
 from reloc.data.cache import resize_frame
 from reloc.data.io import intrinsics_problem
 from reloc.evaluation import PRIMARY_ORDER, pick_device
-from reloc.geometry import normalize_pose, pose_to_matrix
+from reloc.geometry import pose_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -265,7 +267,12 @@ class Relocalizer:
         head: which head's poses (default: the primary head, see the module docstring).
         device: ``"auto"`` (CUDA, then MPS, then the CPU), ``"cpu"``, ``"cuda"``, a ``torch.device``.
         max_rows: at most this many rows (frames x samples) per network pass when sampling.
-        checkpoint: where the module came from (for messages and provenance).
+        checkpoint: where the module came from (for messages and provenance; the ONNX backend caches its
+            export by this file).
+        backend: what runs the network after the PyTorch preprocessing (:mod:`reloc.backends`): ``auto``
+            (default: ONNX Runtime for deterministic prediction on the CPU when ``onnxruntime`` is installed,
+            else eager PyTorch), ``eager`` (the arithmetic of ``reloc.evaluate``, bit for bit), ``torchscript``
+            or ``onnx``; sampling (``samples > 1``) needs ``eager``.
 
     The module is moved to ``device`` and put in eval mode.
     """
@@ -280,6 +287,7 @@ class Relocalizer:
         device: str | torch.device = "auto",
         max_rows: int | None = 512,
         checkpoint: str | Path | None = None,
+        backend: str = "auto",
     ):
         if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
             raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic, N > 1: Bayesian), "
@@ -300,6 +308,15 @@ class Relocalizer:
         self.device = pick_device(device) if isinstance(device, str) and device.lower() in ("auto", "gpu") \
             else torch.device(device)
         self.module.to(self.device).eval()
+        self.backend_name = resolve_backend(str(backend), self.samples, self.device)
+        self.backend = None
+        if self.samples <= 1:
+            from reloc.export import example_inputs
+
+            example = tuple(t.to(self.device) for t in example_inputs(self.module.cpu(), 2, seed=0))
+            self.module.to(self.device)
+            self.backend = build_backend(self.backend_name, self.module, self.head, self.device, example,
+                                         checkpoint=self.checkpoint)
 
     @classmethod
     def from_checkpoint(
@@ -311,6 +328,7 @@ class Relocalizer:
         short_side: int | None = None,
         head: str | None = None,
         max_rows: int | None = 512,
+        backend: str = "auto",
     ) -> Relocalizer:
         """Load a reloc checkpoint (any stage) with :func:`reloc.evaluate.load_module`.
 
@@ -329,7 +347,7 @@ class Relocalizer:
                     "before cropping); pass short_side= (e.g. 128 for the CPU default, 256 for experiment=paper)"
                 )
         return cls(module, short_side, samples=samples, dropout=dropout, head=head, device=device,
-                   max_rows=max_rows, checkpoint=path)
+                   max_rows=max_rows, checkpoint=path, backend=backend)
 
     # -- what the model needs ---------------------------------------------------------------
     @property
@@ -359,11 +377,13 @@ class Relocalizer:
         return {"checkpoint": self.checkpoint, "stage": self.stage, "model": model.get("name"),
                 "backbone": model.get("backbone"), "inputs": dict(self.module.inputs), "head": self.head,
                 "short_side": self.short_side, "crop": list(self.crop), "samples": self.samples,
-                "dropout": self.dropout if self.samples > 1 else False, "device": str(self.device)}
+                "dropout": self.dropout if self.samples > 1 else False, "device": str(self.device),
+                "backend": self.backend_name}
 
     def __repr__(self) -> str:
         return (f"Relocalizer(stage={self.stage!r}, head={self.head!r}, encoding={self.encoding!r}, "
-                f"short_side={self.short_side}, crop={self.crop}, samples={self.samples}, device={self.device})")
+                f"short_side={self.short_side}, crop={self.crop}, samples={self.samples}, device={self.device}, "
+                f"backend={self.backend_name!r})")
 
     # -- steps ------------------------------------------------------------------------------
     def prepare(self, color: Any, depth: Any = None, K: Any = None) -> tuple[dict[str, torch.Tensor], bool]:
@@ -403,8 +423,8 @@ class Relocalizer:
                                                           max_rows=self.max_rows)[self.head]
                 return {"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
                         "orientation_std_deg": ori_std.cpu().numpy()}
-            _, out = forward_samples(self.module, batch, 1, dropout=False)
-            pose = normalize_pose(self.module.head_poses(out)[self.head].detach().double())
+            b = self.module.preprocess(batch, train=False)
+            pose = self.backend(*self.module.net_inputs(b))
             return {"pose": pose.cpu().numpy()}
 
     def predict(self, color: Any, depth: Any = None, K: Any = None) -> Prediction:

@@ -124,6 +124,7 @@ IGNORED_KEYS = (
     "data.cache_dir",
     "data.render_dir",
     "data.eval_batch_size",
+    "encoding.precompute",  # where the encoding is computed: the network inputs agree within 7.6e-6
     *REPRODUCE_KEYS,
 )
 #: the heads each stage reports in metrics.json["test"]

@@ -45,6 +45,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from reloc.atomic import atomic_path, check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError, load_weights
+from reloc.data.datamodule import precomputed_encoding
 from reloc.evaluation import evaluate_stage
 from reloc.loggers import build_loggers, finish_loggers
 from reloc.paths import CONF_DIR
@@ -273,6 +274,7 @@ class Runner:
         module = self.build_module(name)
         if module.inputs.get("encoding"):
             self.dm.dataset("train").require_depth(f"model={cfg.model.name} with depth encoding {module.inputs['encoding']!r}")
+        self.dm.use_encoding(precomputed_encoding(module, cfg.encoding.get("precompute", True)))
         if init is not None:
             meta = load_weights(module, init, from_stages=(PREVIOUS[name],))
             log.info("stage %s: starting from %s (a %s checkpoint)", name, init, meta["stage"])

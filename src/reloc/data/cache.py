@@ -7,12 +7,24 @@ so no depth value is invented across edges), and stores the result as memory-map
     <cache_dir>/<key>/color.u8     (N, 3, h, w) uint8
     <cache_dir>/<key>/depth.f32    (N, 1, h, w) float32 metres, 0 = invalid
     <cache_dir>/<key>/meta.json    shapes, frame paths, the key's inputs
+    <cache_dir>/<key>/enc-v<V>-<spec>.u16   (N, C, h, w) uint16: the depth encoding of each frame (optional)
 
 ``key`` hashes the reader's frame list (paths, file sizes, modification times, depth scale)
 and ``short_side``, so a changed dataset or resolution builds a new cache. The folder is built
 under a temporary name and renamed into place when complete: an interrupted build is never
 mistaken for a cache. Later epochs and runs read uint8/float32 straight from the page cache;
 DataLoader workers only index arrays.
+
+**Encode once** (:meth:`CachedFrames.use_encoding`): a frame's depth encoding has no randomness, and
+cropping commutes with it (:mod:`reloc.data.transforms` encodes the whole frame, then crops), so it is
+computed once per (frame, encoding method, ``max_depth``, ``normal_sigma``, resolution) with the same
+:func:`reloc.encodings.encode_depth` on the cached depth and ``K``, and stored next to the frames. The file
+name holds the spec (:attr:`reloc.encodings.EncodingSpec.key`) and :data:`reloc.encodings.ENCODING_VERSION`,
+and the folder's key holds the frames and the resolution, so a cache built with other settings is never
+read; each sample says which spec its ``depth_enc`` has (``depth_enc_spec``), and the batch preprocessor
+refuses a spec other than its own. Values are stored as ``uint16``, ``round(v · 65535)``: within
+``1 / 131070 ≈ 7.6e-6`` of the float32 encoding (whose values lie in ``[0, 1]``; 0 and 1 exactly), at half the
+size of float32; ``uint8`` would move depth by up to 2 cm at ``max_depth`` 10 m.
 
 Intrinsics are scaled with the image: ``fx' = fx·s_x``, ``cx' = (cx + 0.5)·s_x − 0.5`` (pixel
 centres at integer coordinates, the convention of Kornia and OpenCV).
@@ -36,7 +48,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from reloc.data.io import image_size
 from reloc.data.schema import FrameDataset, make_sample
-from reloc.data.transforms import resized_shape, scale_intrinsics
+from reloc.data.transforms import ENC_LEVELS, resized_shape, scale_intrinsics
+from reloc.encodings import ENCODING_VERSION, EncodingSpec
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +125,43 @@ class CachedFrames(Dataset):
         self.depth = np.memmap(self.dir / "depth.f32", np.float32, "r", shape=(n, 1, h, w))
         self.K = torch.tensor(meta["K"], dtype=torch.float32)
         self.has_depth = ds.has_depth
+        self.encoding: EncodingSpec | None = None
+        self.enc: np.memmap | None = None
+
+    # -- encode once ----------------------------------------------------------------------
+    def encoding_path(self, spec: EncodingSpec) -> Path:
+        return self.dir / f"enc-v{ENCODING_VERSION}-{spec.key}.u16"
+
+    def use_encoding(self, spec: EncodingSpec | None, chunk: int = 32) -> None:
+        """From now on samples carry ``depth_enc`` (uint16 ``(C, h, w)``, the encoding of the whole frame
+        scaled by :data:`~reloc.data.transforms.ENC_LEVELS`) and ``depth_enc_spec`` (``spec.key``), built
+        into the cache on first use (see the module docstring); ``None``: no encoding in the samples."""
+        self.encoding, self.enc = spec, None
+        if spec is None:
+            return
+        if not self.has_depth:
+            self.ds.require_depth(f"the {spec.method!r} depth encoding")
+        n, _, h, w = self.depth.shape
+        path = self.encoding_path(spec)
+        if not path.is_file():
+            t0 = time.perf_counter()
+            tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+            try:
+                out = np.memmap(tmp, np.uint16, "w+", shape=(n, spec.channels, h, w))
+                with torch.inference_mode():
+                    for i in range(0, n, chunk):
+                        depth = torch.from_numpy(np.array(self.depth[i:i + chunk]))
+                        enc = spec.encode(depth, self.K[i:i + chunk])
+                        out[i:i + chunk] = (enc.clamp(0.0, 1.0) * ENC_LEVELS).round().to(torch.int32).numpy()
+                out.flush()
+                del out
+                os.replace(tmp, path)  # another process writing the same encoding gives the same bytes
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            log.info("encoded the depth of %d frames of %s (%s) once in %.1fs -> %s", n, self.ds.name, spec.key,
+                     time.perf_counter() - t0, path)
+        self.enc = np.memmap(path, np.uint16, "r", shape=(n, spec.channels, h, w))
 
     # -- building -------------------------------------------------------------------------
     def _build(self, num_workers: int) -> None:
@@ -177,6 +227,9 @@ class CachedFrames(Dataset):
         s = make_sample(np.array(self.color[i]), np.array(self.depth[i]), f)
         s["K"] = self.K[i]
         s["index"] = i
+        if self.enc is not None:
+            s["depth_enc"] = torch.from_numpy(np.array(self.enc[i]))
+            s["depth_enc_spec"] = self.encoding.key
         return s
 
     @property

@@ -22,8 +22,10 @@ With ``source: rendered`` the benchmark of ``synth`` is rendered on first use in
 (default ``$RELOC_CACHE/rendered``); giving ``root`` instead reads that folder (any 7-Scenes-layout
 scene, e.g. one rendered earlier with ``python -m reloc.data.synth out=...``).
 
-The loaders carry raw uint8 colour and metric depth at the cached resolution; the depth
-encoding and the crops run on the batch on the device (``reloc.data.transforms``).
+The loaders carry raw uint8 colour and metric depth at the cached resolution; the crops run on the
+batch on the device (``reloc.data.transforms``). The depth encoding is computed once per frame into the
+cache when :meth:`RelocDataModule.use_encoding` names it (``encoding.precompute: true``, the default:
+training and evaluation set it to the model's encoding), and otherwise on the batch on the device.
 """
 
 from __future__ import annotations
@@ -36,9 +38,16 @@ import lightning as L
 from torch.utils.data import DataLoader
 
 from reloc.data.cache import CachedFrames
+from reloc.encodings import EncodingSpec
 from reloc.paths import cache_root
 
 log = logging.getLogger(__name__)
+
+
+def precomputed_encoding(module, precompute: bool = True) -> EncodingSpec | None:
+    """The encoding a data module should precompute for a stage ``module`` (its preprocessor's spec; ``None``
+    for an RGB-only model or with ``precompute=False``, the config's ``encoding.precompute``)."""
+    return module.preprocess.encoding_spec if precompute else None
 
 
 class RelocDataModule(L.LightningDataModule):
@@ -80,6 +89,16 @@ class RelocDataModule(L.LightningDataModule):
         self.pin_memory = pin_memory
         self.datasets: dict[str, Any] = {}
         self._scene_root: Path | None = None
+        self.encoding: EncodingSpec | None = None
+
+    def use_encoding(self, spec: EncodingSpec | None) -> None:
+        """Samples of every split carry the precomputed ``spec`` encoding of their frame (encoded once into the
+        cache, :meth:`CachedFrames.use_encoding`); ``None``: none (the preprocessor encodes on the device).
+        Without the cache (``cache: false``) there is nothing to store it in: the preprocessor encodes."""
+        self.encoding = spec
+        for ds in self.datasets.values():
+            if isinstance(ds, CachedFrames):
+                ds.use_encoding(spec)
 
     # -- datasets ---------------------------------------------------------------------------
     @property
@@ -149,6 +168,7 @@ class RelocDataModule(L.LightningDataModule):
                 raise ValueError(f"{root}: split {split!r} of the {self.reader_kind} reader has no frames")
             if self.cache:
                 ds = CachedFrames(ds, self.cache_dir, self.short_side, num_workers=self.num_workers)
+                ds.use_encoding(self.encoding)
             log.info("%s: %d frames (%s split %r of %s)", stage, len(ds), self.reader_kind, split, root)
             self.datasets[stage] = ds
         return self.datasets[stage]

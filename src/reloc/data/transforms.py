@@ -20,7 +20,12 @@ Pipeline, per batch:
    resampling:
    ``fx' = sx·fx``, ``cx' = sx·(cx + 0.5) - 0.5`` (likewise ``y``), ``sx = W'/W``, ``sy = H'/H``.
 3. encode the depth of the **full** (resized) frame with the full-frame ``K``
-   (:func:`reloc.encodings.encode_depth`), *then* crop the encoded map. Encoding before cropping means the
+   (:func:`reloc.encodings.encode_depth`), *then* crop the encoded map. When the batch already carries that
+   encoding (``depth_enc``, uint16 ``(B, C, H, W)`` scaled by :data:`ENC_LEVELS`, with ``depth_enc_spec`` =
+   this preprocessor's :attr:`encoding_spec` key: the frame cache's encode-once arrays,
+   :meth:`reloc.data.cache.CachedFrames.use_encoding`), it is used instead of encoding again, except in
+   training with ``depth_aug`` (the corrupted depth must be encoded); a batch whose ``depth_enc_spec`` is
+   another encoding's raises ``ValueError``. Encoding before cropping means the
    normals at the crop border see their real neighbours (no Sobel border artefacts, and the hole-rim mask
    is right there too), and with ``n_crops > 1`` each frame is encoded once rather than once per crop.
 4. crop with Kornia: a :class:`kornia.augmentation.AugmentationSequential` of ``RandomCrop`` (training, or
@@ -64,9 +69,10 @@ from kornia.enhance import normalize
 from kornia.geometry.transform import resize
 from torch import nn
 
-from reloc.encodings import CHANNELS, check_method, encode_depth
+from reloc.encodings import CHANNELS, EncodingSpec, check_method
 
 __all__ = [
+    "ENC_LEVELS",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "BatchPreprocessor",
@@ -76,6 +82,11 @@ __all__ = [
     "resized_shape",
     "scale_intrinsics",
 ]
+
+#: a precomputed encoding ``v`` in ``[0, 1]`` is stored as ``round(v · ENC_LEVELS)`` in uint16
+ENC_LEVELS = 65535
+#: batch keys of a precomputed encoding (consumed here, never passed through)
+PRECOMPUTED_KEYS = ("depth_enc", "depth_enc_spec")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -250,6 +261,11 @@ class BatchPreprocessor(nn.Module):
         if not max_depth > 0:
             raise ValueError(f"expected max_depth > 0, got {max_depth}")
         self.max_depth = float(max_depth)
+        if not normal_sigma >= 0:
+            raise ValueError(f"expected normal_sigma >= 0, got {normal_sigma}")
+        self.normal_sigma = float(normal_sigma)
+        #: what this preprocessor encodes (``None``: RGB only); a precomputed ``depth_enc`` must have its key
+        self.encoding_spec = None if encoding is None else EncodingSpec(encoding, max_depth, normal_sigma)
         if len(mean) != 3 or len(std) != 3:
             raise ValueError(f"expected 3 values each for mean and std, got {list(mean)} and {list(std)}")
         if min(std) <= 0:
@@ -260,9 +276,6 @@ class BatchPreprocessor(nn.Module):
         if self.resize_short_side is not None and self.resize_short_side < 1:
             raise ValueError(f"expected resize_short_side >= 1 or None, got {resize_short_side}")
         self.max_plausible_depth = max_plausible_depth
-        if not normal_sigma >= 0:
-            raise ValueError(f"expected normal_sigma >= 0, got {normal_sigma}")
-        self.normal_sigma = float(normal_sigma)
 
         jitter = _jitter_args(color_jitter)
         self.color_jitter = jitter
@@ -350,6 +363,27 @@ class BatchPreprocessor(nn.Module):
                 )
         return color, depth, K
 
+    def _precomputed(self, batch: dict, depth_shape: torch.Size, train: bool) -> torch.Tensor | None:
+        """The batch's precomputed encoding as float ``(B, C, H, W)`` in ``[0, 1]``, or ``None`` to encode here."""
+        enc = batch.get("depth_enc")
+        if enc is None:
+            return None
+        spec = batch.get("depth_enc_spec")
+        spec = spec[0] if isinstance(spec, (list, tuple)) and spec else spec
+        if spec != self.encoding_spec.key:
+            raise ValueError(
+                f"the batch's precomputed depth encoding is {spec!r}, but this model encodes {self.encoding_spec.key!r}; "
+                "the data module's cache must be set to the model's encoding (RelocDataModule.use_encoding)"
+            )
+        B, _, H, W = depth_shape
+        C = self.encoding_spec.channels
+        if not isinstance(enc, torch.Tensor) or enc.dtype != torch.uint16 or tuple(enc.shape) != (B, C, H, W):
+            raise ValueError(f"expected a precomputed depth_enc uint16 ({B}, {C}, {H}, {W}) (the frames' size; "
+                             f"not combinable with resize_short_side), got {_desc(enc)}")
+        if train and self.depth_aug is not None:
+            return None  # the depth is corrupted before encoding: encode it here
+        return enc.to(torch.float32) * (1.0 / ENC_LEVELS)
+
     # ----------------------------------------------------------------- forward
     def forward(self, batch: dict, train: bool | None = None, n_crops: int = 1) -> dict:
         """Preprocess ``batch``; ``train=None`` follows ``self.training``. See the module docstring."""
@@ -380,12 +414,13 @@ class BatchPreprocessor(nn.Module):
         if train and depth is not None and self.depth_aug is not None:
             depth = self.corrupt_depth(depth)
 
-        # Encode the full frame, then crop (see the module docstring).
+        # Encode the full frame (or take its precomputed encoding), then crop (see the module docstring).
         masks = None
         if depth is not None:
             parts = [depth]
             if self.encoding is not None:
-                parts.append(encode_depth(depth, K, self.encoding, self.max_depth, self.normal_sigma))
+                cached = self._precomputed(batch, depth.shape, train)
+                parts.append(self.encoding_spec.encode(depth, K) if cached is None else cached)
             masks = torch.cat(parts, dim=1)
 
         frame_index = torch.arange(B, device=color.device)
@@ -414,7 +449,7 @@ class BatchPreprocessor(nn.Module):
 
         out: dict = {}
         for key, value in batch.items():  # pass-through keys first; the processed ones overwrite them
-            if key in ("color", "depth", "K"):
+            if key in ("color", "depth", "K") or key in PRECOMPUTED_KEYS:
                 continue
             out[key] = _repeat_rows(value, B, n_crops)
         if train and self.color_aug is not None:
