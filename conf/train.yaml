@@ -44,6 +44,11 @@ depth_augment:
   occluder_p: 0.3
   occluder_depth: [0.6, 2.0]
   dropout: 0.02
+# GPU path (trainer=gpu trains under bf16 autocast): the network's weights and inputs in channels-last memory format
+# (auto: on a CUDA device), and torch.compile of the network (nn.Module.compile: same checkpoint keys; it pays off
+# on long GPU runs, not on the CPU default's few hundred steps)
+channels_last: auto
+compile: false
 fail_on_nonfinite: true  # NaN/Inf loss: true stops naming the step and batch; false skips the batch and counts it
 # After a dual-stream run that ends with stage three: train this PoseNet (a conf/model name) on the same
 # backbone for the steps of stages one + three, into <exp_dir>/baseline-<model>/, and print it beside the

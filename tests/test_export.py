@@ -301,3 +301,24 @@ def test_latency_benchmark_runs_and_replaces_its_section(tmp_path):
     # a file without the section gets it appended
     assert latency.replace_section("# B\n\n## Other\n\nx\n", "## Inference latency\n\nnew\n") == \
         "# B\n\n## Other\n\nx\n\n## Inference latency\n\nnew\n"
+
+
+def test_channels_last_gives_the_same_poses(tmp_path):
+    """``channels_last`` (the GPU path's memory format) changes the layout of the weights and the inputs,
+    not the network: the poses of a dual-stream module agree with the default layout."""
+    from reloc.relocalizer import Relocalizer
+
+    path = make_checkpoint(tmp_path / "final.ckpt", "finetune_all", "dual_stream")
+    ref = Relocalizer.from_checkpoint(path, device="cpu", backend="eager")
+    fast = Relocalizer.from_checkpoint(path, device="cpu", backend="eager")
+    fast.module.accelerate(channels_last=True)
+    conv = next(m for m in fast.module.model.modules() if isinstance(m, torch.nn.Conv2d))
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last)
+    color = fake_color((64, 56), seed=1)
+    raw = fake_depth((64, 56), seed=1)
+    depth = np.where(raw == 65535, 0, raw).astype(np.float32) / 1000.0
+    K = seven_scenes_K((64, 56))
+    batch, _ = fast.prepare(color, depth, K)
+    inputs = fast.module.net_inputs(fast.module.preprocess(batch, train=False))
+    assert all(t.is_contiguous(memory_format=torch.channels_last) for t in inputs)
+    np.testing.assert_allclose(fast.predict(color, depth, K).pose, ref.predict(color, depth, K).pose, atol=1e-5)

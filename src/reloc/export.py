@@ -261,7 +261,7 @@ def _onnx_session(path: Path):
     try:
         import onnxruntime as ort
     except ImportError as e:
-        raise ExportError("checking model.onnx needs onnxruntime (pip install 'reloc[export]'), or set check=false") from e
+        raise ExportError("checking model.onnx needs onnxruntime (a dependency of reloc: pip install onnxruntime), or set check=false") from e
     opts = ort.SessionOptions()
     opts.log_severity_level = 3
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])

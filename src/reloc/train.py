@@ -85,6 +85,15 @@ class FeatureDataModule(L.LightningDataModule):
         return self.images.test_dataloader()
 
 
+def use_channels_last(setting: Any, device: torch.device) -> bool:
+    """``channels_last`` of ``conf/train.yaml``: ``auto`` is on for a CUDA device, off elsewhere."""
+    if setting == "auto":
+        return device.type == "cuda"
+    if not isinstance(setting, bool):
+        raise ValueError(f"channels_last={setting!r}: expected auto, true or false")
+    return setting
+
+
 def default_stage(cfg: DictConfig) -> str:
     return "all" if cfg.model.name == "dual_stream" else "single"
 
@@ -294,6 +303,8 @@ class Runner:
             shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
         trainer = self.build_trainer(name, stage_dir)
         self.check_ddp_launch(trainer)
+        module.accelerate(channels_last=use_channels_last(cfg.get("channels_last", "auto"), trainer.strategy.root_device),
+                          compile=bool(cfg.get("compile", False)))
         data = self.dm
         if isinstance(module, FinetuneFCStage):
             scfg = cfg.stages[name]

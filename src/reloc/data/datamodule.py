@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from torch.utils.data import DataLoader
 
 from reloc.data.cache import CachedFrames
@@ -69,7 +70,7 @@ class RelocDataModule(L.LightningDataModule):
         num_workers: int = 0,
         cache: bool = True,
         cache_dir: str | None = None,
-        pin_memory: bool = False,
+        pin_memory: bool | str = "auto",
     ):
         super().__init__()
         self.source = source
@@ -86,7 +87,10 @@ class RelocDataModule(L.LightningDataModule):
         self.num_workers = num_workers
         self.cache = cache
         self.cache_dir = Path(cache_dir) if cache_dir else cache_root() / "frames"
-        self.pin_memory = pin_memory
+        if pin_memory not in ("auto", True, False):
+            raise ValueError(f"data.pin_memory={pin_memory!r}: expected auto, true or false")
+        # auto: pinned host memory when there is a CUDA GPU, so Lightning copies each batch without blocking
+        self.pin_memory = torch.cuda.is_available() if pin_memory == "auto" else pin_memory
         self.datasets: dict[str, Any] = {}
         self._scene_root: Path | None = None
         self.encoding: EncodingSpec | None = None

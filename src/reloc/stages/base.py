@@ -134,6 +134,19 @@ class PoseStage(L.LightningModule):
         self.skipped_nonfinite = 0
         self._val_errors: dict[str, list] = {}
 
+    #: network inputs (and the conv weights) in ``torch.channels_last`` memory format (:meth:`accelerate`)
+    channels_last = False
+
+    def accelerate(self, channels_last: bool = False, compile: bool = False) -> None:
+        """GPU settings (``channels_last`` and ``compile`` of ``conf/train.yaml``): the network's weights and
+        inputs in channels-last memory format (what tensor cores want under bf16 autocast), and the network
+        compiled in place (:meth:`torch.nn.Module.compile`: the checkpoint keys stay the same)."""
+        self.channels_last = bool(channels_last)
+        if self.channels_last:
+            self.model.to(memory_format=torch.channels_last)
+        if compile:
+            self.model.compile()
+
     def match_input_norm(self) -> None:
         """With pretrained weights, normalise colour as those weights expect (GoogLeNet: (x-0.5)/0.5)."""
         if not self.hparams.model.get("pretrained"):
@@ -173,13 +186,18 @@ class PoseStage(L.LightningModule):
         if self.inputs.get("encoding") and "depth_enc" not in b:
             raise ValueError("the batch has no encoded depth; is the dataset RGB-only?")
         if self.hparams.model["name"] == "dual_stream":
-            return (b["color"], depth_input(b["depth_enc"]))
-        inp = self.hparams.model.get("input", "rgb")
-        if inp == "rgb":
-            return (b["color"],)
-        if inp == "depth":
-            return (depth_input(b["depth_enc"]),)
-        return (torch.cat([b["color"], depth_input(b["depth_enc"])], dim=1),)
+            inputs = (b["color"], depth_input(b["depth_enc"]))
+        else:
+            inp = self.hparams.model.get("input", "rgb")
+            if inp == "rgb":
+                inputs = (b["color"],)
+            elif inp == "depth":
+                inputs = (depth_input(b["depth_enc"]),)
+            else:
+                inputs = (torch.cat([b["color"], depth_input(b["depth_enc"])], dim=1),)
+        if self.channels_last:
+            inputs = tuple(t.contiguous(memory_format=torch.channels_last) for t in inputs)
+        return inputs
 
     # -- poses of the heads a stage reports ------------------------------------------------
     def head_poses(self, out: dict) -> dict[str, torch.Tensor]:
