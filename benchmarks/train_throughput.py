@@ -1,29 +1,69 @@
 """Training throughput of the dual-stream network: samples/s of full optimisation steps
 (on-device MND encoding + crop, forward, backward, Adam step) for stage one and stage three, and
-of stage two's fusion-layer steps on precomputed features.
+of stage two's fusion-layer steps on precomputed features, in fp32 (the baseline) and bf16.
 
-    python benchmarks/train_throughput.py [--crops 112 224] [--batch 24] [--steps 5]
+    python benchmarks/train_throughput.py [--crops 112 224 96x128] [--batch 24] [--steps 5]
+        [--device cpu|cuda] [--precision 32 bf16] [--channels-last] [--out docs/benchmarks.md]
+    python benchmarks/train_throughput.py --quick [--out /tmp/bench.md]   # tiny backbone, crop 32: seconds
 
-Synthetic uint8/metre batches of the cached resolution (crop / 0.875 short side, 4:3), so it
-measures compute, not data loading (see data_pipeline.py for that). Prints a Markdown table.
+Synthetic uint8/metre batches of the cached resolution (4:3 frames of the crop's short side:
+``round(c / 0.875)`` for a square crop ``c``, ``round(h * 7 / 6)`` for ``h x w``, so 112 -> 128, 224 -> 256,
+96x128 -> 112 the CPU default; ``--short-side`` sets it for every crop), so it measures compute, not data
+loading (see data_pipeline.py for that).
+
+``--precision``: ``32`` is plain fp32 (the baseline); ``bf16`` runs the forward pass and the loss under
+``torch.autocast(device_type, dtype=torch.bfloat16)`` (the encoding, the backward pass and the Adam step stay
+as they are). ``--channels-last`` adds, for every precision, a row with the model and the network's image
+inputs in ``torch.channels_last`` memory format. One row per crop x precision (x memory format); the speed-up
+column divides each stage's samples/s by the same crop's fp32 row (contiguous memory format: plain eager fp32,
+the baseline). Prints the machine line and a Markdown table; ``--out FILE`` writes it into ``FILE`` as the
+``## Training throughput`` section.
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
+import contextlib
+import sys
 import time
-from datetime import date
+from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
 
-from reloc.paths import CONF_DIR
-from reloc.stages.modules import FinetuneAllStage, SeparateStage
+if str(Path(__file__).resolve().parent) not in sys.path:  # common.py, also when loaded by file location
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import apply_defaults, command_line, crop_label, parse_crop, print_header, short_side_for  # noqa: E402
+from common import write_section  # noqa: E402
+
+from reloc.paths import CONF_DIR  # noqa: E402
+from reloc.stages.modules import FinetuneAllStage, SeparateStage  # noqa: E402
+
+SECTION = "## Training throughput"
+BASELINE = "fp32 eager PyTorch (contiguous memory format), the `32` row of each crop"
+PRECISIONS = ("32", "bf16")
+STAGE2_BATCH = 128
+
+FULL = {"crops": [(112, 112), (224, 224)], "batch": 24, "steps": 5, "backbone": "efficientnet_lite0",
+        "precision": ["32"]}
+QUICK = {"crops": [(32, 32)], "batch": 2, "steps": 1, "backbone": "tiny", "precision": ["32", "bf16"]}
 
 
-def batch(B: int, crop: int, device) -> dict:
-    h = round(crop / 0.875)
+def configs(backbone: str) -> tuple[dict, dict, dict]:
+    """The model (untrained ``backbone``), loss and MND encoding configs of the stages."""
+    model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "dual_stream.yaml"))
+    model["backbone"] = backbone
+    model["pretrained"] = None  # untrained weights: the timing does not depend on them
+    loss = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "loss" / "euclidean.yaml"))
+    enc = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "encoding" / "mnd.yaml"))
+    return model, loss, enc
+
+
+def batch(B: int, crop, device, short_side: int | None = None) -> dict:
+    """A synthetic batch of ``B`` uint8 colour images and metric depth maps, 4:3 frames of ``short_side``
+    rows (default: :func:`common.short_side_for` the crop; an int crop is square)."""
+    crop = (crop, crop) if isinstance(crop, int) else tuple(crop)
+    h = short_side or short_side_for(crop)
     w = round(h * 4 / 3)
     K = torch.tensor([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
     return {
@@ -34,74 +74,187 @@ def batch(B: int, crop: int, device) -> dict:
     }
 
 
-def time_steps(module, b: dict, steps: int, device) -> float:
+def autocast(device, precision: str):
+    """``torch.autocast`` to bf16 for ``precision="bf16"``, nothing for ``"32"``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
+    if precision == "32":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
+def _memory_format(inputs, channels_last: bool):
+    if not channels_last:
+        return list(inputs)
+    return [t.contiguous(memory_format=torch.channels_last) if t.dim() == 4 else t for t in inputs]
+
+
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def time_steps(module, b: dict, steps: int, device, precision: str = "32", channels_last: bool = False,
+               warmup: int = 1) -> float:
+    """Samples/s of ``steps`` full optimisation steps of ``module`` on the batch ``b`` (after ``warmup``)."""
+    if channels_last:
+        module.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam([p for p in module.parameters() if p.requires_grad], 1e-4)
     module.train()
 
     def step():
         x = module.preprocess(b, train=True)
-        out = module.model(*module.net_inputs(x))
-        loss, _ = module.criterion(out, x["pose"])
+        inputs = _memory_format(module.net_inputs(x), channels_last)
+        with autocast(device, precision):
+            out = module.model(*inputs)
+            loss, _ = module.criterion(out, x["pose"])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    step()  # warm-up
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    for _ in range(warmup):
+        step()
+    _sync(device)
     t0 = time.perf_counter()
     for _ in range(steps):
         step()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    _sync(device)
     return steps * b["color"].shape[0] / (time.perf_counter() - t0)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--crops", type=int, nargs="+", default=[112, 224])
-    ap.add_argument("--batch", type=int, default=24)
-    ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--backbone", default="efficientnet_lite0", help="any reloc backbone (the paper's: googlenet)")
-    args = ap.parse_args()
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "dual_stream.yaml"))
-    model["backbone"] = args.backbone
-    model["pretrained"] = None  # untrained weights: the timing does not depend on them
-    loss = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "loss" / "euclidean.yaml"))
-    enc = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "encoding" / "mnd.yaml"))
+def stage2_rate(s3, b: dict, steps: int, device, precision: str = "32", batch_size: int = STAGE2_BATCH,
+                warmup: int = 1) -> float:
+    """Samples/s of stage two's steps: the fusion layers on stream features computed once (``batch_size``)."""
+    s3.eval()
+    with torch.no_grad():
+        feats = s3.model.stream_features(*s3.net_inputs(s3.preprocess(b, train=False)))
+    s3.train()
+    feats = feats.repeat(-(-batch_size // feats.shape[0]), 1)[:batch_size]
+    gt = b["pose"][:1].repeat(batch_size, 1)
+    opt = torch.optim.Adam(s3.model.fusion.parameters(), 1e-4)
+
+    def step():
+        with autocast(device, precision):
+            loss_v, _ = s3.criterion({"pose": s3.model.fusion_forward(feats)}, gt)
+        opt.zero_grad()
+        loss_v.backward()
+        opt.step()
+
+    for _ in range(warmup):
+        step()
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    _sync(device)
+    return steps * batch_size / (time.perf_counter() - t0)
+
+
+def measure(crop, precision: str, args, channels_last: bool = False) -> dict:
+    """Stage one, two and three samples/s of one crop at one precision: ``{"stage1", "stage2", "stage3"}``."""
+    crop = (crop, crop) if isinstance(crop, int) else tuple(crop)
+    device = torch.device(args.device)
+    model, loss, enc = configs(args.backbone)
+    torch.manual_seed(0)
+    b = batch(args.batch, crop, device, args.short_side)
+    crop_arg = crop[0] if crop[0] == crop[1] else list(crop)
+    s1 = SeparateStage(model=model, encoding=enc, loss=loss, crop=crop_arg).to(device)
+    r1 = time_steps(s1, b, args.steps, device, precision, channels_last)
+    del s1
+    s3 = FinetuneAllStage(model=model, encoding=enc, loss=loss, crop=crop_arg).to(device)
+    r3 = time_steps(s3, b, args.steps, device, precision, channels_last)
+    r2 = stage2_rate(s3, b, args.steps, device, precision)
+    del s3
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    return {"stage1": r1, "stage2": r2, "stage3": r3}
+
+
+def variants(args) -> list[tuple[str, bool]]:
+    """``(precision, channels_last)`` of every row of a crop: each precision, then (``--channels-last``) each
+    precision in channels-last memory format."""
+    out = [(p, False) for p in args.precision]
+    if args.channels_last:
+        out += [(p, True) for p in args.precision]
+    return out
+
+
+def run(args: argparse.Namespace) -> list[dict]:
+    """One row per crop x :func:`variants`: ``{crop, short_side, precision, channels_last, stage1..3, speedup}``
+    (``speedup``: per stage, over the crop's fp32 contiguous row; ``None`` without one)."""
     rows = []
     for crop in args.crops:
-        torch.manual_seed(0)
-        b = batch(args.batch, crop, device)
-        s1 = SeparateStage(model=model, encoding=enc, loss=loss, crop=crop).to(device)
-        r1 = time_steps(s1, b, args.steps, device)
-        s3 = FinetuneAllStage(model=model, encoding=enc, loss=loss, crop=crop).to(device)
-        r3 = time_steps(s3, b, args.steps, device)
-        # stage two: the fusion layers on precomputed stream features (batch 128)
-        s3.eval()
-        with torch.no_grad():
-            feats = s3.model.stream_features(*s3.net_inputs(s3.preprocess(b, train=False)))
-        s3.train()
-        feats = feats.repeat(-(-128 // feats.shape[0]), 1)[:128]
-        gt = b["pose"][:1].repeat(128, 1)
-        opt = torch.optim.Adam(s3.model.fusion.parameters(), 1e-4)
-        for i in range(args.steps + 1):
-            if i == 1:
-                t0 = time.perf_counter()
-            loss_v, _ = s3.criterion({"pose": s3.model.fusion_forward(feats)}, gt)
-            opt.zero_grad()
-            loss_v.backward()
-            opt.step()
-        r2 = args.steps * 128 / (time.perf_counter() - t0)
-        rows.append((crop, r1, r2, r3))
-        del s1, s3
-    print(f"\nDual-stream {args.backbone} training throughput, batch {args.batch}, MND, device {device} "
-          f"({platform.machine()}, {torch.get_num_threads()} threads, {date.today()})\n")
-    print("| crop | stage 1 (both streams) samples/s | stage 2 (fusion on features, batch 128) samples/s | stage 3 (everything) samples/s |")
-    print("|---|---|---|---|")
-    for crop, r1, r2, r3 in rows:
-        print(f"| {crop} | {r1:.1f} | {r2:.0f} | {r3:.1f} |")
+        crop_rows = []
+        for precision, cl in variants(args):
+            print(f"crop {crop_label(crop)}, precision {precision}{', channels-last' if cl else ''} on {args.device}"
+                  " ...", file=sys.stderr, flush=True)
+            r = measure(crop, precision, args, cl)
+            crop_rows.append({"crop": list(crop), "short_side": args.short_side or short_side_for(crop),
+                              "precision": precision, "channels_last": cl, **r})
+        base = next((r for r in crop_rows if r["precision"] == "32" and not r["channels_last"]), None)
+        for r in crop_rows:
+            r["speedup"] = None if base is None else {k: r[k] / base[k] for k in ("stage1", "stage2", "stage3")}
+        rows += crop_rows
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| crop (short side) | precision | stage 1 (both streams) samples/s | stage 2 (fusion on features, "
+             f"batch {STAGE2_BATCH}) samples/s | stage 3 (everything) samples/s "
+             "| speed-up over fp32 (stage 1 / 2 / 3) |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        prec = "fp32" if r["precision"] == "32" else r["precision"]
+        prec += ", channels-last" if r["channels_last"] else ""
+        if r["speedup"] is None:
+            up = "-"
+        elif r["precision"] == "32" and not r["channels_last"]:
+            up = "baseline"
+        else:
+            up = " / ".join(f"{r['speedup'][k]:.2f}x" for k in ("stage1", "stage2", "stage3"))
+        lines.append(f"| {crop_label(r['crop'])} ({r['short_side']}) | {prec} | {r['stage1']:.1f} | "
+                     f"{r['stage2']:.0f} | {r['stage3']:.1f} | {up} |")
+    return "\n".join(lines)
+
+
+def describe(body: str, args) -> str:
+    return (f"Dual-stream {args.backbone} (untrained weights), MND depth, batch {args.batch}, device {args.device}: "
+            f"full optimisation steps (on-device encoding and crop, forward, backward, Adam step) on synthetic "
+            f"batches (compute only, no data loading), {args.steps} timed steps after one warm-up step. "
+            f"bf16: `torch.autocast(dtype=torch.bfloat16)` around the forward pass and the loss. The baseline is "
+            f"{BASELINE}.\n\n{body}\n")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--crops", type=parse_crop, nargs="+", help="crops N or HxW (default 112 224)")
+    ap.add_argument("--batch", type=int, help="batch size of stages one and three (default 24)")
+    ap.add_argument("--steps", type=int, help="timed steps per measurement (default 5)")
+    ap.add_argument("--backbone", help="any reloc backbone (default efficientnet_lite0; the paper's: googlenet)")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: cuda if available")
+    ap.add_argument("--precision", nargs="+", choices=PRECISIONS,
+                    help="32 (fp32, the baseline) and/or bf16 (autocast); default 32")
+    ap.add_argument("--channels-last", action="store_true", help="also rows in channels-last memory format")
+    ap.add_argument("--short-side", type=int, default=None, help="the frames' short side for every crop")
+    ap.add_argument("--quick", action="store_true", help="tiny backbone, crop 32, batch 2, 1 step, fp32 + bf16")
+    ap.add_argument("--out", type=Path, default=None, help="write the table into this Markdown file's section")
+    args = apply_defaults(ap.parse_args(argv), FULL, QUICK)
+    args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda: no CUDA GPU on this machine")
+    if args.batch < 1 or args.steps < 1:
+        ap.error("--batch and --steps must be >= 1")
+    args.precision = list(dict.fromkeys(args.precision))
+    return args
+
+
+def main(argv: list[str] | None = None) -> str:
+    args = parse_args(argv)
+    print_header("Training throughput", BASELINE)
+    body = table(run(args))
+    print(body)
+    if args.out is not None:
+        write_section(args.out, SECTION, describe(body, args), command_line("train_throughput.py", argv))
+    return body
 
 
 if __name__ == "__main__":
