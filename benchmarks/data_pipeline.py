@@ -1,5 +1,5 @@
-"""Data-pipeline benchmark: the cached loader + on-device Kornia encoding/cropping against decoding
-and encoding every sample in DataLoader workers with PIL/NumPy (the baseline).
+"""Data-pipeline benchmark: the cached loader with the depth encoded once, and with the Kornia encoding of
+every batch, against decoding and encoding every sample in DataLoader workers with PIL/NumPy (the baseline).
 
     python benchmarks/data_pipeline.py [--root SCENE_OR_FLAT_FOLDER] [--batches 20] [--workers 2] [--out FILE]
     python benchmarks/data_pipeline.py --quick [--out /tmp/bench.md]   # small rendered benchmark, 2 batches
@@ -168,11 +168,28 @@ def decode_once(ctx: Context) -> dict:
             "cache_s": t_cache, "note": f"opening (building, the first time) the cache took {t_cache:.1f}s"}
 
 
+def encode_once(ctx: Context) -> dict:
+    """reloc's default path: the cache also holds each frame's MND encoding (computed once, uint16), so the batch
+    preprocessor only crops it with the colour's window (``encoding.precompute: true``)."""
+    a = ctx.args
+    cached = CachedFrames(ctx.ds, ctx.cache_dir, a.short_side)
+    pre = BatchPreprocessor(crop_size=a.crop, encoding="mnd", max_depth=10.0).to(ctx.device)
+    t0 = time.perf_counter()
+    cached.use_encoding(pre.encoding_spec)
+    t_enc = time.perf_counter() - t0
+    loader = DataLoader(cached, batch_size=a.batch_size, shuffle=True, num_workers=0)
+    return {"load": rate(loader, a.batches), "full": rate(loader, a.batches, on_device_step(pre, ctx.device)),
+            "encode_s": t_enc, "note": f"encoding the {len(cached)} frames once took {t_enc:.1f}s"}
+
+
 #: the table's rows, in order; the first is the baseline
 PIPELINES: list[Pipeline] = [
     Pipeline("per_sample", "per sample in {workers} workers: PIL decode + resize, NumPy MND + crop (baseline)",
              per_sample),
-    Pipeline("decode_once", "decode-once cache (memmap), Kornia MND + crop on the batch ({device})", decode_once),
+    Pipeline("decode_once", "decode-once cache (memmap), Kornia MND of every batch + crop ({device}): before the "
+             "encode-once cache", decode_once),
+    Pipeline("encode_once", "decode-once cache with the MND encoded once (memmap), crop on the batch ({device}): "
+             "reloc's default", encode_once),
 ]
 
 

@@ -152,11 +152,11 @@ def latency_step(args, out: Path) -> dict:
     if args.cpu_dry_run:
         argv = ["--quick", "--devices", "cpu"]
     else:
-        argv = ["--sizes", "224", "--devices", "cuda", "cpu", "--backbone", args.backbone, "--onnx-exporter", "legacy"]
+        argv = ["--sizes", "224", "--devices", "cuda", "cpu", "--backbone", args.backbone]
     a = latency.parse_args(argv)
     rows = latency.run(a)
     return {"argv": argv, "baseline": latency.BASELINE,
-            "rows": [{"crop": crop, "device": dev, **{k: (None if v is None else {"p50_ms": v[0], "p90_ms": v[1]})
+            "rows": [{"crop": list(crop), "device": dev, **{k: (None if v is None else {"p50_ms": v[0], "p90_ms": v[1]})
                                                       for k, v in r.items()}} for crop, dev, r in rows],
             "markdown": latency.describe(latency.table(rows), a)}
 

@@ -1,39 +1,39 @@
-"""Inference latency per frame at batch 1: the PyTorch network, the whole Relocalizer.predict, TorchScript
-and ONNX Runtime, for the dual-stream network (MND depth) at the CPU default crop and the paper's.
+"""Inference latency per frame at batch 1: ``Relocalizer.predict`` on each backend against today's eager path,
+for the dual-stream network (MND depth) at the CPU default input and at the paper's 224 crops.
 
-    python benchmarks/latency.py [--sizes 112 224] [--runs 50] [--warmup 5] [--out docs/benchmarks.md]
+    python benchmarks/latency.py [--ckpt outputs/default/finetune_all/final.ckpt] [--sizes 96x128 224]
+                                 [--runs 50] [--warmup 5] [--out docs/benchmarks.md]
     python benchmarks/latency.py --quick [--out /tmp/bench.md]   # tiny backbone, crop 32, 2 runs: seconds
 
-Crop 112 is taken from frames resized to a short side of 128 (the CPU default), crop 224 from 256
-(the paper's); any ``--sizes`` crop uses the short side ``round(crop / 0.875)``. Untrained weights
-(latency does not depend on them): the stage-three module is built directly, nothing is trained or
-read. Each row times, per frame (:data:`MEASUREMENTS`, one column each, in this order):
+A crop ``h x w`` is taken from frames resized to the short side :func:`common.short_side_for` gives:
+96x128 from 112 (the CPU default), 224 from 256 (the paper's). ``--ckpt``: a trained stage-three
+checkpoint (the main job's), whose weights are loaded into the module of every crop size (the network is
+fully convolutional up to its global pooling, so the same weights run at 224); without it the module is
+built untrained from ``--backbone`` (latency does not depend on the weights). Each row times, per frame
+(:data:`MEASUREMENTS`, one column each, in this order):
 
-- **network** (the baseline: eager PyTorch): ``module.model`` on the preprocessed inputs (colour crop and
-  MND-encoded depth crop), under ``torch.inference_mode``;
-- **Relocalizer.predict**: the whole API call on a raw ``--frame``-sized (640x480) uint8 colour image and
-  metric depth: input checks, the PIL resize to the short side, the Kornia MND encoding of the whole
-  frame, the centre crop, the network and the pose as numpy (:class:`reloc.relocalizer.Relocalizer`);
-- **TorchScript**: the network traced by :mod:`reloc.export` (``model.ts``), on the same inputs;
-- **ONNX Runtime**: ``model.onnx`` of :mod:`reloc.export` in an ``onnxruntime.InferenceSession``
-  (CPU provider; on a GPU row the CUDA provider when onnxruntime has it, else ``-``).
+- **network, eager**: ``module.model`` alone on the preprocessed inputs, under ``torch.inference_mode``;
+- **Relocalizer.predict** with ``backend=eager`` (**the baseline**: the path before the backends existed),
+  ``torchscript`` and ``onnx`` (:mod:`reloc.backends`; ``auto`` picks ``onnx`` on a CPU): the whole API call
+  on a raw ``--frame``-sized (640x480) uint8 colour image and metric depth: input checks, the PIL resize to
+  the short side, the Kornia MND encoding of the whole frame, the centre crop, the network, the pose as numpy.
 
 A new column is one more :class:`Measurement` in :data:`MEASUREMENTS`: a key, a column title and a function
-of the :class:`Context` (module, Relocalizer, inputs, raw frame, device, options) returning
-``(median, p90)`` in milliseconds (:func:`common.time_calls`) or ``None`` (shown as ``-``).
+of the :class:`Context` returning ``(median, p90)`` in milliseconds (:func:`common.time_calls`) or ``None``
+(shown as ``-``).
 
-Rows for the CPU and, when there is one, the GPU (``torch.cuda.synchronize`` around every timed call).
-After ``--warmup`` untimed calls, each of ``--runs`` calls is timed on its own: the table gives the
-median and the 90th percentile in milliseconds. Prints the machine line and a Markdown table; ``--out FILE``
-also writes it into ``FILE`` as the ``## Inference latency`` section (replacing that section if there is
-one, else appended), with the command, the machine line (:func:`common.machine`) and the date.
+Rows for the CPU and, when there is one, the GPU (``torch.cuda.synchronize`` around every timed call; the
+``onnx`` backend needs onnxruntime-gpu there, else ``-``). After ``--warmup`` untimed calls, each of
+``--runs`` calls is timed on its own: the table gives the median and the 90th percentile in milliseconds,
+and the frame rate of the fastest backend at its median. Prints the machine line and a Markdown table;
+``--out FILE`` also writes it into ``FILE`` as the ``## Inference latency`` section (replacing that section
+if there is one, else appended), with the command, the machine line (:func:`common.machine`) and the date.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 import warnings
 from collections.abc import Callable
 from typing import NamedTuple
@@ -45,34 +45,47 @@ from omegaconf import OmegaConf
 
 if str(Path(__file__).resolve().parent) not in sys.path:  # common.py, also when loaded by file location
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import apply_defaults, command_line, machine, print_header, time_calls, write_section  # noqa: E402
+from common import (apply_defaults, command_line, crop_label, machine, parse_crop, print_header,  # noqa: E402
+                    short_side_for, time_calls, write_section)
 from common import replace_section as _replace  # noqa: E402
 
-from reloc.export import example_inputs, export_onnx, export_torchscript, input_spec, pose_network  # noqa: E402
 from reloc.paths import CONF_DIR  # noqa: E402
 from reloc.relocalizer import Relocalizer  # noqa: E402
 from reloc.stages.modules import FinetuneAllStage  # noqa: E402
 
 SECTION = "## Inference latency"
-BASELINE = "the eager PyTorch network (`network` column)"
+BASELINE = "`Relocalizer.predict` with the eager PyTorch backend (the path before reloc.backends)"
 
-FULL = {"sizes": [112, 224], "runs": 50, "warmup": 5, "backbone": "efficientnet_lite0", "frame": (640, 480),
-        "onnx_exporter": "auto"}
-QUICK = {"sizes": [32], "runs": 2, "warmup": 1, "backbone": "tiny", "frame": (64, 48), "onnx_exporter": "legacy"}
+FULL = {"sizes": [(96, 128), (224, 224)], "runs": 50, "warmup": 5, "backbone": "efficientnet_lite0",
+        "frame": (640, 480)}
+QUICK = {"sizes": [(32, 32)], "runs": 2, "warmup": 1, "backbone": "tiny", "frame": (64, 48)}
 
 
-def build_module(crop: int, backbone: str) -> FinetuneAllStage:
-    """The stage-three dual-stream module (MND depth, untrained weights) at crop ``crop``."""
+def build_module(crop, backbone: str, ckpt: Path | None = None) -> FinetuneAllStage:
+    """The stage-three dual-stream module (MND depth) at crop ``crop`` (``int`` or ``(h, w)``): untrained
+    ``backbone``, or the model of the checkpoint ``ckpt`` with its weights."""
+    crop = (crop, crop) if isinstance(crop, int) else tuple(crop)
+    if ckpt is not None:
+        from reloc.evaluate import load_module
+
+        src = load_module(Path(ckpt))
+        hp = src.hparams
+        module = FinetuneAllStage(model=hp["model"], encoding=hp["encoding"], loss=hp["loss"], crop=list(crop),
+                                  short_side=short_side_for(crop))
+        module.load_state_dict(src.state_dict())
+        return module.eval()
     model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "dual_stream.yaml"))
     model["backbone"] = backbone
     model["pretrained"] = None  # untrained weights: the timing does not depend on them
     loss = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "loss" / "euclidean.yaml"))
     enc = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "encoding" / "mnd.yaml"))
-    return FinetuneAllStage(model=model, encoding=enc, loss=loss, crop=crop, short_side=short_side_of(crop)).eval()
+    return FinetuneAllStage(model=model, encoding=enc, loss=loss, crop=list(crop),
+                            short_side=short_side_for(crop)).eval()
 
 
-def short_side_of(crop: int) -> int:
-    return round(crop / 0.875)  # 112 -> 128 (CPU default), 224 -> 256 (the paper's)
+def short_side_of(crop) -> int:
+    """The frames' short side of ``crop`` (``int`` or ``(h, w)``): 112 -> 128, 224 -> 256, 96x128 -> 112."""
+    return short_side_for((crop, crop) if isinstance(crop, int) else tuple(crop))
 
 
 def raw_frame(w: int, h: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -91,16 +104,14 @@ class Context(NamedTuple):
     """What a measurement of one crop size on one device gets (a NamedTuple, not a dataclass: the tests load
     this file by its location, without a ``sys.modules`` entry, which dataclasses need)."""
 
-    crop: int
+    crop: tuple[int, int]
     device: torch.device
     module: FinetuneAllStage  # the stage-three module on ``device``, eval mode
-    reloc: Relocalizer  # around ``module`` (eager)
     inputs: tuple[torch.Tensor, ...]  # the network's preprocessed inputs, on ``device``
     color: np.ndarray  # the raw frame (uint8 colour, metric depth, K) for Relocalizer.predict
     depth: np.ndarray
     K: np.ndarray
-    args: argparse.Namespace  # runs, warmup, backbone, frame, onnx_exporter
-    tmp: Path  # a scratch folder for exported files
+    args: argparse.Namespace  # runs, warmup, backbone, frame, ckpt
 
     def time(self, fn: Callable[[], object], device: torch.device | None = None) -> tuple[float, float]:
         return time_calls(fn, self.args.runs, self.args.warmup, self.device if device is None else device)
@@ -120,96 +131,76 @@ def network(ctx: Context) -> tuple[float, float]:
     return ctx.time(call)
 
 
-def predict(ctx: Context) -> tuple[float, float]:
-    return ctx.time(lambda: ctx.reloc.predict(ctx.color, ctx.depth, ctx.K))
+def predict_with(backend: str) -> Callable[[Context], tuple[float, float] | None]:
+    """``Relocalizer.predict`` on the raw frame with ``backend`` (``None`` where the backend cannot run here)."""
+
+    def run(ctx: Context) -> tuple[float, float] | None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                reloc = Relocalizer(ctx.module, short_side_of(ctx.crop), device=ctx.device, backend=backend)
+        except ValueError as e:  # e.g. onnx on a GPU without onnxruntime-gpu
+            print(f"  {backend}: not measured ({e})", file=sys.stderr)
+            return None
+        return ctx.time(lambda: reloc.predict(ctx.color, ctx.depth, ctx.K))
+
+    return run
 
 
-def torchscript(ctx: Context) -> tuple[float, float]:
-    net = pose_network(ctx.module, ctx.reloc.head)
-    ts_path = ctx.tmp / f"model-{ctx.crop}-{ctx.device.type}.ts"
-    export_torchscript(net, tuple(t.clone() for t in ctx.inputs), ts_path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # torch 2.14 deprecates TorchScript; it still runs
-        ts = torch.jit.load(str(ts_path), map_location=ctx.device)
-
-    def call():
-        with torch.inference_mode():
-            return ts(*ctx.inputs)
-
-    return ctx.time(call)
-
-
-def onnx(ctx: Context) -> tuple[float, float] | None:
-    try:
-        import onnxruntime as ort
-    except ImportError:
-        return None
-    providers = ["CPUExecutionProvider"] if ctx.device.type == "cpu" else \
-        (["CUDAExecutionProvider"] if "CUDAExecutionProvider" in ort.get_available_providers() else [])
-    if not providers:
-        return None
-    module = ctx.module
-    module.cpu()
-    names = [s["name"] for s in input_spec(module)]
-    onnx_path = ctx.tmp / f"model-{ctx.crop}.onnx"
-    if not onnx_path.exists():
-        export_onnx(pose_network(module, ctx.reloc.head), example_inputs(module, 2, seed=0), onnx_path, names,
-                    opset=18, exporter=ctx.args.onnx_exporter)
-    module.to(ctx.device)
-    sess = ort.InferenceSession(str(onnx_path), providers=providers)
-    feed = {n: t.detach().cpu().numpy() for n, t in zip(names, ctx.inputs)}
-    return ctx.time(lambda: sess.run(["pose"], feed), torch.device("cpu"))
-
-
-#: the table's timed columns, in order; the first is the baseline
+#: the table's timed columns, in order; ``predict_eager`` is the baseline
 MEASUREMENTS: list[Measurement] = [
-    Measurement("network", "network (PyTorch eager, the baseline)", network),
-    Measurement("predict", "Relocalizer.predict (resize + MND + network)", predict),
-    Measurement("torchscript", "TorchScript", torchscript),
-    Measurement("onnx", "ONNX Runtime", onnx),
+    Measurement("network", "network alone, eager", network),
+    Measurement("predict_eager", "Relocalizer.predict, eager (baseline)", predict_with("eager")),
+    Measurement("predict_torchscript", "Relocalizer.predict, TorchScript", predict_with("torchscript")),
+    Measurement("predict_onnx", "Relocalizer.predict, ONNX Runtime", predict_with("onnx")),
 ]
 
 
-def context(crop: int, device: torch.device, args, tmp: Path) -> Context:
+def context(crop, device: torch.device, args) -> Context:
     torch.manual_seed(0)
-    module = build_module(crop, args.backbone).to(device)
-    reloc = Relocalizer(module, short_side_of(crop), device=device)
+    module = build_module(crop, args.backbone, args.ckpt).to(device)
+    reloc = Relocalizer(module, short_side_of(crop), device=device, backend="eager")
     w, h = args.frame
     color, depth, K = raw_frame(w, h)
     batch, _ = reloc.prepare(color, depth, K)
     batch = {k: v.to(device) for k, v in batch.items()}
     with torch.inference_mode():
         inputs = tuple(module.net_inputs(module.preprocess(batch, train=False)))
-    return Context(crop, device, module, reloc, inputs, color, depth, K, args, tmp)
+    return Context(tuple(crop), device, module, inputs, color, depth, K, args)
 
 
-def measure(crop: int, device: torch.device, args, tmp: Path) -> dict[str, tuple[float, float] | None]:
+def measure(crop, device: torch.device, args, tmp: Path | None = None) -> dict[str, tuple[float, float] | None]:
     """Every :data:`MEASUREMENTS` latency of one crop size on one device: ``{key: (median, p90) or None}``."""
-    ctx = context(crop, device, args, tmp)
+    ctx = context((crop, crop) if isinstance(crop, int) else tuple(crop), device, args)
     return {m.key: m.run(ctx) for m in MEASUREMENTS}
 
 
-def table(rows: list[tuple[int, str, dict]]) -> str:
+def table(rows: list[tuple[tuple[int, int], str, dict]]) -> str:
     def cell(v):
         return "-" if v is None else f"{v[0]:.1f} / {v[1]:.1f}"
 
-    lines = ["| crop (short side) | device | " + " | ".join(m.title for m in MEASUREMENTS) + " |",
-             "|---|---|" + "---|" * len(MEASUREMENTS)]
+    lines = ["| crop (short side) | device | " + " | ".join(m.title for m in MEASUREMENTS)
+             + " | fastest predict: frames/s |", "|---|---|" + "---|" * (len(MEASUREMENTS) + 1)]
     for crop, dev, r in rows:
-        lines.append(f"| {crop} ({short_side_of(crop)}) | {dev} | "
-                     + " | ".join(cell(r.get(m.key)) for m in MEASUREMENTS) + " |")
+        timed = {k: v for k, v in r.items() if k.startswith("predict_") and v is not None}
+        best = min(timed, key=lambda k: timed[k][0]) if timed else None
+        rate = f"{1000.0 / timed[best][0]:.1f} ({best[len('predict_'):]})" if best else "-"
+        lines.append(f"| {crop_label(crop)} ({short_side_of(crop)}) | {dev} | "
+                     + " | ".join(cell(r.get(m.key)) for m in MEASUREMENTS) + f" | {rate} |")
     return "\n".join(lines)
 
 
 def describe(body: str, args) -> str:
     w, h = args.frame
-    return (f"Dual-stream {args.backbone} (untrained weights), MND depth, batch 1; Relocalizer.predict on a "
-            f"{w}x{h} frame. Median / 90th percentile in milliseconds over {args.runs} runs after {args.warmup} "
-            f"warm-up runs; the baseline is {BASELINE}.\n\n{body}\n\n"
-            "`network` and `TorchScript` time the network alone on the preprocessed inputs; `Relocalizer.predict` "
-            "adds the input checks, the PIL resize, the Kornia MND encoding of the whole frame and the centre crop "
-            "(what `python -m reloc.predict` does per frame); `ONNX Runtime` runs `model.onnx` of `python -m "
-            "reloc.export` (CPU provider).\n")
+    weights = f"the trained checkpoint `{args.ckpt}`" if args.ckpt else f"{args.backbone}, untrained weights"
+    return (f"Dual-stream network ({weights}), MND depth, batch 1; Relocalizer.predict on a {w}x{h} frame. "
+            f"Median / 90th percentile in milliseconds over {args.runs} runs after {args.warmup} warm-up runs; the "
+            f"baseline is {BASELINE}.\n\n{body}\n\n"
+            "`network alone` times the network on the preprocessed inputs; each `Relocalizer.predict` column is the "
+            "whole API call (input checks, the PIL resize, the Kornia MND encoding of the whole frame, the centre "
+            "crop, the network on that backend, the pose as numpy), what `python -m reloc.predict` does per frame. "
+            "TorchScript is traced and frozen (batch norm folded), ONNX Runtime runs the `torch.export`-based "
+            "export with as many threads as torch (`reloc.backends`).\n")
 
 
 def replace_section(text: str, new: str) -> str:
@@ -228,16 +219,16 @@ def _frame(text: str) -> tuple[int, int]:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", help="crop sizes (short side crop/0.875); default 112 224")
+    ap.add_argument("--sizes", type=parse_crop, nargs="+", help="crops N or HxW; default 96x128 224")
+    ap.add_argument("--ckpt", type=Path, default=None, help="a trained stage-three checkpoint (default: untrained)")
     ap.add_argument("--runs", type=int, help="timed calls per measurement (default 50)")
     ap.add_argument("--warmup", type=int, help="untimed calls first (default 5)")
     ap.add_argument("--backbone", help="any reloc backbone: efficientnet_lite0 (the CPU default), googlenet "
                                        "(the paper's), tiny")
     ap.add_argument("--frame", type=_frame, help="raw frame size WxH for Relocalizer.predict (default 640x480)")
     ap.add_argument("--devices", nargs="+", default=None, help="cpu and/or cuda (default: cpu, and cuda if available)")
-    ap.add_argument("--onnx-exporter", choices=("auto", "dynamo", "legacy"), help="default auto")
     ap.add_argument("--quick", action="store_true",
-                    help="tiny backbone, crop 32, 64x48 frame, 2 runs, legacy ONNX exporter: a check in seconds")
+                    help="tiny backbone, crop 32, 64x48 frame, 2 runs: a check in seconds")
     ap.add_argument("--out", type=Path, default=None, help="write the table into this Markdown file's latency section")
     args = apply_defaults(ap.parse_args(argv), FULL, QUICK)
     if args.runs < 1 or args.warmup < 0:
@@ -248,14 +239,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def run(args: argparse.Namespace) -> list[tuple[int, str, dict]]:
+def run(args: argparse.Namespace) -> list[tuple[tuple[int, int], str, dict]]:
     """``(crop, device, measure(...))`` for every crop size and device of ``args``."""
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for crop in args.sizes:
-            for dev in args.devices:
-                print(f"crop {crop} (short side {short_side_of(crop)}) on {dev} ...", file=sys.stderr, flush=True)
-                rows.append((crop, dev, measure(crop, torch.device(dev), args, Path(tmp))))
+    for crop in args.sizes:
+        for dev in args.devices:
+            print(f"crop {crop_label(crop)} (short side {short_side_of(crop)}) on {dev} ...", file=sys.stderr, flush=True)
+            rows.append((crop, dev, measure(crop, torch.device(dev), args)))
     return rows
 
 

@@ -41,6 +41,7 @@ SCRIPTS = [
     pytest.param("train_throughput.py", "## Training throughput", id="train_throughput"),
     pytest.param("data_pipeline.py", "## Data pipeline", id="data_pipeline", marks=needs_render),
     pytest.param("pose_coverage.py", "## Pose coverage", id="pose_coverage", marks=needs_render),
+    pytest.param("step_profile.py", "## Training step split", id="step_profile", marks=needs_render),
 ]
 
 
@@ -58,6 +59,21 @@ def test_quick_run_writes_its_section(tmp_path, script, heading):
     assert "**Machine:** " in part and f"torch {torch.__version__}" in part and "Date: " in part
     assert f"python benchmarks/{script} --quick --out {shlex.quote(str(out))}" in part
     assert "\n| " in part  # the table
+    if script == "latency.py":  # every backend's cell is "median / p90" in milliseconds, the frame rate named
+        import re
+
+        (row,) = [ln for ln in part.splitlines() if ln.startswith("| 32 (37) | cpu |")]
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        for c in cells[2:6]:
+            med, p90 = (float(v) for v in re.fullmatch(r"([\d.]+) / ([\d.]+)", c).groups())
+            assert 0 < med <= p90
+        assert re.fullmatch(r"[\d.]+ \((eager|torchscript|onnx)\)", cells[6])
+    if script == "step_profile.py":  # both pipelines, each step's parts adding up to the step
+        rows = [ln for ln in part.splitlines() if ln.startswith("| rendered")]
+        assert [r.split("|")[2].strip() for r in rows] == ["cached (encode once)", "every batch (baseline)"]
+        for r in rows:
+            vals = [float(v) for v in r.split("|")[3:10]]
+            assert abs(sum(vals[:6]) - vals[6]) < 0.2 and min(vals[:5]) > 0
 
 
 def test_write_section_replaces_or_appends(tmp_path):

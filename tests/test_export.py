@@ -263,46 +263,6 @@ def test_cli_writes_the_export_folder(ckpts, tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "outputs").exists()
 
 
-# ------------------------------------------------------------------------------------ latency benchmark
-
-
-def test_latency_benchmark_runs_and_replaces_its_section(tmp_path):
-    import importlib.util
-    import re
-
-    spec = importlib.util.spec_from_file_location("latency", CONF_DIR.parent / "benchmarks" / "latency.py")
-    latency = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(latency)
-    doc = tmp_path / "benchmarks.md"
-    doc.write_text("# Benchmarks\n\n## Data pipeline\n\nkept\n\n## Inference latency\n\nold numbers\n\n"
-                   "## Training throughput\n\nalso kept\n")
-    argv = ["--runs", "2", "--warmup", "1", "--sizes", "48", "--backbone", "tiny", "--frame", "64x48",
-            "--devices", "cpu", "--onnx-exporter", "legacy", "--out", str(doc)]
-    body = latency.main(argv)
-    rows = [ln for ln in body.splitlines() if ln.startswith("| 48 ")]
-    assert len(rows) == 1
-    cells = [c.strip() for c in rows[0].strip("|").split("|")]
-    assert cells[:2] == ["48 (55)", "cpu"]
-    try:
-        import onnxruntime  # noqa: F401
-
-        timed = cells[2:]
-    except ImportError:
-        timed, onnx_cell = cells[2:5], cells[5]
-        assert onnx_cell == "-"
-    for c in timed:  # "median / p90" in milliseconds
-        med, p90 = (float(v) for v in re.fullmatch(r"([\d.]+) / ([\d.]+)", c).groups())
-        assert 0 < med <= p90
-    text = doc.read_text()
-    assert text.count("## Inference latency") == 1 and "old numbers" not in text
-    assert "## Data pipeline\n\nkept" in text and text.rstrip().endswith("## Training throughput\n\nalso kept")
-    assert "python benchmarks/latency.py --runs 2" in text and f"torch {torch.__version__}" in text
-    assert rows[0] in text
-    # a file without the section gets it appended
-    assert latency.replace_section("# B\n\n## Other\n\nx\n", "## Inference latency\n\nnew\n") == \
-        "# B\n\n## Other\n\nx\n\n## Inference latency\n\nnew\n"
-
-
 def test_channels_last_gives_the_same_poses(tmp_path):
     """``channels_last`` (the GPU path's memory format) changes the layout of the weights and the inputs,
     not the network: the poses of a dual-stream module agree with the default layout."""
