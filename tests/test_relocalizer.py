@@ -312,3 +312,68 @@ def test_backend_choices_are_checked(run):
     with pytest.raises(ValueError, match=r"backend='onnx': Bayesian sampling \(samples=5\) runs dropout"):
         Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx", samples=5)
     assert Relocalizer.from_checkpoint(ckpt, device="cpu", samples=5).backend_name == "eager"  # auto while sampling
+
+
+# ------------------------------------------------------------------------- frames without usable depth
+
+
+def test_frame_without_depth_gets_the_colour_streams_pose_flagged(run):
+    """All-zero or all-NaN depth (sensor covered, unplugged): the dual-stream network reports its colour stream's
+    pose for that frame, flagged; the other frames of the batch keep their fused poses."""
+    ckpt = run.exp / "finetune_all" / "final.ckpt"
+    paths, _ = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
+    colors, depths = read_frames(paths[:3])
+    K = seven_scenes_K(SIZE)
+    fused = Relocalizer.from_checkpoint(ckpt, device="cpu", backend="eager")
+    colour = Relocalizer.from_checkpoint(ckpt, device="cpu", backend="eager", head="color")
+    ref, ref_colour = fused.predict(colors, depths, K), colour.predict(colors, depths, K)
+    assert not ref.depth_fallback.any() and (ref.depth_valid_fraction > 0.8).all()
+    assert np.abs(ref.pose - ref_colour.pose).max() > 1e-3  # the heads differ: the test can tell them apart
+    broken = depths.copy()
+    broken[1] = 0.0            # no depth at all
+    broken[2] = np.nan         # NaN everywhere
+    broken[2, :3, :4] = 1.5    # but 12 valid pixels (0.4%: below the default 10%)
+    for backend in ("eager", "onnx"):
+        r = Relocalizer.from_checkpoint(ckpt, device="cpu", backend=backend)
+        got = r.predict(colors, broken, K)
+        assert got.depth_fallback.tolist() == [False, True, True] and got.head == "fused"
+        np.testing.assert_allclose(got.depth_valid_fraction[1:], [0.0, 12 / (48 * 64)], atol=2e-3)
+        np.testing.assert_allclose(got.pose[0], ref.pose[0], atol=1e-4)
+        # the colour stream alone does not read the depth: its pose is that of the intact frame
+        np.testing.assert_allclose(got.pose[1:], ref_colour.pose[1:], atol=1e-5)
+    one = Relocalizer.from_checkpoint(ckpt, device="cpu", min_valid_depth=0.0).predict(colors[1], broken[1], K)
+    assert one.depth_fallback is False and one.depth_valid_fraction == 0.0  # check turned off: the fused head
+    with pytest.raises(ValueError, match=r"min_valid_depth: expected a fraction"):
+        Relocalizer.from_checkpoint(ckpt, device="cpu", min_valid_depth=1.5)
+    with pytest.raises(ValueError, match=r"frame\(s\) 1 \(0.0%\), 2 \(0.4%\) .* the 'depth' head .* cannot do without it"):
+        Relocalizer.from_checkpoint(ckpt, device="cpu", head="depth").predict(colors, broken, K)
+    bayes = Relocalizer.from_checkpoint(ckpt, device="cpu", samples=4).predict(colors, broken, K)
+    assert bayes.depth_fallback.tolist() == [False, True, True] and bayes.position_std_m.shape == (3,)
+
+
+def test_from_checkpoint_takes_a_stage_or_run_folder(run, tmp_path):
+    from reloc.checkpoints import CheckpointError as Err
+
+    assert Relocalizer.from_checkpoint(run.exp, device="cpu").checkpoint == str(run.exp / "finetune_all" / "final.ckpt")
+    assert Relocalizer.from_checkpoint(run.exp / "separate", device="cpu").stage == "separate"
+    assert Relocalizer.from_checkpoint(run.out / "posenet", device="cpu").stage == "single"
+    with pytest.raises(Err, match=r"a folder without a trained checkpoint \(looked for final.ckpt in it and in its "
+                                  r"finetune_all, finetune_fc, separate, single stage folders\)"):
+        Relocalizer.from_checkpoint(tmp_path, device="cpu")
+    with pytest.raises(Err, match=r"no such checkpoint file or run folder"):
+        Relocalizer.from_checkpoint(tmp_path / "nope", device="cpu")
+    bad = tmp_path / "final.ckpt"
+    bad.write_bytes((run.exp / "finetune_all" / "final.ckpt").read_bytes()[:5000])  # truncated
+    with pytest.raises(Err, match=r"final.ckpt: not a readable PyTorch checkpoint .* damaged or truncated"):
+        Relocalizer.from_checkpoint(bad, device="cpu")
+
+
+def test_reloc_data_exports_the_readers():
+    import reloc.data
+    from reloc.data import CachedFrames, RelocDataModule, SevenScenes, TUMRGBD, build_dataset
+    from reloc.data.readers import SevenScenes as S
+
+    assert SevenScenes is S and callable(build_dataset) and TUMRGBD and CachedFrames and RelocDataModule
+    assert "SevenScenes" in dir(reloc.data)
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        reloc.data.Nope  # noqa: B018

@@ -11,6 +11,29 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, not ours, or of another model/encoding."""
 
 
+#: the stage folders of an experiment folder whose ``final.ckpt`` a folder stands for, best first
+FINAL_ORDER = ("finetune_all", "finetune_fc", "separate", "single")
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file from ``path``: the file itself; a stage folder's ``final.ckpt``; or, for an experiment
+    (run) folder, the ``final.ckpt`` of its last trained stage (:data:`FINAL_ORDER`, as ``reloc.evaluate``
+    picks it). Anything else raises :class:`CheckpointError` saying what was looked for."""
+    path = Path(path).expanduser()
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: no such checkpoint file or run folder")
+    candidates = [path / "final.ckpt"] + [path / s / "final.ckpt" for s in FINAL_ORDER]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise CheckpointError(
+        f"{path}: a folder without a trained checkpoint (looked for final.ckpt in it and in its "
+        f"{', '.join(FINAL_ORDER)} stage folders); name the checkpoint file, e.g. {path / 'finetune_all' / 'final.ckpt'}"
+    )
+
+
 def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -18,7 +41,10 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated or not a torch file
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from e
+        raise CheckpointError(
+            f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e}); the file is damaged or truncated "
+            "(e.g. a copy that did not finish): copy it again, or delete it and train that stage again"
+        ) from e
     if not isinstance(ckpt, dict) or "reloc" not in ckpt or "state_dict" not in ckpt:
         raise CheckpointError(f"{path}: not a reloc checkpoint (no 'reloc' metadata); it was not written by reloc.train")
     return ckpt

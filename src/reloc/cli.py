@@ -1,9 +1,10 @@
-"""What the Hydra apps ``reloc.evaluate``, ``reloc.predict``, ``reloc.export`` and ``reloc.reproduce`` share."""
+"""What the Hydra apps ``reloc.train``, ``reloc.evaluate``, ``reloc.predict``, ``reloc.export`` and ``reloc.reproduce`` share."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 from collections.abc import Iterator
 
 __all__ = ["errors_logged", "task_overrides"]
@@ -20,12 +21,24 @@ def task_overrides() -> list[str] | None:
         return None
 
 
+def _single_run() -> bool:
+    """Whether this is one Hydra job of a plain run (not a multirun, whose sweeper must see the exception)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.RUN
+
+
 @contextlib.contextmanager
 def errors_logged(log: logging.Logger, *expected: type[BaseException]) -> Iterator[None]:
     """Log the message of an ``expected`` error (a bad key, file or checkpoint, named in its message) to the app's
-    log, then let it propagate: the message is the last line of the run's log, not only in a traceback."""
+    log. In a plain run the app then exits with status 1 and no traceback (the message says what to fix);
+    with ``HYDRA_FULL_ERROR=1``, in a multirun (the sweeper records the job's failure) and outside Hydra (a
+    test, a notebook) the error propagates."""
     try:
         yield
     except expected as e:
         log.error("%s", e)
+        if _single_run() and not os.environ.get("HYDRA_FULL_ERROR"):
+            raise SystemExit(1) from None
         raise

@@ -44,7 +44,10 @@ name unless final>]``), each written atomically:
   time order. The folder is replaced as a whole, so it never mixes two runs.
 - ``predictions.csv``: ``path, sequence, timestamp, pred_x, pred_y, pred_z, pred_qw, pred_qx, pred_qy,
   pred_qz`` (unit quaternion, ``qw >= 0``), with ``bayesian.samples > 1`` also ``position_std_m,
-  orientation_std_deg``; :func:`reloc.evaluation.read_predictions` reads it.
+  orientation_std_deg``, and for models with a depth input ``depth_valid_fraction, depth_fallback``
+  (1 where less than ``min_valid_depth`` of the frame had a valid depth and the dual-stream network's
+  colour stream gave the pose, :class:`reloc.relocalizer.Relocalizer`); :func:`reloc.evaluation.read_predictions`
+  reads it.
 - ``predict.json``: provenance (checkpoint, stage, head, inputs, short side, crop, samples, device,
   backend, input, frame count, files) and ``frames_per_second`` (reading, decoding and relocalizing,
   also printed).
@@ -375,14 +378,18 @@ def write_predictions(out_dir: Path, frames: Sequence[InputFrame], result: dict[
     _write_pose_folder(out_dir, frames, matrices, several)
 
     bayes = "position_std_m" in result
+    depth = "depth_fallback" in result
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["path", "sequence", "timestamp", *(f"pred_{k}" for k in POSE_FIELDS),
-                *(["position_std_m", "orientation_std_deg"] if bayes else [])])
+                *(["position_std_m", "orientation_std_deg"] if bayes else []),
+                *(["depth_valid_fraction", "depth_fallback"] if depth else [])])
     for i, f in enumerate(frames):
         row = [str(f.color_path), f.sequence, f.timestamp, *(_fmt(v) for v in pose[i])]
         if bayes:
             row += [_fmt(result["position_std_m"][i]), _fmt(result["orientation_std_deg"][i])]
+        if depth:
+            row += [_fmt(result["depth_valid_fraction"][i]), int(bool(result["depth_fallback"][i]))]
         w.writerow(row)
     write_text(out_dir / "predictions.csv", buf.getvalue())
 
@@ -421,7 +428,8 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
     reloc = Relocalizer.from_checkpoint(ckpt, device=device, samples=samples, dropout=bool(bcfg.get("dropout", True)),
                                         short_side=cfg.get("short_side"), head=cfg.get("head"),
-                                        max_rows=bcfg.get("max_rows"), backend=str(cfg.get("backend", "auto")))
+                                        max_rows=bcfg.get("max_rows"), backend=str(cfg.get("backend", "auto")),
+                                        min_valid_depth=float(cfg.get("min_valid_depth", 0.1)))
     src = cfg.get("input")
     if src:
         frames, fmt = list_frames(str(src), str(cfg.get("input_format", "auto")), need_depth=reloc.needs_depth,
@@ -449,6 +457,11 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     meta.update({"input": where, "input_format": fmt, "seconds": round(time.perf_counter() - t0, 3),
                  "frames_per_second": round(fps, 2)})
     payload = write_predictions(out_dir, frames, result, meta)
+    if "depth_fallback" in result and result["depth_fallback"].any():
+        n = int(result["depth_fallback"].sum())
+        log.warning("%d of %d frames had a valid depth in less than min_valid_depth=%g of their pixels: their poses "
+                    "come from the colour stream (depth_fallback=1 in predictions.csv)", n, len(frames),
+                    reloc.min_valid_depth)
     print(f"\nPredicted {len(frames)} frames of {where} with {ckpt} ({reloc.head} head, {reloc.backend_name} backend) "
           f"at {fps:.1f} frames/s (reading, decoding and relocalizing) -> {out_dir}\n", flush=True)
     return payload

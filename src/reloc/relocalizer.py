@@ -63,10 +63,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from reloc.backends import build_backend, resolve_backend
+from reloc.backends import EagerBackend, build_backend, resolve_backend
 from reloc.bayesian import predict as bayesian_predict
+from reloc.checkpoints import resolve_checkpoint
 from reloc.data.cache import resize_frame
 from reloc.data.io import intrinsics_problem
+from reloc.encodings import valid_depth_mask
 from reloc.evaluation import PRIMARY_ORDER, pick_device
 from reloc.geometry import pose_to_matrix
 
@@ -87,6 +89,9 @@ class Prediction:
     quaternion with ``qw >= 0``. ``matrix``: ``(4, 4)`` / ``(B, 4, 4)`` camera-to-world.
     ``position_std_m`` / ``orientation_std_deg``: the Bayesian uncertainty (a float / ``(B,)``),
     only when sampling (``samples > 1``), else ``None``. ``head``: the head that gave the poses.
+    ``depth_valid_fraction``: the fraction of the frame's pixels with a valid depth (``None`` for a model
+    without depth input); ``depth_fallback``: ``True`` where that fraction was below ``min_valid_depth`` and the
+    dual-stream network's colour stream gave the pose instead of ``head`` (see :class:`Relocalizer`).
     """
 
     pose: np.ndarray
@@ -94,6 +99,8 @@ class Prediction:
     position_std_m: np.ndarray | float | None = None
     orientation_std_deg: np.ndarray | float | None = None
     head: str = ""
+    depth_valid_fraction: np.ndarray | float | None = None
+    depth_fallback: np.ndarray | bool | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -273,6 +280,12 @@ class Relocalizer:
             (default: ONNX Runtime for deterministic prediction on the CPU when ``onnxruntime`` is installed,
             else eager PyTorch), ``eager`` (the arithmetic of ``reloc.evaluate``, bit for bit), ``torchscript``
             or ``onnx``; sampling (``samples > 1``) needs ``eager``.
+        min_valid_depth: the fraction of a frame's pixels that must have a valid depth (finite, > 0) for the
+            depth to be used (default 0.1). Below it (the sensor covered, unplugged, too close) a dual-stream
+            network reports its **colour stream's** pose for that frame, flagged in
+            ``Prediction.depth_fallback`` (its fused and depth heads would read an empty depth image); a
+            PoseNet on depth or RGB-D, which has no colour-only head, refuses the frame with ``ValueError``,
+            as ``head="depth"`` does. ``0`` turns the check off.
 
     The module is moved to ``device`` and put in eval mode.
     """
@@ -288,7 +301,11 @@ class Relocalizer:
         max_rows: int | None = 512,
         checkpoint: str | Path | None = None,
         backend: str = "auto",
+        min_valid_depth: float = 0.1,
     ):
+        if not 0.0 <= float(min_valid_depth) <= 1.0:
+            raise ValueError(f"min_valid_depth: expected a fraction of the frame's pixels in [0, 1], got {min_valid_depth!r}")
+        self.min_valid_depth = float(min_valid_depth)
         if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
             raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic, N > 1: Bayesian), "
                              f"got {samples!r}")
@@ -329,15 +346,18 @@ class Relocalizer:
         head: str | None = None,
         max_rows: int | None = 512,
         backend: str = "auto",
+        min_valid_depth: float = 0.1,
     ) -> Relocalizer:
-        """Load a reloc checkpoint (any stage) with :func:`reloc.evaluate.load_module`.
+        """Load a reloc checkpoint (any stage) with :func:`reloc.evaluate.load_module`. ``path``: the checkpoint
+        file, a stage folder (its ``final.ckpt``) or an experiment folder (the ``final.ckpt`` of its last trained
+        stage: ``finetune_all``, else ``finetune_fc``, ``separate``, ``single``; :func:`reloc.checkpoints.resolve_checkpoint`).
 
         ``short_side``: ``None`` takes the one the checkpoint records (``data.short_side`` of its
         training run); a checkpoint that records none needs it here.
         """
         from reloc.evaluate import load_module  # reloc.evaluate imports Hydra's app machinery
 
-        path = Path(path).expanduser()
+        path = resolve_checkpoint(path)
         module = load_module(path)
         if short_side is None:
             short_side = module.hparams.get("short_side")
@@ -347,7 +367,7 @@ class Relocalizer:
                     "before cropping); pass short_side= (e.g. 128 for the CPU default, 256 for experiment=paper)"
                 )
         return cls(module, short_side, samples=samples, dropout=dropout, head=head, device=device,
-                   max_rows=max_rows, checkpoint=path, backend=backend)
+                   max_rows=max_rows, checkpoint=path, backend=backend, min_valid_depth=min_valid_depth)
 
     # -- what the model needs ---------------------------------------------------------------
     @property
@@ -415,17 +435,49 @@ class Relocalizer:
 
     def run(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
         """Poses of a prepared (resized, collated) batch: ``{"pose": (B, 7)[, "position_std_m": (B,),
-        "orientation_std_deg": (B,)]}`` as float64 numpy arrays."""
+        "orientation_std_deg": (B,)][, "depth_valid_fraction": (B,), "depth_fallback": (B,) bool]}`` as numpy
+        arrays (float64; the fallback flags bool); the last two for models with a depth input."""
         batch = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        fallback = None
+        res: dict[str, np.ndarray] = {}
+        if self.needs_depth:
+            frac = valid_depth_mask(batch["depth"]).flatten(1).float().mean(1).cpu().numpy().astype(np.float64)
+            low = frac < self.min_valid_depth
+            if self.head != "color":
+                if low.any() and (self.head == "depth" or "color" not in self.heads):
+                    bad = ", ".join(f"{i} ({100 * frac[i]:.1f}%)" for i in np.flatnonzero(low)[:10])
+                    raise ValueError(
+                        f"depth: frame(s) {bad} of the batch have a valid depth in less than min_valid_depth="
+                        f"{self.min_valid_depth:g} of their pixels, and the {self.head!r} head of this "
+                        f"{self.module.hparams['model'].get('name')} model cannot do without it (no colour-only head "
+                        "to fall back to); check the depth sensor, or lower min_valid_depth"
+                    )
+                fallback = low if low.any() else None
+            res["depth_valid_fraction"] = frac
+            res["depth_fallback"] = low & (self.head != "color")
         with torch.inference_mode():
             if self.samples > 1:
-                pose, pos_std, ori_std = bayesian_predict(self.module, batch, self.samples, dropout=self.dropout,
-                                                          max_rows=self.max_rows)[self.head]
-                return {"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
-                        "orientation_std_deg": ori_std.cpu().numpy()}
+                heads = bayesian_predict(self.module, batch, self.samples, dropout=self.dropout, max_rows=self.max_rows)
+                pose, pos_std, ori_std = heads[self.head]
+                if fallback is not None:
+                    rows = torch.from_numpy(fallback).to(pose.device)
+                    c_pose, c_pos, c_ori = heads["color"]
+                    pose = torch.where(rows[:, None], c_pose, pose)
+                    pos_std, ori_std = torch.where(rows, c_pos, pos_std), torch.where(rows, c_ori, ori_std)
+                res.update({"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
+                            "orientation_std_deg": ori_std.cpu().numpy()})
+                return res
             b = self.module.preprocess(batch, train=False)
-            pose = self.backend(*self.module.net_inputs(b))
-            return {"pose": pose.cpu().numpy()}
+            inputs = self.module.net_inputs(b)
+            pose = self.backend(*inputs)
+            pose = pose.cpu()
+            if fallback is not None:  # the colour stream's pose for the frames without usable depth (eager)
+                rows = torch.from_numpy(np.flatnonzero(fallback))
+                color = EagerBackend(self.module, "color")(*(t.index_select(0, rows.to(t.device)) for t in inputs))
+                pose = pose.clone()
+                pose[rows] = color.cpu().to(pose.dtype)
+            res["pose"] = pose.numpy()
+            return res
 
     def predict(self, color: Any, depth: Any = None, K: Any = None) -> Prediction:
         """The camera pose of one frame or a batch (see the module docstring for the inputs)."""
@@ -434,11 +486,14 @@ class Relocalizer:
         pose = res["pose"]
         matrix = pose_to_matrix(torch.from_numpy(pose)).numpy()
         pos_std, ori_std = res.get("position_std_m"), res.get("orientation_std_deg")
+        frac, fallback = res.get("depth_valid_fraction"), res.get("depth_fallback")
         if not batched:
             pose, matrix = pose[0], matrix[0]
             pos_std = None if pos_std is None else float(pos_std[0])
             ori_std = None if ori_std is None else float(ori_std[0])
+            frac = None if frac is None else float(frac[0])
+            fallback = None if fallback is None else bool(fallback[0])
         return Prediction(pose=pose, matrix=matrix, position_std_m=pos_std, orientation_std_deg=ori_std,
-                          head=self.head)
+                          head=self.head, depth_valid_fraction=frac, depth_fallback=fallback)
 
     __call__ = predict

@@ -45,6 +45,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from reloc.atomic import atomic_path, check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError, load_weights
+from reloc.cli import errors_logged
 from reloc.data.datamodule import precomputed_encoding
 from reloc.evaluation import evaluate_stage
 from reloc.loggers import build_loggers, finish_loggers
@@ -436,15 +437,17 @@ def main(cfg: DictConfig) -> float:
     from reloc.sweeps import Objective, ObjectiveError, SweepJob, final_stage
 
     job = SweepJob.start(cfg)
-    try:
-        value = train(cfg)
-        job.succeeded(value, Objective.from_config(cfg).weights, final_stage(requested_stage(cfg)), cfg.paths.exp_dir)
-        return value
-    except BaseException as e:  # recorded (failed + traceback), then raised: Hydra's sweepers decide what follows
-        job.failed(e)
-        if isinstance(e, (CheckpointError, FileNotFoundError, PermissionError, FloatingPointError, ObjectiveError)):
-            log.error("%s", e)
-        raise
+    # expected errors (a bad value, file or checkpoint, named in the message): logged, and in a plain run the
+    # app exits with status 1 without a traceback (HYDRA_FULL_ERROR=1 keeps it; reloc.cli.errors_logged)
+    with errors_logged(log, CheckpointError, FileNotFoundError, PermissionError, FloatingPointError, ObjectiveError,
+                       ValueError):
+        try:
+            value = train(cfg)
+        except BaseException as e:  # recorded (failed + traceback), then raised: Hydra's sweepers decide what follows
+            job.failed(e)
+            raise
+    job.succeeded(value, Objective.from_config(cfg).weights, final_stage(requested_stage(cfg)), cfg.paths.exp_dir)
+    return value
 
 
 if __name__ == "__main__":
