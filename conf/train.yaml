@@ -49,6 +49,11 @@ depth_augment:
 # on long GPU runs, not on the CPU default's few hundred steps)
 channels_last: auto
 compile: false
+# A stage folder holding last.ckpt but no final.ckpt (a killed run): auto continues it exactly (weights, optimiser,
+# schedule, data order and random state) when the weight-determining config is the one its checkpoint recorded, and
+# stops naming the keys that differ otherwise; force continues it with the new values (listed in metrics.json);
+# never trains the stage again from its start
+resume: auto
 fail_on_nonfinite: true  # NaN/Inf loss: true stops naming the step and batch; false skips the batch and counts it
 # After a dual-stream run that ends with stage three: train this PoseNet (a conf/model name) on the same
 # backbone for the steps of stages one + three, into <exp_dir>/baseline-<model>/, and print it beside the
@@ -98,3 +103,5 @@ hydra:
   callbacks:
     sweep_jobs:           # records failed jobs and applies sweep.max_failure_rate (reloc.sweeps.SweepCallback)
       _target_: reloc.sweeps.SweepCallback
+    output_root:          # an unwritable paths.output_root: one line naming the key (reloc.cli.OutputRootCheck)
+      _target_: reloc.cli.OutputRootCheck

@@ -7,7 +7,7 @@ import logging
 import os
 from collections.abc import Iterator
 
-__all__ = ["errors_logged", "task_overrides"]
+__all__ = ["OutputRootCheck", "errors_logged", "task_overrides"]
 
 
 def task_overrides() -> list[str] | None:
@@ -42,3 +42,38 @@ def errors_logged(log: logging.Logger, *expected: type[BaseException]) -> Iterat
         if _single_run() and not os.environ.get("HYDRA_FULL_ERROR"):
             raise SystemExit(1) from None
         raise
+
+
+class OutputRootCheck:
+    """A Hydra callback (``hydra.callbacks`` of ``conf/train.yaml``): before Hydra creates the run's folder under
+    ``paths.output_root`` (its log and config copy), check that folder can be written, and stop with one line
+    naming ``paths.output_root`` and exit status 1 if not (instead of the traceback of Hydra's ``mkdir``;
+    ``HYDRA_FULL_ERROR=1`` lets Hydra's own error through). Hydra turns a callback's exceptions into warnings,
+    so the callback exits itself."""
+
+    def _check(self, config) -> None:
+        import sys
+
+        from reloc.atomic import check_writable
+
+        root = (config.get("paths") or {}).get("output_root") if hasattr(config, "get") else None
+        if not root or os.environ.get("HYDRA_FULL_ERROR"):
+            return
+        try:
+            check_writable(root, "")
+        except PermissionError as e:
+            why = e.__cause__.strerror if isinstance(e.__cause__, OSError) and e.__cause__.strerror else e
+            print(f"paths.output_root={root}: cannot write there ({why}); set paths.output_root=/a/writable/folder",
+                  file=sys.stderr, flush=True)
+            raise SystemExit(1) from None
+
+    def on_run_start(self, config, **kwargs) -> None:
+        self._check(config)
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        self._check(config)
+
+    def __getattr__(self, name: str):  # Hydra's other hooks (on_job_start, ...): nothing to do
+        if name.startswith("on_"):
+            return lambda *args, **kwargs: None
+        raise AttributeError(name)

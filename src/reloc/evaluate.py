@@ -45,6 +45,7 @@ from omegaconf import DictConfig
 from reloc.atomic import check_writable
 from reloc.checkpoints import CheckpointError, read_checkpoint
 from reloc.cli import errors_logged, task_overrides
+from reloc.config_check import check_added_keys, check_config
 from reloc.data.datamodule import precomputed_encoding
 from reloc.evaluation import (
     EvaluationError,
@@ -159,6 +160,8 @@ def default_out_dir(ckpt: Path, split: str, samples: int, prefix: str = "eval") 
 
 def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     """Evaluate the configured checkpoint; writes the output folder and returns its metrics payload."""
+    check_added_keys(overrides)
+    check_config(cfg, "reloc.evaluate")
     torch.set_float32_matmul_precision("high")  # as reloc.train does (same arithmetic on GPUs)
     split = str(cfg.get("split", "test"))
     if split not in SPLITS:

@@ -67,6 +67,7 @@ from torch import nn
 from reloc.atomic import atomic_path, check_writable, write_json
 from reloc.checkpoints import CheckpointError
 from reloc.cli import errors_logged, task_overrides
+from reloc.config_check import check_added_keys, check_config
 from reloc.data.transforms import resized_shape
 from reloc.encodings import CHANNELS
 from reloc.geometry import normalize_pose
@@ -487,6 +488,8 @@ def main(cfg: DictConfig) -> None:
     from reloc.evaluate import find_checkpoint
 
     with errors_logged(log, CheckpointError, ExportError, FileNotFoundError, PermissionError, ValueError):
+        check_added_keys(task_overrides())
+        check_config(cfg, "reloc.export")
         ckpt, _ = find_checkpoint(cfg, task_overrides())
         onnx_cfg = cfg.get("onnx") or {}
         frame_size = cfg.get("frame_size")

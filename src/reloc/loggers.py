@@ -50,6 +50,7 @@ import functools
 import logging
 import os
 import re
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,8 @@ from hydra.utils import get_class, instantiate
 from lightning.pytorch.loggers import CSVLogger, Logger, TensorBoardLogger, WandbLogger
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from reloc.atomic import write_text
 
 log = logging.getLogger(__name__)
 
@@ -340,11 +343,36 @@ def _wandb_mode(offline: bool | None, save_dir: str) -> str | None:
     return mode
 
 
+class HistoryCSVLogger(CSVLogger):
+    """Lightning's CSVLogger, continuing an existing ``metrics.csv`` (a resumed stage's history, trimmed to its
+    checkpoint by ``reloc.train``): the file's header is taken as the columns already written, so new rows are
+    appended under it (and a new column rewrites the file with every old row kept)."""
+
+    @property
+    def experiment(self):
+        if getattr(self, "_history_read", False):
+            return super().experiment
+        self._history_read = True
+        path = Path(self.log_dir) / "metrics.csv"
+        old = path.read_text(encoding="utf-8") if path.is_file() else None
+        with warnings.catch_warnings():  # "previous log files will be deleted": not this history, it is put back
+            warnings.filterwarnings("ignore", message="Experiment logs directory")
+            exp = super().experiment  # Lightning's writer removes an existing metrics.csv when it starts
+        if old:
+            import csv
+            import io
+
+            write_text(path, old)
+            exp.metrics_keys = sorted(next(csv.reader(io.StringIO(old)), []))
+        return exp
+
+
 def build_loggers(cfg: DictConfig, stage: str, stage_dir: Path) -> list[Logger]:
     """The loggers of one stage: a CSVLogger writing ``stage_dir/metrics.csv``, and one logger per entry of
     ``cfg.logger`` with a ``_target_`` (``tensorboard``, ``wandb``), set up as described in the module docs."""
     stage_dir = Path(stage_dir)
-    loggers: list[Logger] = [CSVLogger(save_dir=str(stage_dir), name="", version="")]
+    # flushed at every logging step: a killed run keeps its history up to its last checkpoint (a resume continues it)
+    loggers: list[Logger] = [HistoryCSVLogger(save_dir=str(stage_dir), name="", version="", flush_logs_every_n_steps=1)]
     entries = [(k, v) for k, v in (cfg.get("logger") or {}).items() if v is not None and "_target_" in v]
     if not entries:
         return loggers

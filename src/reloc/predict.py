@@ -85,6 +85,7 @@ from torch.utils.data import DataLoader, Dataset
 from reloc.atomic import check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError
 from reloc.cli import errors_logged, task_overrides
+from reloc.config_check import check_added_keys, check_config
 from reloc.data.io import (
     DataError,
     DataWarning,
@@ -417,6 +418,8 @@ def write_predictions(out_dir: Path, frames: Sequence[InputFrame], result: dict[
 
 def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     """Relocalize the configured input; writes ``out_dir`` and returns the ``predict.json`` payload."""
+    check_added_keys(overrides)
+    check_config(cfg, "reloc.predict")
     from reloc.evaluate import default_out_dir, find_checkpoint
 
     t0 = time.perf_counter()

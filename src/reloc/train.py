@@ -41,21 +41,21 @@ from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher, _SubprocessScriptLauncher
 from omegaconf import DictConfig, OmegaConf, open_dict
-from torch.utils.data import DataLoader, TensorDataset
+from torch.utils.data import TensorDataset
 
 from reloc.atomic import atomic_path, check_writable, write_json, write_text
 from reloc.checkpoints import CheckpointError, load_weights
-from reloc.cli import errors_logged
-from reloc.data.datamodule import precomputed_encoding
+from reloc.cli import errors_logged, task_overrides
+from reloc.config_check import check_added_keys, check_config
+from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume_loader
+from reloc.provenance import config_differences, weight_config
 from reloc.evaluation import evaluate_stage
 from reloc.loggers import build_loggers, finish_loggers
 from reloc.paths import CONF_DIR
-from reloc.stages.modules import STAGES, FinetuneFCStage
+from reloc.stages.modules import PIPELINE, PREVIOUS, STAGES, FinetuneFCStage
 
 log = logging.getLogger("reloc.train")
 
-PIPELINE = ("separate", "finetune_fc", "finetune_all")
-PREVIOUS = {"finetune_fc": "separate", "finetune_all": "finetune_fc"}
 KNOWN_STAGES = (*STAGES, "all")
 
 
@@ -77,7 +77,10 @@ class FeatureDataModule(L.LightningDataModule):
         self.images = images
 
     def train_dataloader(self):
-        return DataLoader(self.train_set, batch_size=self.batch_size, shuffle=True, drop_last=False)
+        loader = resumable_loader(self.train_set, self.batch_size, self.images.seed, drop_last=False)
+        if self.images.resume is not None:
+            resume_loader(loader, *self.images.resume)
+        return loader
 
     def val_dataloader(self):
         return self.images.val_dataloader()
@@ -177,7 +180,9 @@ class Runner:
         if not cfg.trainer.get("enable_progress_bar", True):
             callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
         callbacks += [
-            ModelCheckpoint(dirpath=stage_dir, filename="last", every_n_train_steps=scfg.val_every,
+            # after each validation (every val_every steps), when that step's rows of metrics.csv are written: a run
+            # killed after it resumes with its history complete (keep_history)
+            ModelCheckpoint(dirpath=stage_dir, filename="last", save_on_train_epoch_end=False,
                             save_top_k=1, enable_version_counter=False),
             # weights only: best.ckpt is for evaluation, last.ckpt (with optimiser state) for resuming
             ModelCheckpoint(dirpath=stage_dir, filename="best", monitor="val/median_position_m", mode="min",
@@ -194,6 +199,59 @@ class Runner:
             logger=build_loggers(cfg, name, stage_dir),
             plugins=[AtomicCheckpointIO()],
         )
+
+    # -- resuming a killed stage ------------------------------------------------------------------
+    def resume_point(self, name: str, stage_dir: Path, module) -> tuple[Path | None, dict | None]:
+        """``(last.ckpt, what it resumes)`` when ``stage_dir`` holds an interrupted run to continue, else
+        ``(None, None)``.
+
+        ``resume`` (``conf/train.yaml``): ``auto`` continues it when the config its checkpoint recorded has the
+        same weight-determining values as this run's (:func:`reloc.provenance.weight_config`, the comparison
+        ``reloc.reproduce`` uses) and stops naming the keys otherwise; ``force`` continues with the new values
+        (listed in ``metrics.json``'s ``resumed.changed``); ``never`` starts the stage again.
+        """
+        last = stage_dir / "last.ckpt"
+        if not last.is_file() or (stage_dir / "final.ckpt").is_file():
+            return None, None
+        mode = str(self.cfg.get("resume", "auto"))
+        if mode not in ("auto", "force", "never"):
+            raise ValueError(f"resume={mode!r}: expected auto (continue an interrupted stage when its config matches), "
+                             "force (continue it with this config) or never (train the stage again)")
+        if mode == "never":
+            log.warning("stage %s: resume=never: training it again from its start (discarding %s)", name, last)
+            return None, None
+        try:
+            ck = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+        except Exception as e:  # truncated by a kill during a copy, or another file
+            raise CheckpointError(
+                f"{last}: the interrupted run's checkpoint cannot be read ({type(e).__name__}: {e}); delete it, or "
+                f"add resume=never, to train stage {name} from its start"
+            ) from e
+        meta = ck.get("reloc") or {}
+        recorded = meta.get("config")
+        if recorded is None:
+            changed = ["(the checkpoint records no config: written by an older reloc)"]
+        else:
+            changed = config_differences(weight_config(recorded, name), weight_config(self.cfg, name))
+        if changed and mode != "force":
+            shown = "; ".join(changed[:12]) + (f"; and {len(changed) - 12} more" if len(changed) > 12 else "")
+            raise ValueError(
+                f"stage {name}: {last} is an interrupted run of another configuration ({shown}). Run the same command "
+                "as before to resume it, add resume=force to continue it with these values (recorded in "
+                "metrics.json), or resume=never to train the stage again"
+            )
+        loops = (ck.get("loops") or {}).get("fit_loop") or {}
+        # saved in on_train_batch_end: the epoch's batches "processed" include this step's, "completed" not yet
+        epoch = int(((loops.get("epoch_progress") or {}).get("current") or {}).get("completed", 0))
+        batches = int(((loops.get("epoch_loop.batch_progress") or {}).get("current") or {}).get("processed", 0))
+        step = int(ck.get("global_step", 0))
+        if changed:
+            log.warning("stage %s: resume=force: continuing %s (step %d) with a changed config: %s", name, last, step,
+                        "; ".join(changed))
+        else:
+            log.info("stage %s: resuming the interrupted run from %s (step %d, its config matches)", name, last, step)
+        return last, {"step": step, "changed": changed, "position": (epoch, batches),
+                      "train_time_s": float(meta.get("train_time_s", 0.0))}
 
     # -- distributed runs (trainer=ddp | ddp_cpu, SLURM tasks): see docs/cluster.md -----------------
     class FinalCheckpoint(L.Callback):
@@ -294,14 +352,14 @@ class Runner:
             poses = np.stack([np.asarray(f.pose, dtype=np.float64) for f in self.dm.dataset("train").frames])
             module.set_pose_prior(torch.from_numpy(poses))
         stage_dir.mkdir(parents=True, exist_ok=True)
-        resume = stage_dir / "last.ckpt"
-        resume = resume if resume.is_file() and not final.is_file() else None
-        if resume:
-            log.info("stage %s: resuming the interrupted run from %s", name, resume)
-        elif final.is_file():
-            for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json", "config.yaml"):
+        module.run_config = OmegaConf.to_container(cfg, resolve=True)  # recorded in every checkpoint (resume check)
+        resume, resumed = self.resume_point(name, stage_dir, module)
+        if resume is None:  # a fresh start: nothing of an earlier run of this stage stays
+            for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json", "config.yaml", "metrics.csv"):
                 (stage_dir / old).unlink(missing_ok=True)
             shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
+        else:
+            keep_history(stage_dir / "metrics.csv", resumed["step"])
         trainer = self.build_trainer(name, stage_dir)
         self.check_ddp_launch(trainer)
         module.accelerate(channels_last=use_channels_last(cfg.get("channels_last", "auto"), trainer.strategy.root_device),
@@ -317,11 +375,23 @@ class Runner:
                      name, len(feats), scfg.feature_crops, time.perf_counter() - tf)
             data = FeatureDataModule(feats, poses, scfg.feature_batch_size, self.dm)
         trainer.callbacks.append(self.FinalCheckpoint(final))  # final.ckpt: written by rank zero when fit ends
-        trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
+        if resume is not None and trainer.world_size > 1:
+            log.warning("stage %s: resuming under DDP (%d processes): weights, optimiser and RNG states are restored, but "
+                        "Lightning's distributed sampler orders the remaining frames differently from an uninterrupted "
+                        "run, so its metrics will differ slightly (exact resume holds for one process)",
+                        name, trainer.world_size)
+        self.dm.resume = resumed["position"] if resumed else None
+        module.train_time_before = resumed["train_time_s"] if resumed else 0.0
+        try:
+            trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
+        finally:
+            self.dm.resume = None
         steps = self.fitted_steps(trainer, final)
-        result: dict[str, Any] = {"stage": name, "checkpoint": str(final), "train_time_s": time.perf_counter() - t0,
-                                  "steps": steps,
+        result: dict[str, Any] = {"stage": name, "checkpoint": str(final),
+                                  "train_time_s": module.train_time_before + time.perf_counter() - t0, "steps": steps,
                                   "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
+        if resumed:
+            result["resumed"] = {k: resumed[k] for k in ("step", "changed")}
         if module.skipped_nonfinite:
             result["skipped_nonfinite_batches"] = module.skipped_nonfinite
         # under ddp_spawn the test medians go to metrics.json only: the workers that held the loggers' runs are gone
@@ -382,6 +452,25 @@ class Runner:
         return {**runner.run_stage("single"), "baseline": str(model)}
 
 
+def keep_history(csv_path: Path, step: int) -> None:
+    """A resumed stage's ``metrics.csv`` up to the checkpoint's ``step`` (what was logged after it, before the
+    kill, is logged again by the resumed run), so the file ends as the uninterrupted run's would."""
+    if not csv_path.is_file():
+        return
+    import csv
+    import io
+
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames or []
+        rows = [r for r in reader if not r.get("step") or float(r["step"]) < step]  # logged at global step - 1
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields)  # the line ends of Lightning's CSV writer, which appends to it
+    w.writeheader()
+    w.writerows(rows)
+    write_text(csv_path, buf.getvalue())
+
+
 def results_table(results: dict[str, dict]) -> str:
     """The per-condition test medians of the trained heads as a text table."""
     rows = []
@@ -418,6 +507,7 @@ def train(cfg: DictConfig) -> float:
     """
     from reloc.sweeps import Objective, final_stage
 
+    check_config(cfg, "reloc.train")  # every value's type and range, before anything is built
     torch.set_float32_matmul_precision("high")
     stage = final_stage(requested_stage(cfg))
     objective = Objective.from_config(cfg)
@@ -442,6 +532,7 @@ def main(cfg: DictConfig) -> float:
     with errors_logged(log, CheckpointError, FileNotFoundError, PermissionError, FloatingPointError, ObjectiveError,
                        ValueError):
         try:
+            check_added_keys(task_overrides())
             value = train(cfg)
         except BaseException as e:  # recorded (failed + traceback), then raised: Hydra's sweepers decide what follows
             job.failed(e)

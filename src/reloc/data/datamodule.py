@@ -36,13 +36,54 @@ from typing import Any
 
 import lightning as L
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Sampler
 
 from reloc.data.cache import CachedFrames
 from reloc.encodings import EncodingSpec
 from reloc.paths import cache_root
 
 log = logging.getLogger(__name__)
+
+
+class EpochSampler(Sampler[int]):
+    """Random order of ``n`` samples that depends on ``(seed, epoch)`` only, and that can start inside an epoch.
+
+    Epoch ``e`` visits ``torch.randperm(n)`` of a generator seeded with ``seed`` and ``e`` (never the global RNG,
+    so nothing else a run draws shifts it); each ``iter()`` starts the next epoch. :meth:`resume_at` makes the
+    next ``iter()`` epoch ``epoch`` from its ``start``-th sample: what a run killed there had not seen yet.
+    ``len()`` is always ``n`` (Lightning counts the batches of the resumed epoch from its checkpoint).
+    """
+
+    def __init__(self, n: int, seed: int = 0):
+        self.n, self.seed = int(n), int(seed)
+        self.epoch, self.start = 0, 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def resume_at(self, epoch: int, start: int) -> None:
+        self.epoch, self.start = int(epoch), int(start)
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        order = torch.randperm(self.n, generator=g).tolist()[self.start:]
+        self.epoch, self.start = self.epoch + 1, 0
+        return iter(order)
+
+
+def resumable_loader(dataset, batch_size: int, seed: int, **kwargs) -> DataLoader:
+    """A shuffling training loader over :class:`EpochSampler` (``loader.sampler.resume_at`` continues a killed run
+    exactly); its own generator, so starting it draws nothing from the global RNG either."""
+    return DataLoader(dataset, batch_size=batch_size, sampler=EpochSampler(len(dataset), seed),
+                      generator=torch.Generator().manual_seed(seed), **kwargs)
+
+
+def resume_loader(loader: DataLoader, epoch: int, batches: int) -> None:
+    """Start ``loader`` (of :func:`resumable_loader`) after ``batches`` batches of epoch ``epoch`` (a checkpoint's
+    loop counters); a checkpoint at the end of an epoch starts the next one."""
+    if batches >= len(loader):
+        epoch, batches = epoch + 1, 0
+    loader.sampler.resume_at(epoch, batches * loader.batch_size)
 
 
 def precomputed_encoding(module, precompute: bool = True) -> EncodingSpec | None:
@@ -71,6 +112,7 @@ class RelocDataModule(L.LightningDataModule):
         cache: bool = True,
         cache_dir: str | None = None,
         pin_memory: bool | str = "auto",
+        seed: int = 0,
     ):
         super().__init__()
         self.source = source
@@ -94,6 +136,9 @@ class RelocDataModule(L.LightningDataModule):
         self.datasets: dict[str, Any] = {}
         self._scene_root: Path | None = None
         self.encoding: EncodingSpec | None = None
+        self.seed = int(seed)
+        #: ``(epoch, batches done in it)`` where the next training loader starts (a resumed run), else ``None``
+        self.resume: tuple[int, int] | None = None
 
     def use_encoding(self, spec: EncodingSpec | None) -> None:
         """Samples of every split carry the precomputed ``spec`` encoding of their frame (encoded once into the
@@ -192,18 +237,21 @@ class RelocDataModule(L.LightningDataModule):
 
     # -- loaders ----------------------------------------------------------------------------
     def _loader(self, stage: str, shuffle: bool, batch_size: int) -> DataLoader:
-        return DataLoader(
-            self.dataset(stage),
-            batch_size=batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
-            pin_memory=self.pin_memory,
-            drop_last=False,
-        )
+        kwargs = dict(num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
+                      pin_memory=self.pin_memory, drop_last=False)
+        if shuffle:
+            return resumable_loader(self.dataset(stage), batch_size, self.seed, **kwargs)
+        # an own generator: iterating an evaluation loader draws nothing from the global RNG (exact resume)
+        return DataLoader(self.dataset(stage), batch_size=batch_size, shuffle=False, generator=torch.Generator(),
+                          **kwargs)
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", True, self.batch_size)
+        """Shuffled by :class:`EpochSampler` (seed ``seed``): the order of every epoch is fixed by the seed, and
+        :attr:`resume` (``(epoch, batches done)``, set by ``reloc.train`` when it resumes) starts inside one."""
+        loader = self._loader("train", True, self.batch_size)
+        if self.resume is not None:
+            resume_loader(loader, *self.resume)
+        return loader
 
     def train_eval_dataloader(self) -> DataLoader:
         """Training frames in order, for computing features once (stage two)."""

@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import inspect
 import logging
+import random
+import time
 import warnings
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.utilities.warnings import PossibleUserWarning
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -348,6 +351,15 @@ class PoseStage(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # -- checkpoint metadata --------------------------------------------------------------
+    #: the resolved run config (set by reloc.train), recorded in every checkpoint: a resume compares it
+    run_config: dict | None = None
+    #: training seconds of this stage before a resume (from its checkpoint), and when this fit started
+    train_time_before = 0.0
+    _fit_t0: float | None = None
+
+    def on_fit_start(self) -> None:
+        self._fit_t0 = time.perf_counter()
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["reloc"] = {
             "format": 1,
@@ -358,3 +370,42 @@ class PoseStage(L.LightningModule):
             "crop": self.hparams.crop,
             "short_side": self.hparams.get("short_side"),
         }
+        if self.run_config is not None:
+            checkpoint["reloc"]["config"] = self.run_config
+        if self._fit_t0 is not None:
+            checkpoint["reloc"]["train_time_s"] = self.train_time_before + time.perf_counter() - self._fit_t0
+        # the random state after this step (crop windows, augmentation, dropout): a resumed run draws on from here
+        checkpoint["reloc"]["rng"] = rng_states()
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """Resuming (``trainer.fit(ckpt_path=...)``): the random state of the step the checkpoint was saved at."""
+        rng = (checkpoint.get("reloc") or {}).get("rng")
+        if rng:
+            set_rng_states(rng)
+
+
+def rng_states() -> dict:
+    """torch's, CUDA's, NumPy's and Python's random states as tensors and numbers (what ``torch.load`` with
+    ``weights_only=True``, as Lightning resumes, reads back)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, state, gauss_next = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "gauss": float(gauss)},
+        "python": {"version": int(version), "state": torch.tensor(state, dtype=torch.int64),
+                   "gauss_next": gauss_next},
+    }
+
+
+def set_rng_states(rng: dict) -> None:
+    """Restore what :func:`rng_states` saved (CUDA only on a machine with as many GPUs)."""
+    torch.set_rng_state(rng["torch"])
+    cuda = rng.get("cuda") or []
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
+    n = rng["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    p = rng["python"]
+    random.setstate((p["version"], tuple(int(v) for v in p["state"].tolist()), p["gauss_next"]))

@@ -173,6 +173,10 @@ def copy_matching(src: nn.Module, dst: nn.Module) -> int:
     return len(same)
 
 
+#: the dual-stream stages in training order, and the stage each starts from
+PIPELINE = ("separate", "finetune_fc", "finetune_all")
+PREVIOUS = {"finetune_fc": "separate", "finetune_all": "finetune_fc"}
+
 STAGES: dict[str, type[PoseStage]] = {
     "separate": SeparateStage,
     "finetune_fc": FinetuneFCStage,
