@@ -183,6 +183,7 @@ def test_activations_are_the_halves_of_concat(run, evaluated):
 
     dm = RelocDataModule(source="7scenes", root=str(run.scene), short_side=56, eval_batch_size=32,
                          cache_dir=str(run.base / "cache" / "frames"))
+    dm.use_encoding(module.preprocess.encoding_spec)  # the inputs the evaluation had (encoded once, cached)
     batch = next(iter(dm.test_dataloader()))
     with torch.no_grad():
         o = module.model(*module.net_inputs(module.preprocess(batch, train=False)))

@@ -69,8 +69,8 @@ def test_optuna_lambda_sweep_with_a_failed_trial(scene, tmp_path):
     assert not (tmp_path / "smoke").exists(), "multirun jobs must not share ${paths.output_root}/${name}"
     # the failed job is a failed trial: recorded, Optuna went on with the next batch
     failed = status(jobs[1])
-    assert failed["status"] == "failed" and "fusion must be one of" in failed["error"]
-    assert "Failed experiment: fusion must be one of" in p.stdout + p.stderr
+    assert failed["status"] == "failed" and "model.fusion='bogus' (a string): expected one of final" in failed["error"]
+    assert "Failed experiment: reloc.train: model.fusion='bogus'" in p.stdout + p.stderr
     recomputed = {}
     for job in (jobs[0], jobs[2]):
         st = status(job)
@@ -103,7 +103,7 @@ def test_optuna_lambda_sweep_with_a_failed_trial(scene, tmp_path):
     # the command trains the best job again: the sweep's own primary config (sweeps/lambda_optuna.yaml), then its overrides
     assert (f"python -m reloc.train --config-dir {SWEEPS} --config-name lambda_optuna "
             f"loss.color.beta={overrides(sweep / best)['loss.color.beta']} ") in md
-    assert "- job 1 (failed): ValueError: fusion must be one of" in md
+    assert "- job 1 (failed): ConfigError: reloc.train: model.fusion='bogus'" in md
     assert (sweep / "objective.png").stat().st_size > 0
 
 
@@ -114,13 +114,15 @@ def test_grid_sweep_goes_on_after_a_failed_job(scene, tmp_path):
     sweep = the_sweep(tmp_path, "fusion")
     failed, ok = status(sweep / "0"), status(sweep / "1")
     assert failed["status"] == "failed" and failed["overrides"][0] == "model.fusion=bogus"
-    assert failed["error"] == "ValueError: fusion must be one of ['final', 'regression1', 'regression2'], got 'bogus'"
-    assert "dual_stream.py" in failed["traceback"]
+    assert failed["error"] == ("ConfigError: reloc.train: model.fusion='bogus' (a string): expected one of final, "
+                               "regression1, regression2")
+    assert "config_check.py" in failed["traceback"]
     assert ok["status"] == "ok" and (sweep / "1" / "separate" / "final.ckpt").is_file()
     rows = read_csv(sweep / "summary.csv")
     assert [(r["job"], r["status"], r["model.fusion"]) for r in rows] == [("1", "ok", "regression1"), ("0", "failed", "bogus")]
-    assert "fusion must be one of" in rows[1]["error"]
-    assert "- job 0 (failed): ValueError: fusion must be one of" in (sweep / "summary.md").read_text()
+    assert "model.fusion='bogus' (a string): expected one of" in rows[1]["error"]
+    assert "- job 0 (failed): ConfigError: reloc.train: model.fusion='bogus'" in \
+        (sweep / "summary.md").read_text()
 
 
 def test_failure_rate_stops_the_sweep(scene, tmp_path):
@@ -128,7 +130,8 @@ def test_failure_rate_stops_the_sweep(scene, tmp_path):
                  "sweep.max_failure_rate=0.5")
     assert p.returncode == 1
     assert "sweep stopped: 2 of 3 jobs failed, more than sweep.max_failure_rate=0.5 allows" in p.stderr
-    assert "job 1: ValueError: fusion must be one of ['final', 'regression1', 'regression2'], got 'bogus2'" in p.stderr
+    assert ("job 1: ConfigError: reloc.train: model.fusion='bogus2' (a string): expected one of final, regression1, "
+            "regression2") in p.stderr
     sweep = the_sweep(tmp_path, "fusion")
     assert [status(sweep / j)["status"] for j in ("0", "1")] == ["failed", "failed"]
     assert not (sweep / "2").exists(), "the third job must not start"

@@ -121,11 +121,15 @@ def test_resume_after_interruption(scene, tmp_path, caplog):
             train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=8"))
     assert (stage / "last.ckpt").is_file() and not (stage / "final.ckpt").exists()
     assert not (stage / "metrics.json").exists()
-    with caplog.at_level(logging.INFO, logger="reloc.train"):
+    with pytest.raises(ValueError, match=r"stage single: .*last.ckpt is an interrupted run of another configuration "
+                                         r"\(stages.single.max_steps: trained with 8, now 16\)"):
         train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=16"))
-    assert "resuming the interrupted run" in caplog.text
+    with caplog.at_level(logging.INFO, logger="reloc.train"):
+        train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=16", "resume=force"))
+    assert "resume=force: continuing" in caplog.text
     result = json.loads((stage / "metrics.json").read_text())
     assert result["steps"] == 16
+    assert result["resumed"] == {"step": 8, "changed": ["stages.single.max_steps: trained with 8, now 16"]}
 
 
 def test_nonfinite_loss_stops_or_skips(scene, tmp_path, monkeypatch):

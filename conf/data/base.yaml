@@ -14,5 +14,5 @@ eval_batch_size: 64
 num_workers: 0        # DataLoader workers (the cache makes loading cheap; 0 is fastest on 2 cores)
 cache: true           # decode-once memory-mapped cache (false: decode every epoch)
 cache_dir: null       # null: $RELOC_CACHE/frames
-seed: ${seed}         # the training order of every epoch (reloc.data.datamodule.EpochSampler)
+seed: ${oc.select:seed,0}  # the training order of every epoch (reloc.data.datamodule.EpochSampler)
 pin_memory: auto      # auto: pinned batches (copied to the GPU without blocking) when there is a CUDA GPU

@@ -53,19 +53,25 @@ class OutputRootCheck:
 
     def _check(self, config) -> None:
         import sys
-
-        from reloc.atomic import check_writable
+        from pathlib import Path
 
         root = (config.get("paths") or {}).get("output_root") if hasattr(config, "get") else None
         if not root or os.environ.get("HYDRA_FULL_ERROR"):
             return
-        try:
-            check_writable(root, "")
-        except PermissionError as e:
-            why = e.__cause__.strerror if isinstance(e.__cause__, OSError) and e.__cause__.strerror else e
+        # nothing is created here (an app that writes elsewhere must not leave an empty folder): the folder, or the
+        # nearest part of its path that exists, must be a directory this process may write into
+        existing = Path(str(root)).expanduser().absolute()
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        why = None
+        if not existing.is_dir():
+            why = f"{existing} is not a folder"
+        elif not os.access(existing, os.W_OK | os.X_OK):
+            why = f"{existing} is not writable"
+        if why:
             print(f"paths.output_root={root}: cannot write there ({why}); set paths.output_root=/a/writable/folder",
                   file=sys.stderr, flush=True)
-            raise SystemExit(1) from None
+            raise SystemExit(1)
 
     def on_run_start(self, config, **kwargs) -> None:
         self._check(config)

@@ -232,9 +232,10 @@ def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
         if min(h, w) > short:
             problems.append(f"crop={list(crop) if not _is_int(crop) else crop}: larger than the frames' short side "
                             f"data.short_side={short}; expected a crop of at most {short} pixels on its shorter side")
+    if len(problems) == 1:
+        raise ConfigError(f"{who}: {problems[0]}")
     if problems:
-        raise ConfigError(f"{who}: {len(problems)} invalid value{'s' if len(problems) > 1 else ''}:\n  "
-                          + "\n  ".join(problems))
+        raise ConfigError(f"{who}: {len(problems)} invalid values:\n  " + "\n  ".join(problems))
 
 
 # ----------------------------------------------------------------------------------------- added keys

@@ -241,9 +241,10 @@ class RelocDataModule(L.LightningDataModule):
                       pin_memory=self.pin_memory, drop_last=False)
         if shuffle:
             return resumable_loader(self.dataset(stage), batch_size, self.seed, **kwargs)
-        # an own generator: iterating an evaluation loader draws nothing from the global RNG (exact resume)
-        return DataLoader(self.dataset(stage), batch_size=batch_size, shuffle=False, generator=torch.Generator(),
-                          **kwargs)
+        # (starting an evaluation loader draws a seed from the global RNG; last.ckpt is saved after validation, so
+        # a resumed run has those draws behind it, as the uninterrupted run; an own generator here would break
+        # the pickling of ddp_spawn)
+        return DataLoader(self.dataset(stage), batch_size=batch_size, shuffle=False, **kwargs)
 
     def train_dataloader(self) -> DataLoader:
         """Shuffled by :class:`EpochSampler` (seed ``seed``): the order of every epoch is fixed by the seed, and
