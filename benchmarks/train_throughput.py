@@ -112,14 +112,7 @@ def time_steps(module, b: dict, steps: int, device, precision: str = "32", chann
         loss.backward()
         opt.step()
 
-    for _ in range(warmup):
-        step()
-    _sync(device)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    _sync(device)
-    return steps * b["color"].shape[0] / (time.perf_counter() - t0)
+    return _rate(step, steps, warmup, device, b["color"].shape[0])
 
 
 def stage2_rate(s3, b: dict, steps: int, device, precision: str = "32", batch_size: int = STAGE2_BATCH,
@@ -140,6 +133,11 @@ def stage2_rate(s3, b: dict, steps: int, device, precision: str = "32", batch_si
         loss_v.backward()
         opt.step()
 
+    return _rate(step, steps, warmup, device, batch_size)
+
+
+def _rate(step, steps: int, warmup: int, device, batch: int) -> float:
+    """Samples/s of ``steps`` calls of ``step`` (each ``batch`` samples) after ``warmup`` untimed ones."""
     for _ in range(warmup):
         step()
     _sync(device)
@@ -147,7 +145,7 @@ def stage2_rate(s3, b: dict, steps: int, device, precision: str = "32", batch_si
     for _ in range(steps):
         step()
     _sync(device)
-    return steps * batch_size / (time.perf_counter() - t0)
+    return steps * batch / (time.perf_counter() - t0)
 
 
 def measure(crop, precision: str, args, channels_last: bool = False) -> dict:
