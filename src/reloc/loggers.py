@@ -350,7 +350,7 @@ class HistoryCSVLogger(CSVLogger):
 
     @property
     def experiment(self):
-        if getattr(self, "_history_read", False):
+        if getattr(self, "_history_read", False) or rank_zero_only.rank != 0:  # other DDP ranks write nothing
             return super().experiment
         self._history_read = True
         path = Path(self.log_dir) / "metrics.csv"
