@@ -77,6 +77,7 @@ stages:
     max_steps: 60           # paper: ~20k
     lr_scale: 0.1           # the paper's 0.8x is for SGD; with Adam 0.1x (docs/results.md; experiment=paper: 0.8)
     val_every: 60
+    freeze_bn: false        # true: batch-norm statistics stay stage two's (layers in eval mode; weights still train)
   single:
     max_steps: 200          # PoseNet baselines (one network, one stage)
     lr_scale: 1.0

@@ -483,3 +483,41 @@ def test_warmup_cosine_schedule():
     assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
     with pytest.raises(ValueError, match="total_steps"):
         warmup_cosine(opt, total_steps=0)
+
+
+def test_stage_three_freeze_bn_keeps_the_statistics_and_trains_the_weights():
+    """stages.finetune_all.freeze_bn: batch-norm layers stay in eval mode in training (running statistics
+    bit-identical after a step), while every weight, batch-norm affine parameters included, still trains."""
+    from omegaconf import OmegaConf
+
+    from reloc.paths import CONF_DIR
+    from reloc.stages.modules import STAGES
+
+    def conf(group, name):
+        return OmegaConf.to_container(OmegaConf.load(CONF_DIR / group / f"{name}.yaml"))
+
+    torch.manual_seed(0)
+    mcfg = {**conf("model", "dual_stream"), "backbone": "tiny", "pretrained": None, "fusion_dim": 512}
+    kwargs = dict(model=mcfg, encoding=conf("encoding", "mnd"), loss=conf("loss", "euclidean"), crop=32)
+    frozen = STAGES["finetune_all"](**kwargs, freeze_bn=True)  # as built: Lightning calls no train() itself
+    plain = STAGES["finetune_all"](**kwargs)
+    assert not any(m.training for m in frozen.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm))
+    frozen.train()
+    plain.train()
+    bns = [m for m in frozen.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert bns and not any(m.training for m in bns) and frozen.model.training
+    assert all(m.training for m in plain.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm))
+    K = torch.tensor([[40.0, 0, 20], [0, 40.0, 15], [0, 0, 1]]).repeat(4, 1, 1)
+    batch = {"color": torch.randint(0, 255, (4, 3, 36, 44), dtype=torch.uint8), "depth": torch.rand(4, 1, 36, 44) + 1,
+             "K": K, "pose": torch.cat([torch.randn(4, 3), torch.nn.functional.normalize(torch.randn(4, 4), dim=1)], 1)}
+    before = {k: v.clone() for k, v in frozen.state_dict().items()}
+    opt = torch.optim.Adam(frozen.parameters(), 1e-2)
+    x = frozen.preprocess(batch, train=True)
+    loss, _ = frozen.criterion(frozen.model(*frozen.net_inputs(x)), x["pose"])
+    loss.backward()
+    opt.step()
+    after = frozen.state_dict()
+    stats = [k for k in before if k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert stats and all(torch.equal(before[k], after[k]) for k in stats)
+    affine = [k for k in before if k.endswith(".weight") and k.replace(".weight", ".running_mean") in before]
+    assert affine and any(not torch.equal(before[k], after[k]) for k in affine)

@@ -148,6 +148,8 @@ class Runner:
     def build_module(self, name: str):
         cfg = self.cfg
         extra = {"same_init": cfg.model.get("same_init", True)} if name == "separate" else {}
+        if name == "finetune_all":
+            extra["freeze_bn"] = bool(cfg.stages[name].get("freeze_bn", False))
         return STAGES[name](
             model=cfg.model,
             encoding=cfg.encoding,

@@ -136,8 +136,25 @@ class FinetuneFCStage(_DualStage):
 
 
 class FinetuneAllStage(_DualStage):
+    """Stage three: everything trains. ``freeze_bn`` (``stages.finetune_all.freeze_bn``, default off) keeps every
+    batch-norm layer in eval mode while training: its statistics stay those stage two ran with (the weights
+    and biases of the layers still train)."""
+
     stage_name = "finetune_all"
     loss_terms = ("fused",)
+
+    def __init__(self, *args, freeze_bn: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.freeze_bn = bool(freeze_bn)
+        self.train(self.training)  # Lightning keeps each module's mode as it finds it (it calls no train())
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if mode and getattr(self, "freeze_bn", False):
+            for m in self.model.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
 
 class SingleStage(PoseStage):
