@@ -328,10 +328,12 @@ class Relocalizer:
         self.backend_name = resolve_backend(str(backend), self.samples, self.device)
         self.backend = None
         if self.samples <= 1:
-            from reloc.export import example_inputs
+            example: tuple = ()
+            if self.backend_name != "eager":  # tracing and export need inputs of the right shapes
+                from reloc.export import example_inputs
 
-            example = tuple(t.to(self.device) for t in example_inputs(self.module.cpu(), 2, seed=0))
-            self.module.to(self.device)
+                example = tuple(t.to(self.device) for t in example_inputs(self.module.cpu(), 2, seed=0))
+                self.module.to(self.device)
             self.backend = build_backend(self.backend_name, self.module, self.head, self.device, example,
                                          checkpoint=self.checkpoint)
 

@@ -146,7 +146,8 @@ class FinetuneAllStage(_DualStage):
     def __init__(self, *args, freeze_bn: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.freeze_bn = bool(freeze_bn)
-        self.train(self.training)  # Lightning keeps each module's mode as it finds it (it calls no train())
+        if self.freeze_bn:  # Lightning keeps each module's mode as it finds it (it calls no train())
+            self.train(self.training)
 
     def train(self, mode: bool = True):
         super().train(mode)
