@@ -8,7 +8,7 @@ Every script in ``benchmarks/`` imports this module by its file location (it put
   (Python, torch and its threads, kornia, lightning, onnxruntime);
 - :func:`time_calls`: median and 90th percentile of timed calls (``torch.cuda.synchronize`` on a GPU);
 - :func:`write_section`: replace (or append) one ``## heading`` section of a Markdown file, atomically
-  (:func:`reloc.atomic.write_text`), with the command, the machine line and the date;
+  (:func:`reloc.common.atomic.write_text`), with the command, the machine line and the date;
 - :func:`command_line`, :func:`apply_defaults`, :func:`parse_crop`, :func:`rendered_root`: small pieces
   every script's ``main(argv)`` uses.
 """
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reloc.atomic import write_text
+from reloc.common.atomic import write_text
 
 BENCH_DIR = Path(__file__).resolve().parent
 
@@ -181,7 +181,7 @@ def rendered_root(small: bool = False) -> Path:
     from omegaconf import OmegaConf
 
     from reloc.data.synth import ensure_benchmark
-    from reloc.paths import CONF_DIR
+    from reloc.common.paths import CONF_DIR
 
     cfg = OmegaConf.load(CONF_DIR / "synth" / "default.yaml")
     if small:

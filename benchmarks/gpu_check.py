@@ -57,7 +57,7 @@ import latency  # noqa: E402
 import train_throughput  # noqa: E402
 from common import command_line, machine, section  # noqa: E402
 
-from reloc.atomic import write_json, write_text  # noqa: E402
+from reloc.common.atomic import write_json, write_text  # noqa: E402
 
 STEPS = ("smoke", "throughput", "latency", "data")
 TITLES = {"smoke": "Smoke training (three stages)", "throughput": "Training throughput",

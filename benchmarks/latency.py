@@ -14,7 +14,7 @@ built untrained from ``--backbone`` (latency does not depend on the weights). Ea
 
 - **network, eager**: ``module.model`` alone on the preprocessed inputs, under ``torch.inference_mode``;
 - **Relocalizer.predict** with ``backend=eager`` (**the baseline**: the path before the backends existed),
-  ``torchscript`` and ``onnx`` (:mod:`reloc.backends`; ``auto`` picks ``onnx`` on a CPU): the whole API call
+  ``torchscript`` and ``onnx`` (:mod:`reloc.inference.backends`; ``auto`` picks ``onnx`` on a CPU): the whole API call
   on a raw ``--frame``-sized (640x480) uint8 colour image and metric depth: input checks, the PIL resize to
   the short side, the Kornia MND encoding of the whole frame, the centre crop, the network, the pose as numpy.
 
@@ -49,12 +49,12 @@ from common import (apply_defaults, command_line, crop_label, machine, parse_cro
                     short_side_for, time_calls, write_section)
 from common import replace_section as _replace  # noqa: E402
 
-from reloc.paths import CONF_DIR  # noqa: E402
-from reloc.relocalizer import Relocalizer  # noqa: E402
-from reloc.stages.modules import FinetuneAllStage  # noqa: E402
+from reloc.common.paths import CONF_DIR  # noqa: E402
+from reloc.inference.relocalizer import Relocalizer  # noqa: E402
+from reloc.experiment.stages.modules import FinetuneAllStage  # noqa: E402
 
 SECTION = "## Inference latency"
-BASELINE = "`Relocalizer.predict` with the eager PyTorch backend (the path before reloc.backends)"
+BASELINE = "`Relocalizer.predict` with the eager PyTorch backend (the path before reloc.inference.backends)"
 
 FULL = {"sizes": [(96, 128), (224, 224)], "runs": 50, "warmup": 5, "backbone": "efficientnet_lite0",
         "frame": (640, 480)}
@@ -66,7 +66,7 @@ def build_module(crop, backbone: str, ckpt: Path | None = None) -> FinetuneAllSt
     ``backbone``, or the model of the checkpoint ``ckpt`` with its weights."""
     crop = (crop, crop) if isinstance(crop, int) else tuple(crop)
     if ckpt is not None:
-        from reloc.evaluate import load_module
+        from reloc.experiment.checkpoints import load_module
 
         src = load_module(Path(ckpt))
         hp = src.hparams
@@ -200,7 +200,7 @@ def describe(body: str, args) -> str:
             "whole API call (input checks, the PIL resize, the Kornia MND encoding of the whole frame, the centre "
             "crop, the network on that backend, the pose as numpy), what `python -m reloc.predict` does per frame. "
             "TorchScript is traced and frozen (batch norm folded), ONNX Runtime runs the `torch.export`-based "
-            "export with as many threads as torch (`reloc.backends`).\n")
+            "export with as many threads as torch (`reloc.inference.backends`).\n")
 
 
 def replace_section(text: str, new: str) -> str:

@@ -28,7 +28,7 @@ if str(Path(__file__).resolve().parent) not in sys.path:  # common.py, also when
 from common import command_line, print_header, rendered_root, write_section  # noqa: E402
 
 from reloc.data.readers import TUM_TIME_BLOCKS, build_dataset  # noqa: E402
-from reloc.geometry import mean_pose, pose_errors  # noqa: E402
+from reloc.common.geometry import mean_pose, pose_errors  # noqa: E402
 
 SECTION = "## Pose coverage"
 BASELINE = "the mean training pose predicted for every frame (last column)"

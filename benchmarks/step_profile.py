@@ -41,7 +41,7 @@ from lightning.pytorch.profilers import SimpleProfiler  # noqa: E402
 
 from common import apply_defaults, command_line, print_header, rendered_root, write_section  # noqa: E402
 from reloc.data.datamodule import precomputed_encoding  # noqa: E402
-from reloc.train import Runner  # noqa: E402
+from reloc.experiment.runner import Runner  # noqa: E402
 
 HEADING = "## Training step split"
 
@@ -60,7 +60,7 @@ PARTS = {
 def compose_cfg(overrides: list[str]):
     from hydra import compose, initialize_config_dir
 
-    from reloc.paths import CONF_DIR
+    from reloc.common.paths import CONF_DIR
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("train", overrides=overrides)

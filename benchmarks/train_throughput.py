@@ -36,8 +36,8 @@ if str(Path(__file__).resolve().parent) not in sys.path:  # common.py, also when
 from common import apply_defaults, command_line, crop_label, parse_crop, print_header, short_side_for  # noqa: E402
 from common import write_section  # noqa: E402
 
-from reloc.paths import CONF_DIR  # noqa: E402
-from reloc.stages.modules import FinetuneAllStage, SeparateStage  # noqa: E402
+from reloc.common.paths import CONF_DIR  # noqa: E402
+from reloc.experiment.stages.modules import FinetuneAllStage, SeparateStage  # noqa: E402
 
 SECTION = "## Training throughput"
 BASELINE = "fp32 eager PyTorch (contiguous memory format), the `32` row of each crop"

@@ -21,7 +21,7 @@ out_dir: null       # null: <checkpoint folder>/predict-<input folder or split>[
 batch_size: null    # frames per network pass; null: data.eval_batch_size
 num_workers: 1      # DataLoader workers decoding and resizing frames while the network runs (0: in turn); null: data.num_workers
 min_valid_depth: 0.1  # frames with a valid depth in fewer of their pixels: the dual-stream network's colour stream gives the pose (flagged depth_fallback); a depth PoseNet refuses them
-backend: auto       # auto (ONNX Runtime on a CPU, else eager PyTorch; sampling: eager) | eager | torchscript | onnx (reloc.backends)
+backend: auto       # auto (ONNX Runtime on a CPU, else eager PyTorch; sampling: eager) | eager | torchscript | onnx (reloc.inference.backends)
 bayesian:
   samples: 0        # 0/1: deterministic (centre crop, dropout off); N > 1: N random crops, dropout on (paper: 30)
   dropout: true     # keep dropout active while sampling (false: random crops only)

@@ -20,7 +20,7 @@ seed: 0              # global seed (Python, NumPy, torch, DataLoader workers)
 crop: [96, 128]      # crop (h, w) taken on the device from the cached images: 86% of a 112x149 frame's height and
                      # width, so a random window turns the view by a few degrees only (paper: 224x224 of 256-short-side)
 # Position outputs standardised by the training set's per-axis mean/std (undone inside the network, so every
-# output is in metres) and quaternion biases started at the mean training orientation (reloc.models.heads)
+# output is in metres) and quaternion biases started at the mean training orientation (reloc.models.regressors)
 standardize_targets: true
 # Colour-only photometric augmentation in training (Kornia, on the device, after the crop; null: off):
 # exposure gain·x^gamma with probability p, saturation, sensor noise, motion blur
@@ -102,7 +102,7 @@ sweep:
 
 hydra:
   callbacks:
-    sweep_jobs:           # records failed jobs and applies sweep.max_failure_rate (reloc.sweeps.SweepCallback)
-      _target_: reloc.sweeps.SweepCallback
-    output_root:          # an unwritable paths.output_root: one line naming the key (reloc.cli.OutputRootCheck)
-      _target_: reloc.cli.OutputRootCheck
+    sweep_jobs:           # records failed jobs and applies sweep.max_failure_rate (reloc.experiment.sweep.SweepCallback)
+      _target_: reloc.experiment.sweep.SweepCallback
+    output_root:          # an unwritable paths.output_root: one line naming the key (reloc.common.cli.OutputRootCheck)
+      _target_: reloc.common.cli.OutputRootCheck

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 
 @pytest.fixture(autouse=True)
@@ -55,7 +55,7 @@ TINY_BUDGET = [
 def train_dual_and_posenet(scene: Path, out: Path) -> list[str]:
     """Train the dual-stream network (three stages, experiment ``smoke``) and a PoseNet RGB (``posenet``) on
     the 7-Scenes folder ``scene`` with :data:`TINY_BUDGET`, under ``out``; returns the data overrides used."""
-    from reloc.train import train
+    from reloc.experiment.runner import train
 
     common = ["data=sevenscenes", f"data.root={scene}"]
     train(compose_train([*common, *TINY_BUDGET, "+stage=all"], out))

@@ -15,7 +15,7 @@ from datetime import date
 import pytest
 import torch
 
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 pytestmark = pytest.mark.xdist_group("benchmarks")
 

@@ -1,4 +1,4 @@
-"""reloc.config_check: bad values of every kind named by their full key, for reloc.train, reloc.evaluate,
+"""reloc.experiment.config_check: bad values of every kind named by their full key, for reloc.train, reloc.evaluate,
 reloc.predict and reloc.export; keys added with '+' that nothing reads; an unwritable output folder."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import sys
 import pytest
 from hydra import compose, initialize_config_dir
 
-from reloc.config_check import ConfigError, check_added_keys, check_config
-from reloc.paths import CONF_DIR
+from reloc.experiment.config_check import ConfigError, check_added_keys, check_config
+from reloc.common.paths import CONF_DIR
 
 REPO = CONF_DIR.parent
 
@@ -119,7 +119,7 @@ def test_unwritable_output_root_names_the_key(tmp_path):
 
 def test_output_root_check_exits_1(tmp_path):
     """The callback in process: an output root under a regular file cannot be created."""
-    from reloc.cli import OutputRootCheck
+    from reloc.common.cli import OutputRootCheck
 
     blocker = tmp_path / "file"
     blocker.write_text("")

@@ -112,7 +112,7 @@ def test_datamodule_tum_time_blocks_disjoint(tmp_path):
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
-    from reloc.paths import CONF_DIR
+    from reloc.common.paths import CONF_DIR
 
     root = write_tum(tmp_path / "data", n=50)
     # data=tum_blocks as reloc.train builds it, with 5-frame blocks (the default 20 needs >= 61 frames)
@@ -163,7 +163,7 @@ def test_cached_encoding_gives_the_network_inputs_of_encoding_on_the_fly(scene, 
     uint16 step (1/131070 plus float32 rounding), colour and metric depth bit-identical; each spec has its
     own file, built once."""
     from reloc.data.transforms import BatchPreprocessor
-    from reloc.encodings import EncodingSpec
+    from reloc.data.encodings import EncodingSpec
 
     cache = CachedFrames(SevenScenes(scene, "all"), tmp_path / "cache", short_side=36)
     pre = BatchPreprocessor(crop_size=(28, 36), encoding="mnd", max_depth=6.0, normal_sigma=1.0,
@@ -220,7 +220,7 @@ def test_depth_faults_encode_the_corrupted_depth_not_the_cache(scene, tmp_path):
 
 def test_data_module_precomputes_the_models_encoding(scene, tmp_path):
     from reloc.data.datamodule import RelocDataModule
-    from reloc.encodings import EncodingSpec
+    from reloc.data.encodings import EncodingSpec
 
     dm = RelocDataModule(source="7scenes", root=str(scene), short_side=36, batch_size=2, cache_dir=str(tmp_path / "c"))
     dm.use_encoding(EncodingSpec("normals", 10.0, 0.0))

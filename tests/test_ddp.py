@@ -5,7 +5,7 @@ Lightning's DistributedSampler pads one rank's share with a repeated frame:
 
 - ``trainer.validate`` of a stage with fixed weights under ``ddp_spawn`` logs the same medians as one
   process and as numpy's median of the model's per-frame errors (and every rank logs that value);
-- a stage run by :class:`reloc.train.Runner` with ``trainer=ddp_cpu`` (``ddp_spawn``) writes its files
+- a stage run by :class:`reloc.experiment.runner.Runner` with ``trainer=ddp_cpu`` (``ddp_spawn``) writes its files
   once, with the workers' step count and optimiser state in ``final.ckpt``;
 - ``python -m reloc.train trainer=ddp_cpu trainer.strategy=ddp`` (Lightning re-runs the command for
   rank 1, as ``trainer=ddp`` does on GPUs) trains two chained stages; rank 1 writes nothing.
@@ -33,8 +33,8 @@ from hydra.types import RunMode
 from conftest import compose_train
 from fakedata import write_seven_scenes
 from reloc.data.datamodule import RelocDataModule
-from reloc.paths import CONF_DIR
-from reloc.train import Runner, train
+from reloc.common.paths import CONF_DIR
+from reloc.experiment.runner import Runner, train
 
 N_VAL = 7  # odd: DistributedSampler repeats frame 0 on rank 1
 REPO = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from reloc.encodings import CHANNELS, METHODS, DepthEncoder, channels, encode_depth
+from reloc.data.encodings import CHANNELS, METHODS, DepthEncoder, channels, encode_depth
 
 DEVICES = [
     "cpu",

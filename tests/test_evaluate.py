@@ -1,7 +1,7 @@
 """reloc.evaluate and the evaluation core on one tiny trained run (dual-stream, three stages; and a PoseNet).
 
 The numbers in the files are checked against independent numpy computations from the files themselves
-(and the dataset's own pose files), not against reloc.geometry / reloc.metrics.
+(and the dataset's own pose files), not against reloc.common.geometry / reloc.scoring.errors.
 """
 
 import csv
@@ -22,11 +22,12 @@ from hydra import compose, initialize_config_dir
 import reloc.report
 from conftest import compose_train
 from fakedata import quat_to_matrix, write_seven_scenes
-from reloc.checkpoints import CheckpointError
-from reloc.evaluate import evaluate, load_module
-from reloc.evaluation import EvaluationError, check_ground_truth, run_model
-from reloc.paths import CONF_DIR
-from reloc.train import train
+from reloc.experiment.checkpoints import CheckpointError
+from reloc.scoring.run import evaluate
+from reloc.experiment.checkpoints import load_module
+from reloc.scoring.scorer import EvaluationError, check_ground_truth, run_model
+from reloc.common.paths import CONF_DIR
+from reloc.experiment.runner import train
 
 THRESHOLDS = ((0.25, 5.0), (0.5, 5.0), (1.0, 10.0))
 ACT = {"colour (concat)": "activation_colour_concat", "depth (concat)": "activation_depth_concat",

@@ -20,11 +20,11 @@ import torch
 from omegaconf import OmegaConf
 
 from fakedata import fake_color, fake_depth, seven_scenes_K
-from reloc.checkpoints import CheckpointError
-from reloc.export import ExportError, export_checkpoint, export_module
-from reloc.paths import CONF_DIR
-from reloc.relocalizer import Relocalizer
-from reloc.stages.modules import STAGES
+from reloc.experiment.checkpoints import CheckpointError
+from reloc.inference.deploy import ExportError, export_checkpoint, export_module
+from reloc.common.paths import CONF_DIR
+from reloc.inference.relocalizer import Relocalizer
+from reloc.experiment.stages.modules import STAGES
 
 CROP, SHORT = 48, 56
 
@@ -66,7 +66,7 @@ def ckpts(module_dir):
 
 @functools.lru_cache(maxsize=8)
 def loaded(ckpt: Path):
-    from reloc.evaluate import load_module
+    from reloc.experiment.checkpoints import load_module
 
     return load_module(ckpt).eval()
 
@@ -220,7 +220,7 @@ def test_real_default_dual_stream_export(tmp_path):
 
 
 def test_bad_export_requests(ckpts, tmp_path):
-    from reloc.evaluate import load_module
+    from reloc.experiment.checkpoints import load_module
 
     module = load_module(ckpts["separate"])
     with pytest.raises(ValueError, match=r"head='fused'.*reports color, depth"):
@@ -266,7 +266,7 @@ def test_cli_writes_the_export_folder(ckpts, tmp_path, monkeypatch, capsys):
 def test_channels_last_gives_the_same_poses(tmp_path):
     """``channels_last`` (the GPU path's memory format) changes the layout of the weights and the inputs,
     not the network: the poses of a dual-stream module agree with the default layout."""
-    from reloc.relocalizer import Relocalizer
+    from reloc.inference.relocalizer import Relocalizer
 
     path = make_checkpoint(tmp_path / "final.ckpt", "finetune_all", "dual_stream")
     ref = Relocalizer.from_checkpoint(path, device="cpu", backend="eager")

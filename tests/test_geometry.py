@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from reloc.geometry import (
+from reloc.common.geometry import (
     canonical_quaternion,
     check_rigid,
     matrix_to_pose,

@@ -18,7 +18,7 @@ from fakedata import write_seven_scenes
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 

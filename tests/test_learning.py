@@ -15,8 +15,8 @@ import torch
 
 from conftest import compose_train
 from fakedata import write_color, write_depth_png, write_seven_scenes
-from reloc.geometry import mean_pose, pose_errors
-from reloc.train import train
+from reloc.common.geometry import mean_pose, pose_errors
+from reloc.experiment.runner import train
 
 pytestmark = pytest.mark.xdist_group("learning")
 

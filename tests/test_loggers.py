@@ -25,9 +25,9 @@ from PIL import Image
 
 from conftest import compose_train
 from fakedata import write_seven_scenes
-from reloc.loggers import (StageTensorBoardLogger, StageWandbLogger, build_loggers, finish_loggers, plain,
+from reloc.experiment.loggers import (StageTensorBoardLogger, StageWandbLogger, build_loggers, finish_loggers, plain,
                            tensorboard_version)
-from reloc.train import train
+from reloc.experiment.runner import train
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from reloc.losses import (
+from reloc.models.losses import (
     DualStreamLoss,
     EuclideanLoss,
     L1Loss,
@@ -177,7 +177,7 @@ def test_build_loss(caplog):
     assert isinstance(build_loss(OmegaConf.create({"kind": "l1", "beta": 250})), L1Loss)
     learned = build_loss({"kind": "learned", "distance": "l1", "s_q_init": -2.0})
     assert isinstance(learned, LearnedWeightingLoss) and learned.s_q.item() == -2.0
-    with caplog.at_level(logging.WARNING, logger="reloc.losses"):
+    with caplog.at_level(logging.WARNING, logger="reloc.models.losses"):
         build_loss({"kind": "learned", "beta": 10})
     assert "no effect" in caplog.text
     with pytest.raises(ValueError, match="unknown keys"):

@@ -22,7 +22,7 @@ from reloc.models import (
     dropout_modules,
     set_dropout,
 )
-from reloc.models.heads import AuxPool
+from reloc.models.regressors import AuxPool
 
 SMALL = "tiny"
 B = 2
@@ -467,7 +467,7 @@ def test_pose_prior_standardises_positions_inside_the_network():
 
 
 def test_warmup_cosine_schedule():
-    from reloc.stages.schedules import warmup_cosine
+    from reloc.experiment.stages.schedules import warmup_cosine
 
     opt = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
     sched = warmup_cosine(opt, total_steps=100, warmup_fraction=0.1, final_factor=0.01)
@@ -490,8 +490,8 @@ def test_stage_three_freeze_bn_keeps_the_statistics_and_trains_the_weights():
     bit-identical after a step), while every weight, batch-norm affine parameters included, still trains."""
     from omegaconf import OmegaConf
 
-    from reloc.paths import CONF_DIR
-    from reloc.stages.modules import STAGES
+    from reloc.common.paths import CONF_DIR
+    from reloc.experiment.stages.modules import STAGES
 
     def conf(group, name):
         return OmegaConf.to_container(OmegaConf.load(CONF_DIR / group / f"{name}.yaml"))

@@ -23,10 +23,10 @@ from PIL import Image
 
 from conftest import compose_train
 from fakedata import write_seven_scenes
-from reloc.evaluate import evaluate
-from reloc.paths import CONF_DIR
+from reloc.scoring.run import evaluate
+from reloc.common.paths import CONF_DIR
 from reloc.report import runs
-from reloc.train import train
+from reloc.experiment.runner import train
 
 #: the tests share one trained run: keep them on one xdist worker under --dist loadgroup
 pytestmark = pytest.mark.xdist_group("notebook")

@@ -23,9 +23,9 @@ from PIL import Image
 from conftest import train_dual_and_posenet
 from fakedata import quat_to_matrix, seven_scenes_K, truncate_file, write_seven_scenes, write_tum
 from reloc.data.io import DataError
-from reloc.paths import CONF_DIR
-from reloc.predict import predict
-from reloc.relocalizer import Relocalizer
+from reloc.common.paths import CONF_DIR
+from reloc.inference.folders import predict
+from reloc.inference.relocalizer import Relocalizer
 
 SIZE = (64, 48)
 #: TUM's freiburg1 colour camera at 640x480

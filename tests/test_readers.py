@@ -38,7 +38,7 @@ from reloc.data.readers import (
     scale_intrinsics,
 )
 from reloc.data.schema import SAMPLE_KEYS
-from reloc.geometry import matrix_to_pose, pose_errors, pose_to_matrix
+from reloc.common.geometry import matrix_to_pose, pose_errors, pose_to_matrix
 
 REAL_7SCENES = Path("/work/shared/data/7scenes-redkitchen-frames-150-199")
 REAL_TUM = Path("/work/shared/data/rgbd_dataset_freiburg1_rpy")

@@ -1,7 +1,7 @@
-"""reloc.relocalizer.Relocalizer on tiny trained runs: the same poses as reloc.evaluate, Bayesian sampling, bad input.
+"""reloc.inference.relocalizer.Relocalizer on tiny trained runs: the same poses as reloc.evaluate, Bayesian sampling, bad input.
 
 The frames are read here with PIL and numpy (not reloc.data.io), the intrinsics are fakedata's, and the
-rotation matrices are checked against fakedata.quat_to_matrix (not reloc.geometry).
+rotation matrices are checked against fakedata.quat_to_matrix (not reloc.common.geometry).
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ from PIL import Image
 
 from conftest import train_dual_and_posenet
 from fakedata import quat_to_matrix, seven_scenes_K, write_seven_scenes
-from reloc.bayesian import forward_samples
-from reloc.checkpoints import CheckpointError
-from reloc.evaluate import evaluate
-from reloc.evaluation import read_predictions
-from reloc.paths import CONF_DIR
-from reloc.relocalizer import Prediction, Relocalizer
+from reloc.inference.bayesian import forward_samples
+from reloc.experiment.checkpoints import CheckpointError
+from reloc.scoring.run import evaluate
+from reloc.scoring.scorer import read_predictions
+from reloc.common.paths import CONF_DIR
+from reloc.inference.relocalizer import Prediction, Relocalizer
 
 SIZE = (64, 48)  # (W, H) of the fake frames
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
@@ -274,7 +274,7 @@ def test_not_a_checkpoint_and_a_checkpoint_without_short_side(run, tmp_path):
     np.testing.assert_allclose(reloc.predict(read_frames(paths[:1])[0]).pose, expected[:1], atol=1e-5, rtol=0)
 
 
-# ------------------------------------------------------------------------- backends (reloc.backends)
+# ------------------------------------------------------------------------- backends (reloc.inference.backends)
 
 
 def test_backends_give_the_eager_poses(run, tmp_path, monkeypatch):
@@ -352,7 +352,7 @@ def test_frame_without_depth_gets_the_colour_streams_pose_flagged(run):
 
 
 def test_from_checkpoint_takes_a_stage_or_run_folder(run, tmp_path):
-    from reloc.checkpoints import CheckpointError as Err
+    from reloc.experiment.checkpoints import CheckpointError as Err
 
     assert Relocalizer.from_checkpoint(run.exp, device="cpu").checkpoint == str(run.exp / "finetune_all" / "final.ckpt")
     assert Relocalizer.from_checkpoint(run.exp / "separate", device="cpu").stage == "separate"

@@ -21,11 +21,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from fakedata import write_seven_scenes
-from reloc import reproduce as rp
-from reloc.checkpoints import read_checkpoint
-from reloc.paths import CONF_DIR
+from reloc.report import paper_tables as rp
+from reloc.experiment.checkpoints import read_checkpoint
+from reloc.common.paths import CONF_DIR
 from reloc.report.tables import scene_table
-from reloc.stages.base import model_inputs
+from reloc.experiment.stages.base import model_inputs
 
 # a few optimiser steps of a tiny network: every stage trains and evaluates for real, in seconds
 TINY = [
@@ -270,7 +270,7 @@ TABLE3_SMALL = ["table.scenes=[chess,fire]", "table.improvement=null", "table.ro
 
 
 def test_table3_on_two_scenes(tmp_path, caplog):
-    from reloc.evaluate import evaluate
+    from reloc.scoring.run import evaluate
 
     root = tmp_path / "7scenes"
     for s in ("chess", "fire"):

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from fakedata import write_seven_scenes
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 pytestmark = pytest.mark.xdist_group("resume")
 

@@ -1,4 +1,4 @@
-"""python -m reloc.summarize on hand-made sweep folders (the files reloc.sweeps writes; no training)."""
+"""python -m reloc.summarize on hand-made sweep folders (the files reloc.experiment.sweep writes; no training)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import sys
 import pytest
 import yaml
 
-from reloc.summarize import SummaryError, main, objective_figure, summarize
-from reloc.sweeps import STATUS_FILE, ObjectiveError, SweepJob
+from reloc.report.sweep_summary import SummaryError, objective_figure, summarize
+from reloc.summarize import main
+from reloc.experiment.sweep import STATUS_FILE, ObjectiveError, SweepJob
 
 WEIGHTS = {"val/median_position_m": 1.0, "val/median_orientation_deg": 0.02}
 

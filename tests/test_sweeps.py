@@ -18,8 +18,8 @@ from omegaconf import OmegaConf
 
 from conftest import compose_train
 from fakedata import write_seven_scenes
-from reloc.sweeps import STATUS_FILE, Objective, ObjectiveError, SweepJob, val_metric_names
-from reloc.train import train
+from reloc.experiment.sweep import STATUS_FILE, Objective, ObjectiveError, SweepJob, val_metric_names
+from reloc.experiment.runner import train
 
 SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
 TINY = ["experiment=smoke", "+stage=separate", "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",

@@ -24,7 +24,7 @@ from reloc.data.synth.render import Renderer, create_egl_context
 from reloc.data.synth.scene import build_room, plane_scene
 from reloc.data.synth.sensor import depth_sigma, ray_directions, simulate_color, simulate_depth
 from reloc.data.synth.trajectory import PoseListTrajectory, load_trajectory
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 REPLICA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "replica-office0"
 if not REPLICA.is_dir():
@@ -155,7 +155,7 @@ def test_ensure_benchmark_reuses_and_rehashes(tmp_path, monkeypatch):
 
 def test_ensure_benchmark_default_root_is_the_cache():
     from reloc.data.synth import default_root
-    from reloc.paths import cache_root
+    from reloc.common.paths import cache_root
 
     assert default_root() == cache_root() / "rendered"
 

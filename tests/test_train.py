@@ -9,8 +9,8 @@ from hydra.errors import ConfigCompositionException
 
 from conftest import compose_train
 from fakedata import write_posenet_txt, write_seven_scenes
-from reloc.checkpoints import CheckpointError, load_weights
-from reloc.train import Runner, train
+from reloc.experiment.checkpoints import CheckpointError, load_weights
+from reloc.experiment.runner import Runner, train
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def test_resume_after_interruption(scene, tmp_path, caplog):
 
 
 def test_nonfinite_loss_stops_or_skips(scene, tmp_path, monkeypatch):
-    from reloc import losses
+    from reloc.models import losses
 
     real = losses.PoseLoss.forward
 

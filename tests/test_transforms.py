@@ -10,7 +10,7 @@ from reloc.data.transforms import (
     resized_shape,
     scale_intrinsics,
 )
-from reloc.encodings import encode_depth
+from reloc.data.encodings import encode_depth
 
 DEVICES = [
     "cpu",

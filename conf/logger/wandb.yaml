@@ -2,7 +2,7 @@
 # stage, grouped by experiment; a multirun's runs are also tagged sweep:<sweep.name>/<time> (its sweep folder).
 # The run's config is the full resolved training config; metrics, and the end-of-stage figures (eval-test/...).
 wandb:
-  _target_: reloc.loggers.StageWandbLogger
+  _target_: reloc.experiment.loggers.StageWandbLogger
   project: reloc
   group: ${name}           # runs of one experiment are grouped
   save_dir: ${paths.exp_dir}  # runs are written under ${paths.exp_dir}/wandb/

@@ -18,8 +18,8 @@ DataLoader workers only index arrays.
 **Encode once** (:meth:`CachedFrames.use_encoding`): a frame's depth encoding has no randomness, and
 cropping commutes with it (:mod:`reloc.data.transforms` encodes the whole frame, then crops), so it is
 computed once per (frame, encoding method, ``max_depth``, ``normal_sigma``, resolution) with the same
-:func:`reloc.encodings.encode_depth` on the cached depth and ``K``, and stored next to the frames. The file
-name holds the spec (:attr:`reloc.encodings.EncodingSpec.key`) and :data:`reloc.encodings.ENCODING_VERSION`,
+:func:`reloc.data.encodings.encode_depth` on the cached depth and ``K``, and stored next to the frames. The file
+name holds the spec (:attr:`reloc.data.encodings.EncodingSpec.key`) and :data:`reloc.data.encodings.ENCODING_VERSION`,
 and the folder's key holds the frames and the resolution, so a cache built with other settings is never
 read; each sample says which spec its ``depth_enc`` has (``depth_enc_spec``), and the batch preprocessor
 refuses a spec other than its own. Values are stored as ``uint16``, ``round(v · 65535)``: within
@@ -49,7 +49,7 @@ from torch.utils.data import DataLoader, Dataset
 from reloc.data.io import image_size
 from reloc.data.schema import FrameDataset, make_sample
 from reloc.data.transforms import ENC_LEVELS, resized_shape, scale_intrinsics
-from reloc.encodings import ENCODING_VERSION, EncodingSpec
+from reloc.data.encodings import ENCODING_VERSION, EncodingSpec
 
 log = logging.getLogger(__name__)
 

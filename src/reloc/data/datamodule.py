@@ -39,8 +39,8 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from reloc.data.cache import CachedFrames
-from reloc.encodings import EncodingSpec
-from reloc.paths import cache_root
+from reloc.data.encodings import EncodingSpec
+from reloc.common.paths import cache_root
 
 log = logging.getLogger(__name__)
 

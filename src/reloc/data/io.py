@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
 
-from reloc.geometry import check_rigid
+from reloc.common.geometry import check_rigid
 
 __all__ = [
     "DataError",

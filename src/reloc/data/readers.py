@@ -37,7 +37,7 @@ from reloc.data.io import (
     parse_number,
 )
 from reloc.data.schema import Frame, FrameDataset
-from reloc.geometry import canonical_quaternion, matrix_to_pose
+from reloc.common.geometry import canonical_quaternion, matrix_to_pose
 
 __all__ = [
     "SEVEN_SCENES_DEPTH_K",

@@ -20,7 +20,7 @@ Pipeline, per batch:
    resampling:
    ``fx' = sx·fx``, ``cx' = sx·(cx + 0.5) - 0.5`` (likewise ``y``), ``sx = W'/W``, ``sy = H'/H``.
 3. encode the depth of the **full** (resized) frame with the full-frame ``K``
-   (:func:`reloc.encodings.encode_depth`), *then* crop the encoded map. When the batch already carries that
+   (:func:`reloc.data.encodings.encode_depth`), *then* crop the encoded map. When the batch already carries that
    encoding (``depth_enc``, uint16 ``(B, C, H, W)`` scaled by :data:`ENC_LEVELS`, with ``depth_enc_spec`` =
    this preprocessor's :attr:`encoding_spec` key: the frame cache's encode-once arrays,
    :meth:`reloc.data.cache.CachedFrames.use_encoding`), it is used instead of encoding again, except in
@@ -69,7 +69,7 @@ from kornia.enhance import normalize
 from kornia.geometry.transform import resize
 from torch import nn
 
-from reloc.encodings import CHANNELS, EncodingSpec, check_method
+from reloc.data.encodings import CHANNELS, EncodingSpec, check_method
 
 __all__ = [
     "ENC_LEVELS",
@@ -231,7 +231,7 @@ class BatchPreprocessor(nn.Module):
         max_plausible_depth: raise if a finite depth exceeds this many metres (depth in millimetres passed
             as metres); ``None`` skips the check (it costs one device sync per batch).
         normal_sigma: Gaussian smoothing (pixels) of the depth used for normals (``normals``, ``mnd``);
-            see :func:`reloc.encodings.encode_depth`. ``0`` (default) uses the raw depth.
+            see :func:`reloc.data.encodings.encode_depth`. ``0`` (default) uses the raw depth.
         color_aug: photometric augmentation of the colour crops in training (step 6 of the module
             docstring; keys :data:`COLOR_AUG_KEYS`), or ``None`` (off).
         depth_aug: sensor faults of the metric depth in training, before it is encoded (holes, near

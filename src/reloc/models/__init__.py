@@ -39,7 +39,7 @@ from typing import Any
 
 from .backbones import BACKBONES, Backbone, available_backbones, build_backbone, register_backbone
 from .dual_stream import FUSION_POINTS, DualStream
-from .heads import (
+from .regressors import (
     AuxPoseHead,
     FinalPoseHead,
     FusionHead,

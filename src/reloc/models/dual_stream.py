@@ -10,7 +10,7 @@ training stage one). The fusion point selects which stream features are concaten
 - ``"regression2"``: likewise with auxiliary head 2 (after inception4d, "Icp-6").
 
 Submodules: ``color_stream``, ``depth_stream`` (PoseNets) and ``fusion``
-(:class:`~reloc.models.heads.FusionHead`: everything after the concatenation, including its
+(:class:`~reloc.models.regressors.FusionHead`: everything after the concatenation, including its
 pose layers ``fusion.pose.xyz`` / ``fusion.pose.wpqr``), so a training stage can freeze them.
 
 ``forward(color, depth)`` returns a dict:
@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .heads import FusionHead
+from .regressors import FusionHead
 from .posenet import PoseNet, predict_pose
 
 __all__ = ["DualStream", "FUSION_POINTS"]

@@ -7,7 +7,7 @@ depth (4), RGB + MND (6), and a depth encoding alone (1 or 3): only ``in_channel
 
 - ``"pose"``: ``(B, 7)`` from the final head, ``(x, y, z, qw, qx, qy, qz)`` with the *raw*
   (unnormalised) quaternion, as the losses want it; :meth:`PoseNet.predict` /
-  :func:`predict_pose` normalise it with :func:`reloc.geometry.normalize_pose`.
+  :func:`predict_pose` normalise it with :func:`reloc.common.geometry.normalize_pose`.
 - ``"feat"``: ``(B, feat_dim)`` (2048) place feature vector, after its ReLU, before dropout.
 - ``"aux"``: list of the two auxiliary poses ``[reg1, reg2]``, each ``(B, 7)`` raw; computed in
   training mode (or with ``aux=True``), else an empty list.
@@ -16,8 +16,8 @@ depth (4), RGB + MND (6), and a depth encoding alone (1 or 3): only ``in_channel
 - ``"taps"``: the backbone's tap dict (``reg1``, ``reg2``, ``final``, ``final_map``), only with
   ``taps=True`` (activation figures).
 
-Submodules: ``backbone``, ``aux1``, ``aux2`` (:class:`~reloc.models.heads.AuxPoseHead`, None with
-``aux_heads=False``) and ``head`` (:class:`~reloc.models.heads.FinalPoseHead`).
+Submodules: ``backbone``, ``aux1``, ``aux2`` (:class:`~reloc.models.regressors.AuxPoseHead`, None with
+``aux_heads=False``) and ``head`` (:class:`~reloc.models.regressors.FinalPoseHead`).
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..geometry import normalize_pose
+from reloc.common.geometry import normalize_pose
 from .backbones import build_backbone
-from .heads import AuxPoseHead, FinalPoseHead
+from .regressors import AuxPoseHead, FinalPoseHead
 
 __all__ = ["PoseNet", "predict_pose"]
 

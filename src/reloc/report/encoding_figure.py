@@ -9,7 +9,7 @@
 
 Panels: (a) colour, (b) single-layer scaled depth, (c) triple-layer scaled depth, (d) surface normals,
 (e) jet-colourised depth, (f) minimised normal + depth (MND), each computed by
-:func:`reloc.encodings.encode_depth`; invalid depth is black in every panel. Without intrinsics the
+:func:`reloc.data.encodings.encode_depth`; invalid depth is black in every panel. Without intrinsics the
 7-Scenes depth camera is assumed (fx = fy = 585, cx = 320, cy = 240 at 640x480), scaled to the depth
 image's size. The PNG is written atomically (a temporary file, then ``os.replace``).
 """
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reloc.encodings import encode_depth
+from reloc.data.encodings import encode_depth
 from reloc.report.figures import atomic_write
 
 __all__ = ["DEFAULT_INTRINSICS", "PANELS", "default_intrinsics", "encode_all", "make_figure", "main"]

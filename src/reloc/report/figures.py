@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc.atomic import atomic_open
+from reloc.common.atomic import atomic_open
 
 from reloc.report.tables import condition_label, order_conditions
 
@@ -56,7 +56,7 @@ _TRAIN_COLOUR, _GT_COLOUR, _PRED_COLOUR = "tab:red", "tab:blue", "tab:green"
 
 
 def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp"):
-    """Open a file that replaces ``path`` on a clean exit (see :func:`reloc.atomic.atomic_open`)."""
+    """Open a file that replaces ``path`` on a clean exit (see :func:`reloc.common.atomic.atomic_open`)."""
     return atomic_open(path, mode)
 
 

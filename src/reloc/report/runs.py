@@ -1,6 +1,6 @@
 """Finished runs' evaluation folders: find them, load them, summarise them (what ``notebooks/analysis.ipynb`` uses).
 
-An *evaluation folder* is what :func:`reloc.evaluation.write_outputs` writes: ``metrics.json`` (per head and
+An *evaluation folder* is what :func:`reloc.scoring.scorer.write_outputs` writes: ``metrics.json`` (per head and
 condition the medians, means and threshold fractions; with Bayesian sampling the uncertainty metrics; for a
 dual-stream network the activation statistics) and ``predictions.csv`` / ``predictions-<head>.csv`` (one row per
 frame). Training writes one per stage (``outputs/<name>/<stage>/eval-test/``), ``python -m reloc.evaluate`` one
@@ -16,7 +16,7 @@ per call (``eval-test-bayes30/`` with ``bayesian.samples=30``)::
 
 Nothing is recomputed from the network: every number comes from the files (the rejection curve of
 :func:`rejection_curve` re-sorts the per-frame uncertainties of ``predictions*.csv`` exactly as
-:func:`reloc.evaluation.uncertainty_metrics` does, so it agrees with ``metrics.json`` where both exist).
+:func:`reloc.scoring.scorer.uncertainty_metrics` does, so it agrees with ``metrics.json`` where both exist).
 
 A folder without evaluation outputs, a ``metrics.json`` that is not an evaluation's (unreadable JSON, a training
 stage's ``metrics.json``, missing keys) and a missing or malformed ``predictions*.csv`` raise :class:`RunsError`
@@ -50,10 +50,10 @@ from typing import Any
 
 import numpy as np
 
-from reloc.atomic import atomic_open
-from reloc.evaluation import HEAD_LABELS, KEEP_FRACTIONS, table_rows
-from reloc.metrics import THRESHOLDS
-from reloc.paths import CONF_DIR
+from reloc.common.atomic import atomic_open
+from reloc.scoring.scorer import HEAD_LABELS, KEEP_FRACTIONS, table_rows
+from reloc.scoring.errors import THRESHOLDS
+from reloc.common.paths import CONF_DIR
 from reloc.report.figures import load_predictions
 from reloc.report.tables import markdown_table, order_conditions
 
@@ -128,7 +128,7 @@ class Evaluation:
     """An evaluation folder's contents (:func:`load_evaluation`)."""
 
     info: EvaluationFolder
-    metrics: dict[str, Any]  # metrics.json as written by reloc.evaluation
+    metrics: dict[str, Any]  # metrics.json as written by reloc.scoring.scorer
     predictions: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # head -> load_predictions columns
 
     @property
@@ -194,7 +194,7 @@ def read_metrics(path: str | Path) -> dict[str, Any]:
     except json.JSONDecodeError as e:
         raise RunsError(
             f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}); expected the metrics.json "
-            "that reloc.evaluation writes (a half-written or hand-edited file?)"
+            "that reloc.scoring.scorer writes (a half-written or hand-edited file?)"
         ) from None
     if not isinstance(m, dict) or not isinstance(m.get("heads"), dict) or not m["heads"]:
         hint = ""
@@ -203,7 +203,7 @@ def read_metrics(path: str | Path) -> dict[str, Any]:
                     f"{path.parent / 'eval-test'}.")
         raise RunsError(
             f"{path}: not an evaluation's metrics.json: expected a JSON object with 'heads' "
-            "({head: {condition: {median_position_m, ...}}}) and 'primary_head', as reloc.evaluation writes."
+            "({head: {condition: {median_position_m, ...}}}) and 'primary_head', as reloc.scoring.scorer writes."
             f"{hint}"
         )
     for h, per_cond in m["heads"].items():
@@ -439,7 +439,7 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], title: str | None = None
 
 def paper_rows(evals: Iterable[EvaluationFolder | Evaluation], heads: Sequence[str] | None = None) -> list[dict]:
     """Rows for :func:`reloc.report.tables.paper_table` over several evaluations: each (evaluation, head) is one
-    table line, its architecture and input named as :func:`reloc.evaluation.table_rows` does, prefixed with the
+    table line, its architecture and input named as :func:`reloc.scoring.scorer.table_rows` does, prefixed with the
     evaluation's label, plus ``head``. ``heads`` keeps only those heads (default: all)."""
     rows = []
     for e in evals:
@@ -539,8 +539,8 @@ def pick_focus(evals: Sequence[EvaluationFolder | Evaluation], label: str | None
 def rejection_curve(std: np.ndarray, error: np.ndarray, keep: Sequence[float] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median error of the most certain frames: for each fraction ``k`` of ``keep`` (default 10 %..100 % and
-    :data:`reloc.evaluation.KEEP_FRACTIONS`), the ``max(1, round(k·N))`` frames with the smallest ``std`` (stable
-    order, as :func:`reloc.evaluation.uncertainty_metrics`). Returns ``(keep, n_kept, median_error)``."""
+    :data:`reloc.scoring.scorer.KEEP_FRACTIONS`), the ``max(1, round(k·N))`` frames with the smallest ``std`` (stable
+    order, as :func:`reloc.scoring.scorer.uncertainty_metrics`). Returns ``(keep, n_kept, median_error)``."""
     std, error = np.asarray(std, np.float64), np.asarray(error, np.float64)
     if std.shape != error.shape or std.ndim != 1 or std.size == 0:
         raise ValueError(

@@ -8,7 +8,7 @@ Table IV (``normal``, ``night``, ``fast``, ``dynamic``).
 Entry points:
 
 - :func:`ensure_benchmark` ``(cfg, root=None) -> Path``: the scene folder, rendered on first use
-  under ``reloc.paths.cache_root() / "rendered"``; its name holds a hash of the config;
+  under ``reloc.common.paths.cache_root() / "rendered"``; its name holds a hash of the config;
 - :func:`generate` ``(cfg, out) -> Path``: render into ``out/<name>-<hash>``;
 - ``python -m reloc.data.synth [hydra overrides]``: the command line (``conf/render.yaml``).
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 log = logging.getLogger("reloc.data.synth")
 

@@ -39,7 +39,7 @@ from reloc.data.synth.render import Renderer
 from reloc.data.synth.scene import Scene, build_room
 from reloc.data.synth.sensor import combine_subframes, simulate_color, simulate_depth
 from reloc.data.synth.trajectory import PoseCurve, PoseListTrajectory, load_trajectory, random_room_trajectory
-from reloc.paths import cache_root
+from reloc.common.paths import cache_root
 
 __all__ = [
     "SequencePlan",

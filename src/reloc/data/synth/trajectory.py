@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from reloc.data.synth.config import MotionConfig
-from reloc.geometry import check_rigid, matrix_to_pose, pose_to_matrix
+from reloc.common.geometry import check_rigid, matrix_to_pose, pose_to_matrix
 
 __all__ = [
     "PoseCurve",

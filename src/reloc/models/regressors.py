@@ -92,7 +92,7 @@ def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05) -> 
     (at least ``min_scale`` metres, so an axis the camera hardly moves along keeps a usable scale).
     Orientation: the quaternion bias = the sign-aligned mean training quaternion. Returns the values set.
     """
-    from ..geometry import mean_pose
+    from reloc.common.geometry import mean_pose
 
     poses = torch.as_tensor(poses, dtype=torch.float64)
     if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) == 0:

@@ -22,9 +22,9 @@ from lightning.pytorch.utilities.warnings import PossibleUserWarning
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.data.transforms import BatchPreprocessor
-from reloc.encodings import CHANNELS
-from reloc.geometry import normalize_pose, pose_errors
-from reloc.metrics import error_summary
+from reloc.data.encodings import CHANNELS
+from reloc.common.geometry import normalize_pose, pose_errors
+from reloc.scoring.errors import error_summary
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +90,7 @@ class PoseStage(L.LightningModule):
         crop: crop size taken on the device.
         lr_scale: multiplies the optimiser's learning rate (stage three: 0.1 with Adam; the paper's SGD: 0.8).
         short_side: the shorter image side the data were resized to before cropping (``data.short_side``);
-            recorded in the checkpoint so that :class:`reloc.relocalizer.Relocalizer` resizes raw frames alike.
+            recorded in the checkpoint so that :class:`reloc.inference.relocalizer.Relocalizer` resizes raw frames alike.
         fail_on_nonfinite: NaN/Inf loss stops the run (True) or skips the batch (False, counted).
         augment: colour-only photometric augmentation in training (``conf/train.yaml`` ``augment``;
             :func:`reloc.data.transforms.build_color_aug`), or ``None``.
@@ -162,7 +162,7 @@ class PoseStage(L.LightningModule):
 
     def set_pose_prior(self, poses) -> dict:
         """Standardise the position outputs and start the quaternion biases at the training poses'
-        statistics (:func:`reloc.models.heads.set_pose_prior`); stored with the weights."""
+        statistics (:func:`reloc.models.regressors.set_pose_prior`); stored with the weights."""
         from reloc.models import set_pose_prior
 
         prior = set_pose_prior(self.model, poses)
@@ -240,7 +240,7 @@ class PoseStage(L.LightningModule):
         return False
 
     # -- validation -------------------------------------------------------------------------
-    # (test-split evaluation, per condition, is reloc.evaluation's, shared with `python -m reloc.evaluate`)
+    # (test-split evaluation, per condition, is reloc.scoring.scorer's, shared with `python -m reloc.evaluate`)
     def primary_head(self) -> str:
         """The head whose errors are logged as ``val/median_*`` (the others as ``val/<head>/median_*``)."""
         return "pose"
@@ -341,7 +341,7 @@ class PoseStage(L.LightningModule):
             return opt
         factory = self.scheduler_factory
         func = getattr(factory, "func", factory)
-        if "total_steps" in inspect.signature(func).parameters:  # schedules that span the stage (reloc.stages.schedules)
+        if "total_steps" in inspect.signature(func).parameters:  # schedules that span the stage (reloc.experiment.stages.schedules)
             steps = self.trainer.max_steps if self._trainer is not None else -1
             if steps is None or steps < 1:
                 raise ValueError(f"stage {self.stage_name}: scheduler {getattr(func, '__name__', func)} needs max_steps")

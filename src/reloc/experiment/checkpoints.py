@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 
 import torch
+from omegaconf import DictConfig
+
+from reloc.experiment.stages.base import to_container
+from reloc.experiment.stages.modules import STAGES
 
 
 class CheckpointError(ValueError):
@@ -75,7 +80,7 @@ def check_compatible(ckpt: dict, path, model_cfg: dict, inputs: dict, allow_fusi
         )
 
 
-#: the fusion head's pose prior (reloc.models.heads.set_pose_prior), kept from a stage-one checkpoint
+#: the fusion head's pose prior (reloc.models.regressors.set_pose_prior), kept from a stage-one checkpoint
 _FUSION_PRIOR = ("fusion.pose.xyz_mean", "fusion.pose.xyz_scale", "fusion.pose.wpqr.bias")
 
 
@@ -104,3 +109,100 @@ def load_weights(module, path: str | Path, from_stages: tuple[str, ...]) -> dict
     if crit and hasattr(module, "criterion"):
         module.criterion.load_state_dict(crit, strict=False)
     return meta
+
+
+#: the stages whose final checkpoint is picked by default, most trained first
+DUAL_ORDER = ("finetune_all", "finetune_fc", "separate")
+#: keys that only evaluation has (left out of the training command it suggests)
+EVAL_ONLY_KEYS = ("ckpt_path", "split", "out_dir", "bayesian", "report", "hydra")
+_PRETRAINED_KEYS = ("pretrained", "color_pretrained", "depth_pretrained")
+
+
+def requested_stage(cfg: DictConfig) -> str | None:
+    """The stage asked for with ``+stage=`` (``None``: the default choice)."""
+    st = cfg.get("stage")
+    if st is None:
+        return None
+    name = st if isinstance(st, str) else st.get("name")
+    if name not in (*STAGES, "all"):
+        raise ValueError(f"stage {name!r}: expected one of {', '.join((*STAGES, 'all'))}")
+    return name
+
+
+def train_command(cfg: DictConfig, overrides: list[str] | None, stage: str | None) -> str:
+    """The training command that writes the checkpoint this evaluation looks for."""
+    if overrides is None:
+        keep = [f"name={cfg.name}"]
+    else:
+        keep = [o for o in overrides if o.lstrip("+~").split("=", 1)[0].split(".")[0] not in EVAL_ONLY_KEYS]
+    if stage and not any(o.lstrip("+~").startswith("stage=") for o in keep):
+        keep.append(f"+stage={stage}")
+    return " ".join(["python -m reloc.train", *(shlex.quote(o) for o in keep)])
+
+
+def find_checkpoint(cfg: DictConfig, overrides: list[str] | None = None) -> tuple[Path, bool]:
+    """``(checkpoint, found)``: ``ckpt_path`` (``found=False``) or the run's ``final.ckpt`` (``True``)."""
+    if cfg.get("ckpt_path"):
+        path = Path(str(cfg.ckpt_path)).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"ckpt_path={path}: no such checkpoint file")
+        return path.resolve(), False
+    exp_dir = Path(cfg.paths.exp_dir).expanduser().resolve()
+    stage = requested_stage(cfg)
+    if stage == "all":
+        candidates: tuple[str, ...] = ("finetune_all",)
+    elif stage:
+        candidates = (stage,)
+    else:
+        candidates = DUAL_ORDER if cfg.model.name == "dual_stream" else ("single",)
+    for s in candidates:
+        path = exp_dir / s / "final.ckpt"
+        if path.is_file():
+            return path, True
+    looked = ", ".join(str(exp_dir / s / "final.ckpt") for s in candidates)
+    raise FileNotFoundError(
+        f"no trained checkpoint for experiment {cfg.name!r} (looked for {looked}). It is written by "
+        f"`{train_command(cfg, overrides, stage)}` run from this folder ({Path.cwd()}); "
+        "or name a checkpoint with ckpt_path=/path/to/final.ckpt"
+    )
+
+
+def load_module(path: Path, cfg: DictConfig | None = None):
+    """Rebuild the stage module a reloc checkpoint holds and load its weights (``CheckpointError`` if it cannot)."""
+    ckpt = read_checkpoint(path)
+    meta = ckpt["reloc"]
+    stage = meta.get("stage")
+    if stage not in STAGES:
+        raise CheckpointError(f"{path}: a checkpoint of stage {stage!r}, which is none of {', '.join(STAGES)}")
+    hp = ckpt.get("hyper_parameters") or {}
+    model_cfg = dict(meta["model"])
+    # the weights come from the checkpoint: do not look for pretrained files (they may not be on this machine)
+    pretrained = {k: model_cfg[k] for k in _PRETRAINED_KEYS if model_cfg.get(k)}
+    model_cfg.update({k: None for k in pretrained})
+    loss = hp.get("loss") or (to_container(cfg.loss) if cfg is not None else {"kind": "euclidean"})
+    crop = hp.get("crop", cfg.crop if cfg is not None else 224)
+    try:
+        module = STAGES[stage](model=model_cfg, encoding=meta["encoding"], loss=loss, crop=crop,
+                               short_side=meta.get("short_side", hp.get("short_side")))
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{path}: cannot rebuild its {stage!r} model ({type(e).__name__}: {e})") from e
+    module.hparams.model.update(pretrained)
+    module.match_input_norm()  # colour normalised as in training (pretrained weights expect their own)
+    if module.inputs != meta.get("inputs"):
+        raise CheckpointError(f"{path}: records inputs {meta.get('inputs')}, but its model config gives {module.inputs}")
+    try:
+        module.load_state_dict(ckpt["state_dict"], strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the model it describes ({e})") from e
+    return module
+
+
+def default_out_dir(ckpt: Path, split: str, samples: int, prefix: str = "eval") -> Path:
+    """``<checkpoint folder>/<prefix>-<split>[-bayes<N>][-<checkpoint name unless final>]`` (``reloc.predict``:
+    prefix ``predict``, the input folder's name for the split)."""
+    name = f"{prefix}-{split}"
+    if samples > 1:
+        name += f"-bayes{samples}"
+    if ckpt.stem != "final":
+        name += f"-{ckpt.stem}"
+    return ckpt.parent / name

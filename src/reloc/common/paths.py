@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-_REPO_CONF = Path(__file__).resolve().parents[2] / "conf"
-_PKG_CONF = Path(__file__).resolve().parent / "conf"
+_REPO_CONF = Path(__file__).resolve().parents[3] / "conf"
+_PKG_CONF = Path(__file__).resolve().parents[1] / "conf"
 
 #: the ``conf/`` folder (the source checkout's; a copy inside the package for wheel installs)
 CONF_DIR: Path = _REPO_CONF if _REPO_CONF.is_dir() else _PKG_CONF

@@ -6,15 +6,15 @@ report the same numbers for the same checkpoint and data (same crops, batches, d
     result = run_model(module, dm.test_dataloader(), samples=0)       # an EvalResult
     metrics = write_outputs(result, out_dir, meta={"checkpoint": ...}) # predictions*.csv, metrics.json, ...
 
-A module is a stage LightningModule (``reloc.stages``). Its heads are those it reports
+A module is a stage LightningModule (``reloc.experiment.stages``). Its heads are those it reports
 (``head_poses``): ``color``/``depth`` (stage one), ``color``/``depth``/``fused`` (stages two and three),
 ``pose`` (a PoseNet). The *primary* head, the one in ``predictions.csv``, is ``fused`` when there is
 one, else ``pose``, else ``color``.
 
 Predictions: the deterministic evaluation (``samples`` 0 or 1) is one centre crop per frame with
-dropout off; ``samples > 1`` is Bayesian sampling (:mod:`reloc.bayesian`: that many random crops per
+dropout off; ``samples > 1`` is Bayesian sampling (:mod:`reloc.inference.bayesian`: that many random crops per
 frame with dropout active, averaged, their spread the uncertainty). Predicted poses are normalised
-(unit quaternion, ``qw >= 0``) and the errors computed in float64 with :func:`reloc.geometry.pose_errors`.
+(unit quaternion, ``qw >= 0``) and the errors computed in float64 with :func:`reloc.common.geometry.pose_errors`.
 
 Files written into an output folder (each atomically: a temporary file, then ``os.replace``):
 
@@ -26,7 +26,7 @@ Files written into an output folder (each atomically: a temporary file, then ``o
   activation of the colour and depth halves of the concatenated stream features and of the fused
   features after the fusion FC; ``fused`` only from stages that trained the fusion layers).
 - ``metrics.json``: ``heads`` = ``{head: {"all" | condition: summary}}`` with the summaries of
-  :func:`reloc.metrics.summarize_by_condition` (``n``, median/mean position and orientation errors,
+  :func:`reloc.scoring.errors.summarize_by_condition` (``n``, median/mean position and orientation errors,
   fractions within (0.25 m, 5°), (0.5 m, 5°), (1 m, 10°)); ``primary_head``; with sampling
   ``uncertainty`` = ``{head: {"position": {"pearson", "spearman"}, "orientation": {...},
   "rejection": [{"keep", "n", "by_position_std": summary, "by_orientation_std": summary}, ...]}}``
@@ -58,10 +58,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from reloc.atomic import atomic_path, write_text
-from reloc.bayesian import aggregate, forward_samples, frame_chunks, slice_batch
-from reloc.geometry import normalize_pose, pose_errors
-from reloc.metrics import error_summary, summarize_by_condition
+from reloc.common.atomic import atomic_path, write_text
+from reloc.inference.bayesian import aggregate, forward_samples, frame_chunks, slice_batch
+from reloc.common.geometry import normalize_pose, pose_errors
+from reloc.scoring.errors import error_summary, summarize_by_condition
 
 log = logging.getLogger(__name__)
 
@@ -232,7 +232,7 @@ def run_model(
     """Predict every frame of ``loader`` (raw collated batches) with every head of ``module``.
 
     ``samples`` 0 or 1: deterministic (centre crop, dropout off); ``> 1``: Bayesian sampling with that
-    many random crops per frame, dropout active when ``dropout`` (see :mod:`reloc.bayesian`).
+    many random crops per frame, dropout active when ``dropout`` (see :mod:`reloc.inference.bayesian`).
     ``device``: where to run (default: where the module is); ``precision``: Lightning's precision
     setting (``16-mixed`` / ``bf16-mixed`` autocast). ``max_rows`` bounds the rows of one sampling pass.
     The module's device and train/eval mode are restored afterwards.
@@ -309,7 +309,7 @@ def run_model(
 
 
 def head_metrics(result: EvalResult) -> dict[str, dict[str, dict]]:
-    """``{head: {"all" | condition: summary}}`` (:func:`reloc.metrics.summarize_by_condition`)."""
+    """``{head: {"all" | condition: summary}}`` (:func:`reloc.scoring.errors.summarize_by_condition`)."""
     return {
         h: summarize_by_condition(
             torch.from_numpy(r.position_error_m), torch.from_numpy(r.orientation_error_deg), result.conditions
@@ -626,8 +626,8 @@ def log_test_metrics(loggers: Iterable, metrics: dict[str, dict[str, dict]], ste
 def log_figures(loggers: Iterable, out_dir: Path, files: dict, step: int = 0, split: str = "test") -> dict[str, Path]:
     """Log the figures of ``write_outputs`` (``files``: its ``metrics["files"]``) as images named
     ``eval-<split>/<file stem>`` (``eval-test/cumulative``, ``eval-test/trajectory``, ...) on the loggers
-    that show images (TensorBoard, W&B; :func:`reloc.loggers.log_images`). Returns ``{tag: path}``."""
-    from reloc.loggers import log_images
+    that show images (TensorBoard, W&B; :func:`reloc.experiment.loggers.log_images`). Returns ``{tag: path}``."""
+    from reloc.experiment.loggers import log_images
 
     images = {f"eval-{split}/{Path(name).stem}": Path(out_dir) / name
               for name in files.values() if isinstance(name, str) and name.endswith(".png")}
@@ -707,7 +707,7 @@ def evaluate_stage(
     figures as images (:func:`log_figures`); ``None`` (default): when one of ``loggers`` shows images
     (``logger=tensorboard|wandb|many``).
     """
-    from reloc.loggers import image_loggers
+    from reloc.experiment.loggers import image_loggers
 
     loggers = list(loggers or ())
     if report is None:

@@ -1,6 +1,6 @@
 """Inference backends: the network of a stage module, from its inputs to the normalised pose of one head.
 
-:class:`reloc.relocalizer.Relocalizer` preprocesses frames in PyTorch (resize, Kornia depth encoding, centre
+:class:`reloc.inference.relocalizer.Relocalizer` preprocesses frames in PyTorch (resize, Kornia depth encoding, centre
 crop, normalisation) and hands the network inputs (``module.net_inputs``) to one of these:
 
 ============== =================================================================================================
@@ -9,7 +9,7 @@ crop, normalisation) and hands the network inputs (``module.net_inputs``) to one
 ``torchscript`` the network traced (:func:`torch.jit.trace`), frozen (:func:`torch.jit.freeze`: batch norm folded
                into the convolutions, weights as constants) and optimised for inference; built in about a
                second when the relocalizer starts.
-``onnx``       the network exported to ONNX (:func:`reloc.export.export_onnx`, the ``torch.export``-based exporter
+``onnx``       the network exported to ONNX (:func:`reloc.inference.deploy.export_onnx`, the ``torch.export``-based exporter
                first) and run by ONNX Runtime with as many threads as torch uses. The export (about 10 s) is
                cached under ``$RELOC_CACHE/onnx/``, keyed by the checkpoint file (path, size, modification time),
                the head and the torch version, so later starts only load it.
@@ -17,7 +17,7 @@ crop, normalisation) and hands the network inputs (``module.net_inputs``) to one
 ============== =================================================================================================
 
 Every backend returns the ``(B, 7)`` pose ``x y z qw qx qy qz`` as float64 with a unit quaternion and
-``qw >= 0`` (:func:`reloc.geometry.normalize_pose`). ``torchscript`` and ``onnx`` agree with ``eager``
+``qw >= 0`` (:func:`reloc.common.geometry.normalize_pose`). ``torchscript`` and ``onnx`` agree with ``eager``
 within float32 rounding (``tests/test_relocalizer.py`` checks 1e-4 m and 1e-3 of a quaternion component).
 """
 
@@ -32,8 +32,8 @@ from pathlib import Path
 
 import torch
 
-from reloc.geometry import normalize_pose
-from reloc.paths import cache_root
+from reloc.common.geometry import normalize_pose
+from reloc.common.paths import cache_root
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ def resolve_backend(backend: str, samples: int, device: torch.device) -> str:
 
 
 class EagerBackend:
-    """The module's network in PyTorch, as ``reloc.evaluation`` runs it."""
+    """The module's network in PyTorch, as ``reloc.scoring.scorer`` runs it."""
 
     name = "eager"
 
@@ -84,7 +84,7 @@ class TorchScriptBackend:
     name = "torchscript"
 
     def __init__(self, module, head: str, example: tuple[torch.Tensor, ...]):
-        from reloc.export import _quiet, pose_network
+        from reloc.inference.deploy import _quiet, pose_network
 
         net = pose_network(module, head)
         with torch.no_grad(), _quiet():
@@ -105,7 +105,7 @@ class OnnxBackend:
 
     def __init__(self, module, head: str, example: tuple[torch.Tensor, ...], device: torch.device,
                  checkpoint: str | Path | None = None):
-        from reloc.export import export_onnx, input_spec, pose_network
+        from reloc.inference.deploy import export_onnx, input_spec, pose_network
 
         ort = _onnxruntime()
         self.names = [s["name"] for s in input_spec(module)]

@@ -2,7 +2,7 @@
 
 ::
 
-    from reloc.relocalizer import Relocalizer
+    from reloc.inference.relocalizer import Relocalizer
 
     reloc = Relocalizer.from_checkpoint("outputs/default/finetune_all/final.ckpt")
     p = reloc.predict(color, depth, K)      # color (H, W, 3) uint8, depth (H, W) metres, K (3, 3)
@@ -35,21 +35,21 @@ Preprocessing is exactly what evaluation does (``python -m reloc.evaluate``), so
 ``short_side`` by :func:`reloc.data.cache.resize_frame` (PIL bilinear colour, nearest depth, ``K`` scaled
 on the half-pixel grid), as the data module's cache does; then the stage module's
 :class:`~reloc.data.transforms.BatchPreprocessor` (``train=False``: Kornia depth encoding of the whole
-frame, the centre crop, colour normalisation), then the network, run by a backend (:mod:`reloc.backends`;
-``backend=``): ``eager`` has the same arithmetic as :func:`reloc.evaluation.run_model` (bit for bit), ``onnx``
+frame, the centre crop, colour normalisation), then the network, run by a backend (:mod:`reloc.inference.backends`;
+``backend=``): ``eager`` has the same arithmetic as :func:`reloc.scoring.scorer.run_model` (bit for bit), ``onnx``
 (ONNX Runtime, what ``auto`` picks on a CPU: about 3x faster there) and ``torchscript`` (frozen, batch norm
-folded) agree with it within float32 rounding. ``samples > 1`` is :func:`reloc.bayesian.predict`
+folded) agree with it within float32 rounding. ``samples > 1`` is :func:`reloc.inference.bayesian.predict`
 (dropout active when ``dropout``, that many random crops per frame, averaged; the random crops and
 dropout masks come from torch's global RNG, so ``torch.manual_seed`` makes them reproducible).
 
-Which head: the one ``predictions.csv`` of ``reloc.evaluate`` reports (:data:`reloc.evaluation.PRIMARY_ORDER`):
+Which head: the one ``predictions.csv`` of ``reloc.evaluate`` reports (:data:`reloc.scoring.scorer.PRIMARY_ORDER`):
 ``fused`` for the dual-stream stages two and three, ``pose`` for a PoseNet, and for a stage-one
 (``separate``) checkpoint, whose fusion layers are untrained, the colour stream. ``head="depth"``
 (or ``"color"``) picks a stream of a dual-stream checkpoint instead. Both streams always run:
 a dual-stream checkpoint needs depth whichever head is reported.
 
 Bad input raises ``ValueError`` / ``TypeError`` naming the argument and what was expected; a file that
-is not a reloc checkpoint raises :class:`reloc.checkpoints.CheckpointError`.
+is not a reloc checkpoint raises :class:`reloc.experiment.checkpoints.CheckpointError`.
 """
 
 from __future__ import annotations
@@ -63,21 +63,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from reloc.backends import EagerBackend, build_backend, resolve_backend
-from reloc.bayesian import predict as bayesian_predict
-from reloc.checkpoints import resolve_checkpoint
+from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
+from reloc.inference.bayesian import predict as bayesian_predict
+from reloc.experiment.checkpoints import resolve_checkpoint
 from reloc.data.cache import resize_frame
 from reloc.data.io import intrinsics_problem
-from reloc.encodings import valid_depth_mask
-from reloc.evaluation import PRIMARY_ORDER, pick_device
-from reloc.geometry import pose_to_matrix
+from reloc.data.encodings import valid_depth_mask
+from reloc.scoring.scorer import PRIMARY_ORDER, pick_device
+from reloc.common.geometry import pose_to_matrix
 
 log = logging.getLogger(__name__)
 
 __all__ = ["INTRINSICS_ENCODINGS", "Prediction", "Relocalizer", "choose_head", "module_heads", "placeholder_K",
            "resize_inputs"]
 
-#: depth encodings that compute surface normals from the depth and the intrinsics (reloc.encodings)
+#: depth encodings that compute surface normals from the depth and the intrinsics (reloc.data.encodings)
 INTRINSICS_ENCODINGS = ("normals", "mnd")
 
 
@@ -266,7 +266,7 @@ class Relocalizer:
     """A trained stage module as a pose function (see the module docstring).
 
     Args:
-        module: a stage LightningModule (``reloc.stages``), e.g. from :func:`reloc.evaluate.load_module`.
+        module: a stage LightningModule (``reloc.experiment.stages``), e.g. from :func:`reloc.experiment.checkpoints.load_module`.
         short_side: the short image side frames are resized to before the crop (the training run's
             ``data.short_side``).
         samples: ``0``/``1``: deterministic (centre crop, dropout off); ``N > 1``: Bayesian sampling.
@@ -276,7 +276,7 @@ class Relocalizer:
         max_rows: at most this many rows (frames x samples) per network pass when sampling.
         checkpoint: where the module came from (for messages and provenance; the ONNX backend caches its
             export by this file).
-        backend: what runs the network after the PyTorch preprocessing (:mod:`reloc.backends`): ``auto``
+        backend: what runs the network after the PyTorch preprocessing (:mod:`reloc.inference.backends`): ``auto``
             (default: ONNX Runtime for deterministic prediction on the CPU when ``onnxruntime`` is installed,
             else eager PyTorch), ``eager`` (the arithmetic of ``reloc.evaluate``, bit for bit), ``torchscript``
             or ``onnx``; sampling (``samples > 1``) needs ``eager``.
@@ -330,7 +330,7 @@ class Relocalizer:
         if self.samples <= 1:
             example: tuple = ()
             if self.backend_name != "eager":  # tracing and export need inputs of the right shapes
-                from reloc.export import example_inputs
+                from reloc.inference.deploy import example_inputs
 
                 example = tuple(t.to(self.device) for t in example_inputs(self.module.cpu(), 2, seed=0))
                 self.module.to(self.device)
@@ -350,14 +350,14 @@ class Relocalizer:
         backend: str = "auto",
         min_valid_depth: float = 0.1,
     ) -> Relocalizer:
-        """Load a reloc checkpoint (any stage) with :func:`reloc.evaluate.load_module`. ``path``: the checkpoint
+        """Load a reloc checkpoint (any stage) with :func:`reloc.experiment.checkpoints.load_module`. ``path``: the checkpoint
         file, a stage folder (its ``final.ckpt``) or an experiment folder (the ``final.ckpt`` of its last trained
-        stage: ``finetune_all``, else ``finetune_fc``, ``separate``, ``single``; :func:`reloc.checkpoints.resolve_checkpoint`).
+        stage: ``finetune_all``, else ``finetune_fc``, ``separate``, ``single``; :func:`reloc.experiment.checkpoints.resolve_checkpoint`).
 
         ``short_side``: ``None`` takes the one the checkpoint records (``data.short_side`` of its
         training run); a checkpoint that records none needs it here.
         """
-        from reloc.evaluate import load_module  # reloc.evaluate imports Hydra's app machinery
+        from reloc.scoring.run import load_module  # reloc.evaluate imports Hydra's app machinery
 
         path = resolve_checkpoint(path)
         module = load_module(path)

@@ -2,7 +2,7 @@
 
 Notation: a batch of ``N`` predictions ``(p̂, q̂)`` (position, *raw* predicted quaternion, as
 the network outputs it) and ground truth ``(p, q)`` (metres; unit quaternion, ``qw >= 0``; the
-target quaternion is passed through :func:`reloc.geometry.canonical_quaternion`, a no-op for
+target quaternion is passed through :func:`reloc.common.geometry.canonical_quaternion`, a no-op for
 targets that already follow the convention). Per head, two distances ``Lp`` and ``Lq``:
 
 - ``"euclidean"`` (the paper's eq. (2), Caffe's ``EuclideanLoss``, ``1/(2N) Σ_n ‖x̂_n − x_n‖²``):
@@ -43,7 +43,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .geometry import canonical_quaternion
+from reloc.common.geometry import canonical_quaternion
 
 __all__ = [
     "DISTANCES",
@@ -60,7 +60,7 @@ __all__ = [
     "build_loss",
 ]
 
-log = logging.getLogger("reloc.losses")
+log = logging.getLogger("reloc.models.losses")
 
 DISTANCES = ("euclidean", "l1", "l2")
 HEADS = ("reg1", "reg2", "final")

@@ -29,7 +29,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from reloc.paths import CONF_DIR
+from reloc.common.paths import CONF_DIR
 
 __all__ = ["ConfigError", "check_added_keys", "check_config", "known_keys"]
 
@@ -116,7 +116,7 @@ def backbone(v: Any) -> str | None:
 
 
 def _encodings() -> tuple[str, ...]:
-    from reloc.encodings import METHODS
+    from reloc.data.encodings import METHODS
 
     return METHODS
 

@@ -40,7 +40,7 @@ multirun in one process, never merge:
   and ``test/`` metrics) for comparing runs.
 
 Both get the end-of-stage evaluation figures as images (``eval-test/cumulative``, ...; see
-:func:`reloc.evaluation.evaluate_stage`).
+:func:`reloc.scoring.scorer.evaluate_stage`).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ from lightning.pytorch.loggers import CSVLogger, Logger, TensorBoardLogger, Wand
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from reloc.atomic import write_text
+from reloc.common.atomic import write_text
 
 log = logging.getLogger(__name__)
 

@@ -18,9 +18,9 @@ import logging
 import torch
 from torch import nn
 
-from reloc.losses import build_loss
+from reloc.models.losses import build_loss
 from reloc.models import build_model
-from reloc.stages.base import HEADS_DUAL, PoseStage, stream_loss_config
+from reloc.experiment.stages.base import HEADS_DUAL, PoseStage, stream_loss_config
 
 log = logging.getLogger(__name__)
 

@@ -58,7 +58,7 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from reloc.atomic import write_json
+from reloc.common.atomic import write_json
 
 log = logging.getLogger(__name__)
 
@@ -110,9 +110,9 @@ def val_metric_names(stage: str) -> list[str]:
 
     Every stage logs ``val/median_position_m`` and ``val/median_orientation_deg`` for its primary head
     (stage one: the mean of its two streams) and ``val/<head>/median_*`` for its other heads
-    (:meth:`reloc.stages.base.PoseStage.on_validation_epoch_end`).
+    (:meth:`reloc.experiment.stages.base.PoseStage.on_validation_epoch_end`).
     """
-    from reloc.stages.modules import STAGES
+    from reloc.experiment.stages.modules import STAGES
 
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
@@ -389,7 +389,7 @@ class SweepCallback(Callback):
         enabled = self.summarize if self.summarize is not None else OmegaConf.select(config, "sweep.summarize", default=True)
         if not enabled or not (any(sweep_dir.glob(f"*/{STATUS_FILE}")) and any(sweep_dir.glob("*/.hydra"))):
             return  # not a reloc.train sweep (e.g. python -m reloc.evaluate -m), or no job started
-        from reloc.summarize import SummaryError, summarize
+        from reloc.report.sweep_summary import SummaryError, summarize
 
         try:
             summary = summarize(sweep_dir)
@@ -413,7 +413,7 @@ class SweepCallback(Callback):
         self.planned = planned_jobs(config)
         # the basic sweeper saves the sweep's config as multirun.yaml; others (Optuna) do not: reloc.summarize reads it
         if not (self.sweep_dir / "multirun.yaml").exists():
-            from reloc.atomic import write_text
+            from reloc.common.atomic import write_text
 
             write_text(self.sweep_dir / "multirun.yaml", OmegaConf.to_yaml(config))
         how = ("jobs may fail" if self._basic(config)

@@ -14,8 +14,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from reloc.stages.base import model_inputs
-from reloc.stages.modules import PIPELINE
+from reloc.experiment.stages.base import model_inputs
+from reloc.experiment.stages.modules import PIPELINE
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ Kendall & Cipolla's Bayesian PoseNet, and the paper's Bayesian dual-stream CNN (
 dropout layers stay active at test time, every frame is cropped ``samples`` times at random (30 in
 the paper), the network's outputs are averaged, and their spread is the per-frame uncertainty::
 
-    from reloc.bayesian import predict
+    from reloc.inference.bayesian import predict
     heads = predict(module, batch, samples=30)   # module: a stage LightningModule, batch: raw, on its device
     pose, position_std_m, orientation_std_deg = heads["fused"]
 
@@ -15,7 +15,7 @@ the paper), the network's outputs are averaged, and their spread is the per-fram
   frame 0's crops, then frame 1's, ...). ``max_rows`` splits a batch of frames into passes of at
   most that many rows, never splitting a frame's samples.
 - Positions are averaged; quaternions are averaged after aligning their signs (q and -q are the same
-  rotation) and renormalised onto ``qw >= 0`` (:func:`reloc.geometry.mean_pose`).
+  rotation) and renormalised onto ``qw >= 0`` (:func:`reloc.common.geometry.mean_pose`).
 - The uncertainty of a frame is the RMS distance of the sampled positions from their mean
   (``position_std_m``) and the RMS angle of the sampled rotations from the mean rotation
   (``orientation_std_deg``).
@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from reloc.geometry import mean_pose, normalize_pose
+from reloc.common.geometry import mean_pose, normalize_pose
 from reloc.models import dropout_active
 
 __all__ = ["predict", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
@@ -119,7 +119,7 @@ def predict(
     """Bayesian prediction of every head of ``module`` for a raw batch (see the module docstring).
 
     Args:
-        module: a stage LightningModule (``reloc.stages``), on the batch's device.
+        module: a stage LightningModule (``reloc.experiment.stages``), on the batch's device.
         batch: a raw collated batch (uint8 colour, metric depth, ``K``, ...) on that device.
         samples: crops (network samples) per frame; 30 in the paper.
         dropout: keep the dropout layers active (Monte Carlo dropout); ``False`` leaves only the

@@ -1,0 +1,542 @@
+"""Training (``python -m reloc.train [+stage=...] [overrides]``, the app in :mod:`reloc.train`).
+
+Stages (``+stage=``): ``separate`` → ``finetune_fc`` → ``finetune_all`` for the dual-stream network
+(``all`` runs the three in one process), ``single`` for a PoseNet baseline. Without ``+stage`` a
+dual-stream model runs ``all`` and a PoseNet model ``single``.
+
+Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights at the end of the
+stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run;
+removed once ``final.ckpt`` is written), ``best.ckpt`` (by ``val/median_position_m``), ``metrics.csv``
+and ``metrics.json`` (test medians per condition), and
+``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.scoring.scorer`, the same
+core as ``python -m reloc.evaluate``).
+A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
+previous stage's ``final.ckpt`` in the same experiment folder, trained first when missing.
+
+``train(cfg)`` returns the sweep objective (``objective.metrics`` of ``conf/train.yaml``: by default the
+final stage's ``val/median_position_m + 0.02 * val/median_orientation_deg``). In a multirun (``-m``; the
+``sweeps/`` definitions) every job trains in its own folder ``${paths.output_root}/sweeps/<sweep>/<time>/<job>``
+and writes ``status.json`` there; failed jobs are recorded and tolerated up to ``sweep.max_failure_rate``
+(:mod:`reloc.experiment.sweep`). Under DDP (``trainer=ddp``, docs/cluster.md) global rank zero writes the files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from lightning.fabric.utilities.rank_zero import rank_zero_only
+from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher, _SubprocessScriptLauncher
+from omegaconf import DictConfig, OmegaConf, open_dict
+from torch.utils.data import TensorDataset
+
+from reloc.common.atomic import atomic_path, check_writable, write_json, write_text
+from reloc.experiment.checkpoints import CheckpointError, load_weights
+from reloc.experiment.config_check import check_added_keys, check_config
+from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume_loader
+from reloc.experiment.provenance import config_differences, weight_config
+from reloc.scoring.scorer import evaluate_stage
+from reloc.experiment.loggers import build_loggers, finish_loggers
+from reloc.common.paths import CONF_DIR
+from reloc.experiment.stages.modules import PIPELINE, PREVIOUS, STAGES, FinetuneFCStage
+
+log = logging.getLogger("reloc.train")
+
+KNOWN_STAGES = (*STAGES, "all")
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning checkpoints written to a temporary file and renamed: a kill never leaves half a file."""
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None):
+        with atomic_path(path) as tmp:
+            super().save_checkpoint(checkpoint, tmp, storage_options)
+
+
+class FeatureDataModule(L.LightningDataModule):
+    """Stage two's data: precomputed (features, pose) pairs for training, the images for validation."""
+
+    def __init__(self, feats: torch.Tensor, poses: torch.Tensor, batch_size: int, images: L.LightningDataModule):
+        super().__init__()
+        self.train_set = TensorDataset(feats, poses)
+        self.batch_size = batch_size
+        self.images = images
+
+    def train_dataloader(self):
+        loader = resumable_loader(self.train_set, self.batch_size, self.images.seed, drop_last=False)
+        if self.images.resume is not None:
+            resume_loader(loader, *self.images.resume)
+        return loader
+
+    def val_dataloader(self):
+        return self.images.val_dataloader()
+
+    def test_dataloader(self):
+        return self.images.test_dataloader()
+
+
+def use_channels_last(setting: Any, device: torch.device) -> bool:
+    """``channels_last`` of ``conf/train.yaml``: ``auto`` is on for a CUDA device, off elsewhere."""
+    if setting == "auto":
+        return device.type == "cuda"
+    if not isinstance(setting, bool):
+        raise ValueError(f"channels_last={setting!r}: expected auto, true or false")
+    return setting
+
+
+def default_stage(cfg: DictConfig) -> str:
+    return "all" if cfg.model.name == "dual_stream" else "single"
+
+
+def requested_stage(cfg: DictConfig) -> str:
+    stage = cfg.get("stage")
+    name = stage.get("name") if stage is not None else default_stage(cfg)
+    if name not in KNOWN_STAGES:
+        raise ValueError(f"+stage={name}: unknown stage; expected one of {', '.join(KNOWN_STAGES)}")
+    if cfg.model.name == "posenet" and name != "single":
+        raise ValueError(f"+stage={name} trains the dual-stream network, but model={cfg.model.name} is a PoseNet; use +stage=single")
+    if cfg.model.name == "dual_stream" and name == "single":
+        raise ValueError("+stage=single trains a PoseNet baseline; the dual-stream model uses separate/finetune_fc/finetune_all/all")
+    return name
+
+
+class Runner:
+    """Runs the requested stage(s) of one experiment, chaining checkpoints through ``exp_dir``."""
+
+    def __init__(self, cfg: DictConfig):
+        self.cfg = cfg
+        self.exp_dir = Path(cfg.paths.exp_dir).expanduser().resolve()
+        check_writable(self.exp_dir, "set paths.output_root=... to a writable folder")
+        self.dm = instantiate(cfg.data, _recursive_=False)
+        self.results: dict[str, dict] = {}
+
+    # -- chaining ---------------------------------------------------------------------------
+    def init_checkpoint(self, name: str, init_from: str | None) -> Path | None:
+        if name not in PREVIOUS:
+            return None
+        prev = PREVIOUS[name]
+        if init_from in (None, "auto"):
+            path = self.exp_dir / prev / "final.ckpt"
+            if not path.is_file():
+                log.warning("stage %s starts from %s, which is missing: training stage %s first", name, path, prev)
+                self.run_stage(prev, requested=False)
+            return path
+        path = Path(init_from).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"stage {name}: stage.init_from={path} does not exist. It is written by stage {prev}: "
+                f"`python -m reloc.train +stage={prev} name={self.cfg.name}` (then {self.exp_dir / prev / 'final.ckpt'}), "
+                "or leave stage.init_from=auto to train it first"
+            )
+        return path
+
+    # -- one stage --------------------------------------------------------------------------
+    def build_module(self, name: str):
+        cfg = self.cfg
+        extra = {"same_init": cfg.model.get("same_init", True)} if name == "separate" else {}
+        if name == "finetune_all":
+            extra["freeze_bn"] = bool(cfg.stages[name].get("freeze_bn", False))
+        return STAGES[name](
+            model=cfg.model,
+            encoding=cfg.encoding,
+            loss=cfg.loss,
+            optimizer=instantiate(cfg.optimizer),
+            scheduler=instantiate(cfg.scheduler) if cfg.get("scheduler") else None,
+            crop=cfg.crop,
+            lr_scale=cfg.stages[name].lr_scale,
+            fail_on_nonfinite=cfg.fail_on_nonfinite,
+            short_side=cfg.data.get("short_side"),
+            augment=cfg.get("augment"),
+            depth_augment=self.depth_augment(name),
+            **extra,
+        )
+
+    def depth_augment(self, name: str) -> dict | None:
+        """``depth_augment`` for stage ``name``: its settings without ``stages``, or None where it is off or
+        ``depth_augment.stages`` does not name this stage."""
+        da = self.cfg.get("depth_augment")
+        if not da:
+            return None
+        da = OmegaConf.to_container(da, resolve=True)
+        stages = da.pop("stages", None)
+        return da if stages is None or name in stages else None
+
+    def build_trainer(self, name: str, stage_dir: Path) -> L.Trainer:
+        cfg = self.cfg
+        scfg = cfg.stages[name]
+        callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+        if not cfg.trainer.get("enable_progress_bar", True):
+            callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
+        callbacks += [
+            # after each validation (every val_every steps), when that step's rows of metrics.csv are written: a run
+            # killed after it resumes with its history complete (keep_history)
+            ModelCheckpoint(dirpath=stage_dir, filename="last", save_on_train_epoch_end=False,
+                            save_top_k=1, enable_version_counter=False),
+            # weights only: best.ckpt is for evaluation, last.ckpt (with optimiser state) for resuming
+            ModelCheckpoint(dirpath=stage_dir, filename="best", monitor="val/median_position_m", mode="min",
+                            save_top_k=1, save_weights_only=True, enable_version_counter=False),
+        ]
+        return instantiate(
+            cfg.trainer,
+            max_steps=scfg.max_steps,
+            max_epochs=-1,
+            val_check_interval=min(scfg.val_every, scfg.max_steps),
+            check_val_every_n_epoch=None,
+            default_root_dir=str(stage_dir),
+            callbacks=callbacks,
+            logger=build_loggers(cfg, name, stage_dir),
+            plugins=[AtomicCheckpointIO()],
+        )
+
+    # -- resuming a killed stage ------------------------------------------------------------------
+    def resume_point(self, name: str, stage_dir: Path, module) -> tuple[Path | None, dict | None]:
+        """``(last.ckpt, what it resumes)`` when ``stage_dir`` holds an interrupted run to continue, else
+        ``(None, None)``.
+
+        ``resume`` (``conf/train.yaml``): ``auto`` continues it when the config its checkpoint recorded has the
+        same weight-determining values as this run's (:func:`reloc.experiment.provenance.weight_config`, the comparison
+        ``reloc.reproduce`` uses) and stops naming the keys otherwise; ``force`` continues with the new values
+        (listed in ``metrics.json``'s ``resumed.changed``); ``never`` starts the stage again.
+        """
+        last = stage_dir / "last.ckpt"
+        if not last.is_file() or (stage_dir / "final.ckpt").is_file():
+            return None, None
+        mode = str(self.cfg.get("resume", "auto"))
+        if mode not in ("auto", "force", "never"):
+            raise ValueError(f"resume={mode!r}: expected auto (continue an interrupted stage when its config matches), "
+                             "force (continue it with this config) or never (train the stage again)")
+        if mode == "never":
+            log.warning("stage %s: resume=never: training it again from its start (discarding %s)", name, last)
+            return None, None
+        try:
+            ck = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+        except Exception as e:  # truncated by a kill during a copy, or another file
+            raise CheckpointError(
+                f"{last}: the interrupted run's checkpoint cannot be read ({type(e).__name__}: {e}); delete it, or "
+                f"add resume=never, to train stage {name} from its start"
+            ) from e
+        meta = ck.get("reloc") or {}
+        recorded = meta.get("config")
+        if recorded is None:
+            changed = ["(the checkpoint records no config: written by an older reloc)"]
+        else:
+            changed = config_differences(weight_config(recorded, name), weight_config(self.cfg, name))
+        if changed and mode != "force":
+            shown = "; ".join(changed[:12]) + (f"; and {len(changed) - 12} more" if len(changed) > 12 else "")
+            raise ValueError(
+                f"stage {name}: {last} is an interrupted run of another configuration ({shown}). Run the same command "
+                "as before to resume it, add resume=force to continue it with these values (recorded in "
+                "metrics.json), or resume=never to train the stage again"
+            )
+        loops = (ck.get("loops") or {}).get("fit_loop") or {}
+        # saved in on_train_batch_end: the epoch's batches "processed" include this step's, "completed" not yet
+        epoch = int(((loops.get("epoch_progress") or {}).get("current") or {}).get("completed", 0))
+        batches = int(((loops.get("epoch_loop.batch_progress") or {}).get("current") or {}).get("processed", 0))
+        step = int(ck.get("global_step", 0))
+        if changed:
+            log.warning("stage %s: resume=force: continuing %s (step %d) with a changed config: %s", name, last, step,
+                        "; ".join(changed))
+        else:
+            log.info("stage %s: resuming the interrupted run from %s (step %d, its config matches)", name, last, step)
+        return last, {"step": step, "changed": changed, "position": (epoch, batches),
+                      "train_time_s": float(meta.get("train_time_s", 0.0))}
+
+    # -- distributed runs (trainer=ddp | ddp_cpu, SLURM tasks): see docs/cluster.md -----------------
+    class FinalCheckpoint(L.Callback):
+        """Writes the stage's ``final.ckpt`` when ``fit`` ends, in the training processes.
+
+        ``trainer.save_checkpoint`` writes on global rank zero only (all ranks meet in its barrier). It runs
+        here rather than after ``fit`` because with ``ddp_spawn`` only the workers hold the step count and
+        the optimiser state (the main process gets the weights back, nothing else).
+        """
+
+        def __init__(self, path: Path):
+            self.path = path
+
+        def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+            trainer.save_checkpoint(self.path)
+            if trainer.is_global_zero:  # final.ckpt holds all of last.ckpt's state (and is newer): no resume needs it
+                (self.path.parent / "last.ckpt").unlink(missing_ok=True)
+
+    @staticmethod
+    def spawned(trainer: L.Trainer) -> bool:
+        """Whether ``fit`` ran in spawned worker processes (``ddp_spawn``) and this is the main process."""
+        return isinstance(trainer.strategy.launcher, _MultiProcessingLauncher)
+
+    @staticmethod
+    def check_ddp_launch(trainer: L.Trainer) -> None:
+        """Stop before ``trainer.strategy=ddp`` starts its other processes inside a multirun.
+
+        That strategy starts them by running the command line again (with ``LOCAL_RANK`` set), which in a
+        multirun (``-m``; every job of ``hydra/launcher=local``) would start the whole sweep again.
+        """
+        launcher = trainer.strategy.launcher
+        if not isinstance(launcher, _SubprocessScriptLauncher) or launcher.num_processes < 2:
+            return
+        if launcher.cluster_environment.creates_processes_externally:  # SLURM tasks, torchrun, already started
+            return
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+            raise ValueError(
+                f"trainer.strategy=ddp with trainer.devices={launcher.num_processes} starts "
+                "its other processes by running the command line again, which in a multirun (-m, hydra/launcher=local) "
+                "would start the sweep again; use trainer.strategy=ddp_spawn in a local sweep, or hydra/launcher=slurm "
+                "(SLURM starts one task per GPU)"
+            )
+
+    @staticmethod
+    def fitted_steps(trainer: L.Trainer, final: Path) -> int:
+        """Optimiser steps of the stage: ``trainer.global_step``, or under ``ddp_spawn`` (whose main process
+        ran no loop) the workers' count saved in ``final.ckpt``."""
+        if Runner.spawned(trainer):
+            return int(torch.load(final, map_location="cpu", mmap=True, weights_only=False)["global_step"])
+        return trainer.global_step
+
+    @staticmethod
+    @contextlib.contextmanager
+    def rank_zero_writes(trainer: L.Trainer, what: str):
+        """``with Runner.rank_zero_writes(trainer, what) as zero: if zero: ...``: the evaluation and the files
+        of a stage happen on global rank zero only (the only process with ``ddp_spawn``); under DDP the other
+        ranks wait for it at the end of the block and stop with an error if it failed, so none waits forever."""
+        if trainer.world_size > 1 and not trainer.is_global_zero:
+            log.info("%s: global rank %d of %d leaves the test evaluation and the stage's files to rank zero",
+                     what, trainer.global_rank, trainer.world_size)
+            yield False
+            if not trainer.strategy.broadcast(True, src=0):
+                raise RuntimeError(f"{what}: global rank zero failed after training (see its log); "
+                                   f"rank {trainer.global_rank} stops too")
+            return
+        try:
+            yield True
+        except BaseException:
+            with contextlib.suppress(Exception):
+                trainer.strategy.broadcast(False, src=0)  # tell the waiting ranks
+            raise
+        trainer.strategy.broadcast(True, src=0)
+
+    def run_stage(self, name: str, requested: bool = True, init_from: str | None = "auto") -> dict:
+        cfg = self.cfg
+        stage_dir = self.exp_dir / name
+        final = stage_dir / "final.ckpt"
+        if not requested and final.is_file() and (stage_dir / "metrics.json").is_file():
+            log.info("stage %s: reusing %s", name, final)
+            self.results[name] = json.loads((stage_dir / "metrics.json").read_text())
+            return self.results[name]
+        init = self.init_checkpoint(name, init_from)
+        t0 = time.perf_counter()
+        L.seed_everything(cfg.seed, workers=True, verbose=False)
+        module = self.build_module(name)
+        if module.inputs.get("encoding"):
+            self.dm.dataset("train").require_depth(f"model={cfg.model.name} with depth encoding {module.inputs['encoding']!r}")
+        self.dm.use_encoding(precomputed_encoding(module, cfg.encoding.get("precompute", True)))
+        if init is not None:
+            meta = load_weights(module, init, from_stages=(PREVIOUS[name],))
+            log.info("stage %s: starting from %s (a %s checkpoint)", name, init, meta["stage"])
+            if name == "finetune_fc" and meta["stage"] == "separate":  # fusion layers not trained yet
+                module.init_fusion(str(cfg.model.get("fusion_init", "random")))
+        elif cfg.get("standardize_targets", False):
+            poses = np.stack([np.asarray(f.pose, dtype=np.float64) for f in self.dm.dataset("train").frames])
+            module.set_pose_prior(torch.from_numpy(poses))
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        module.run_config = OmegaConf.to_container(cfg, resolve=True)  # recorded in every checkpoint (resume check)
+        resume, resumed = self.resume_point(name, stage_dir, module)
+        if resume is None:  # a fresh start: nothing of an earlier run of this stage stays
+            for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json", "config.yaml", "metrics.csv"):
+                (stage_dir / old).unlink(missing_ok=True)
+            shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
+        else:
+            keep_history(stage_dir / "metrics.csv", resumed["step"])
+        trainer = self.build_trainer(name, stage_dir)
+        self.check_ddp_launch(trainer)
+        module.accelerate(channels_last=use_channels_last(cfg.get("channels_last", "auto"), trainer.strategy.root_device),
+                          compile=bool(cfg.get("compile", False)))
+        data = self.dm
+        if isinstance(module, FinetuneFCStage):
+            scfg = cfg.stages[name]
+            tf = time.perf_counter()
+            module.to(trainer.strategy.root_device)
+            feats, poses = module.compute_features(self.dm.train_eval_dataloader(), crops=scfg.feature_crops)
+            module.cpu()
+            log.info("stage %s: computed %d frozen stream features (%d crops/frame) in %.1fs",
+                     name, len(feats), scfg.feature_crops, time.perf_counter() - tf)
+            data = FeatureDataModule(feats, poses, scfg.feature_batch_size, self.dm)
+        trainer.callbacks.append(self.FinalCheckpoint(final))  # final.ckpt: written by rank zero when fit ends
+        if resume is not None and trainer.world_size > 1:
+            log.warning("stage %s: resuming under DDP (%d processes): weights, optimiser and RNG states are restored, but "
+                        "Lightning's distributed sampler orders the remaining frames differently from an uninterrupted "
+                        "run, so its metrics will differ slightly (exact resume holds for one process)",
+                        name, trainer.world_size)
+        self.dm.resume = resumed["position"] if resumed else None
+        module.train_time_before = resumed["train_time_s"] if resumed else 0.0
+        try:
+            trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
+        finally:
+            self.dm.resume = None
+        steps = self.fitted_steps(trainer, final)
+        result: dict[str, Any] = {"stage": name, "checkpoint": str(final),
+                                  "train_time_s": module.train_time_before + time.perf_counter() - t0, "steps": steps,
+                                  "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
+        if resumed:
+            result["resumed"] = {k: resumed[k] for k in ("step", "changed")}
+        if module.skipped_nonfinite:
+            result["skipped_nonfinite_batches"] = module.skipped_nonfinite
+        # under ddp_spawn the test medians go to metrics.json only: the workers that held the loggers' runs are gone
+        eval_loggers = () if self.spawned(trainer) else trainer.loggers
+        with self.rank_zero_writes(trainer, f"stage {name}") as zero:  # DDP: rank zero evaluates and writes
+            if zero:
+                if cfg.evaluate_at_end:
+                    # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
+                    result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
+                                                    device=trainer.strategy.root_device,
+                                                    precision=cfg.trainer.precision, loggers=eval_loggers, step=steps)
+                # the resolved config this stage was trained with (reloc.reproduce reuses a stage when it matches)
+                write_text(stage_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+                write_json(stage_dir / "metrics.json", result)
+                # one dashboard run per stage: W&B run finished, TensorBoard closed
+                finish_loggers(trainer.loggers, result)
+        self.results[name] = result
+        log.info("stage %s done in %.1fs -> %s", name, time.perf_counter() - t0, stage_dir)
+        return result
+
+    def run(self) -> dict[str, dict]:
+        name = requested_stage(self.cfg)
+        if name == "all":
+            for s in PIPELINE:
+                self.run_stage(s, requested=True, init_from="auto")
+        else:
+            init_from = self.cfg.stage.get("init_from", "auto") if self.cfg.get("stage") is not None else "auto"
+            self.run_stage(name, requested=True, init_from=init_from)
+        if name in ("all", "finetune_all") and self.cfg.get("baseline"):
+            self.results["baseline"] = self.run_baseline(self.cfg.baseline)
+        return self.results
+
+    def baseline_config(self, model: str) -> DictConfig:
+        """This run's config with ``model`` (a ``conf/model`` name, e.g. ``posenet_rgb``) on the same backbone,
+        weights and dropout, trained by ``+stage=single`` for as many steps on images as the dual-stream network
+        had (stages one and three) into ``<exp_dir>/baseline-<model>/``."""
+        path = CONF_DIR / "model" / f"{model}.yaml"
+        if not path.is_file():
+            raise ValueError(f"baseline={model}: no such model config {path}; use a conf/model name such as posenet_rgb")
+        cfg = copy.deepcopy(self.cfg)
+        with open_dict(cfg):
+            cfg.model = OmegaConf.merge(OmegaConf.load(path), {k: self.cfg.model[k] for k in ("backbone", "pretrained", "dropout")})
+            if cfg.model.name != "posenet":
+                raise ValueError(f"baseline={model}: a baseline is a PoseNet (conf/model/posenet_*.yaml), got {cfg.model.name}")
+            st = self.cfg.stages
+            cfg.stages.single.max_steps = int(st.separate.max_steps + st.finetune_all.max_steps)
+            cfg.stages.single.val_every = int(cfg.stages.single.max_steps)
+            cfg.paths.exp_dir = str(self.exp_dir / f"baseline-{model}")
+            cfg.stage = {"name": "single"}
+        return cfg
+
+    def run_baseline(self, model: str) -> dict:
+        cfg = self.baseline_config(str(model))
+        log.info("baseline: %s on the same backbone for %d steps (stages one + three) in %s", model,
+                 cfg.stages.single.max_steps, cfg.paths.exp_dir)
+        runner = Runner(cfg)
+        runner.dm = self.dm  # the same data (and cache)
+        return {**runner.run_stage("single"), "baseline": str(model)}
+
+
+def keep_history(csv_path: Path, step: int) -> None:
+    """A resumed stage's ``metrics.csv`` up to the checkpoint's ``step`` (what was logged after it, before the
+    kill, is logged again by the resumed run), so the file ends as the uninterrupted run's would."""
+    if not csv_path.is_file():
+        return
+    import csv
+    import io
+
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames or []
+        rows = [r for r in reader if not r.get("step") or float(r["step"]) < step]  # logged at global step - 1
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields)  # the line ends of Lightning's CSV writer, which appends to it
+    w.writeheader()
+    w.writerows(rows)
+    write_text(csv_path, buf.getvalue())
+
+
+def results_table(results: dict[str, dict]) -> str:
+    """The per-condition test medians of the trained heads as a text table."""
+    rows = []
+    if "separate" in results and "test" in results["separate"]:
+        rows += [("colour stream (stage 1)", results["separate"]["test"]["color"]),
+                 ("depth stream (stage 1)", results["separate"]["test"]["depth"])]
+    for s, label in (("finetune_fc", "dual-stream (stage 2)"), ("finetune_all", "dual-stream (stage 3)")):
+        if s in results and "test" in results[s]:
+            rows.append((label, results[s]["test"]["fused"]))
+    if "single" in results and "test" in results["single"]:
+        rows.append(("PoseNet", results["single"]["test"]["pose"]))
+    if "baseline" in results and "test" in results["baseline"]:
+        name = {"posenet_rgb": "PoseNet RGB"}.get(results["baseline"].get("baseline"), results["baseline"].get("baseline"))
+        rows.append((f"{name}, same budget", results["baseline"]["test"]["pose"]))
+    if not rows:
+        return "(no test results)"
+    conds = ["all"] + [c for c in rows[0][1] if c != "all"]
+    head = f"{'median error (m / deg)':<26}" + "".join(f"{c:>18}" for c in conds)
+    lines = [head, "-" * len(head)]
+    for label, m in rows:
+        cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m else f"{'-':>18}" for c in conds)
+        lines.append(f"{label:<26}{cells}")
+    n = {c: rows[0][1][c]["n"] for c in conds}
+    lines.append("frames: " + ", ".join(f"{c} {n[c]}" for c in conds))
+    return "\n".join(lines)
+
+
+def train(cfg: DictConfig) -> float:
+    """Run the configured stage(s); returns the objective of the final stage (what a sweeper minimises).
+
+    The objective is ``objective.metrics`` (:class:`reloc.experiment.sweep.Objective`) of the final stage's validation
+    metrics: by default ``val/median_position_m + 0.02 * val/median_orientation_deg``. A metric the final stage
+    does not log is an :class:`reloc.experiment.sweep.ObjectiveError` before anything trains; so is a NaN/Inf objective.
+    """
+    from reloc.experiment.sweep import Objective, final_stage
+
+    check_config(cfg, "reloc.train")  # every value's type and range, before anything is built
+    torch.set_float32_matmul_precision("high")
+    stage = final_stage(requested_stage(cfg))
+    objective = Objective.from_config(cfg)
+    objective.check_stage(stage)
+    runner = Runner(cfg)
+    results = runner.run()
+    if rank_zero_only.rank == 0:  # under DDP the other ranks hold no test results
+        table = results_table(results)
+        print(f"\nTest results ({cfg.data.source} data, experiment folder {runner.exp_dir}):\n{table}\n", flush=True)
+    last = results[stage] if stage in results else list(results.values())[-1]
+    return objective.value(last["val"], where=f"stage {stage} (its validation metrics)")
+
+
+#: the errors a run reports in one line (a bad value, file or checkpoint, named in the message): logged, and in a
+#: plain run the app exits with status 1 without a traceback (HYDRA_FULL_ERROR=1 keeps it; reloc.common.cli)
+EXPECTED_ERRORS = (CheckpointError, FileNotFoundError, PermissionError, FloatingPointError, ValueError)
+
+
+def train_job(cfg: DictConfig, overrides: list[str] | None) -> float:
+    """``python -m reloc.train``: :func:`train` recorded as a sweep job (in a multirun each job trains in its own
+    folder and writes ``status.json``, :mod:`reloc.experiment.sweep`); returns the objective."""
+    from reloc.experiment.sweep import Objective, SweepJob, final_stage
+
+    job = SweepJob.start(cfg)
+    try:
+        check_added_keys(overrides)
+        value = train(cfg)
+    except BaseException as e:  # recorded (failed + traceback), then raised: Hydra's sweepers decide what follows
+        job.failed(e)
+        raise
+    job.succeeded(value, Objective.from_config(cfg).weights, final_stage(requested_stage(cfg)), cfg.paths.exp_dir)
+    return value

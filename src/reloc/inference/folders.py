@@ -1,0 +1,466 @@
+"""Poses for folders of frames (``python -m reloc.predict``, the app :mod:`reloc.predict`, over ``conf/predict.yaml``).
+
+Relocalizes every frame of a folder (or of the configured dataset's split) with a trained checkpoint
+and writes the trajectory; no ground truth is needed::
+
+    python -m reloc.predict input=/data/7scenes/chess/seq-03                  # the run's final checkpoint
+    python -m reloc.predict input=/data/tum/rgbd_dataset_freiburg1_xyz out_dir=/tmp/xyz
+    python -m reloc.predict ckpt_path=/runs/x/finetune_all/final.ckpt input=/robot/today
+    python -m reloc.predict input=/data/seq bayesian.samples=30              # with per-frame uncertainty
+    python -m reloc.predict experiment=smoke split=test                      # input=null: a split of data=...
+
+The checkpoint is found as ``python -m reloc.evaluate`` finds it (:func:`reloc.experiment.checkpoints.find_checkpoint`):
+``ckpt_path=``, or the final checkpoint of the training run that the same overrides describe
+(``+stage=`` picks the stage). The model is rebuilt from the checkpoint and every frame is preprocessed
+exactly as evaluation does (:class:`reloc.inference.relocalizer.Relocalizer`).
+
+Inputs (``input=``; ``input_format=auto`` tells them apart):
+
+- a **7-Scenes sequence folder**: ``frame-XXXXXX.color.png`` (or ``.color.jpg``) and
+  ``frame-XXXXXX.depth.png`` (16-bit, ``depth_scale`` units per metre, default 1000; 0 and 65535
+  invalid); ``.pose.txt`` files may be there or not (they are not read). Intrinsics: ``intrinsics=``,
+  else the folder's ``camera-intrinsics.txt``, else its parent's (a scene-level one), else the 7-Scenes
+  depth camera (f = 585, c = (320, 240) at 640x480) scaled to the image size, as
+  :class:`reloc.data.readers.SevenScenes` does. A **scene folder** of ``seq-XX`` folders predicts every
+  sequence.
+- a **TUM RGB-D sequence folder**: ``rgb.txt`` and ``depth.txt`` (``groundtruth.txt`` is not needed);
+  colour frames are paired one-to-one with the nearest depth image within ``max_dt`` seconds, as
+  :class:`reloc.data.readers.TUMRGBD` does (colour frames without a depth match are dropped with a
+  warning when the model uses depth); depth scale 5000; intrinsics ``intrinsics=`` (a 3x3 matrix or
+  ``freiburg1/2/3``), else the freiburg camera named in the folder name.
+- ``input=null``: the ``split`` (``test``, ``val``, ``train``) of the configured dataset (``data=...``),
+  through its reader.
+
+An RGB-only model (``model=posenet_rgb``) reads colour only; depth files may be missing.
+
+Outputs (``out_dir``; default ``<checkpoint folder>/predict-<input folder or split>[-bayes<N>][-<checkpoint
+name unless final>]``), each written atomically:
+
+- ``trajectory.tum.txt``: ``timestamp tx ty tz qx qy qz qw`` per frame (camera-to-world; TUM's quaternion
+  order), the timestamps from ``rgb.txt`` for TUM and the frame number for 7-Scenes; ``#`` comment lines
+  (a header, and ``# sequence <name>`` before each sequence when there are several).
+- ``poses/frame-XXXXXX.pose.txt``: the 4x4 camera-to-world matrix of each frame in the 7-Scenes format
+  (``poses/<sequence>/...`` when there are several sequences); TUM frames are numbered 0, 1, ... in
+  time order. The folder is replaced as a whole, so it never mixes two runs.
+- ``predictions.csv``: ``path, sequence, timestamp, pred_x, pred_y, pred_z, pred_qw, pred_qx, pred_qy,
+  pred_qz`` (unit quaternion, ``qw >= 0``), with ``bayesian.samples > 1`` also ``position_std_m,
+  orientation_std_deg``, and for models with a depth input ``depth_valid_fraction, depth_fallback``
+  (1 where less than ``min_valid_depth`` of the frame had a valid depth and the dual-stream network's
+  colour stream gave the pose, :class:`reloc.inference.relocalizer.Relocalizer`); :func:`reloc.scoring.scorer.read_predictions`
+  reads it.
+- ``predict.json``: provenance (checkpoint, stage, head, inputs, short side, crop, samples, device,
+  backend, input, frame count, files) and ``frames_per_second`` (reading, decoding and relocalizing,
+  also printed).
+
+Frames are decoded and resized in a DataLoader (``batch_size``: default the data config's
+``eval_batch_size``; ``num_workers``: default 1, so the next batch is read and decoded while the network
+runs on this one) and go through the network in batches, by the ``backend`` (:mod:`reloc.inference.backends`;
+``auto``: ONNX Runtime on a CPU).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import os
+import re
+import shutil
+import time
+import uuid
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from torch.utils.data import DataLoader, Dataset
+
+from reloc.common.atomic import check_writable, write_json, write_text
+from reloc.experiment.config_check import check_added_keys, check_config
+from reloc.data.io import (
+    DataError,
+    DataWarning,
+    check_depth_header,
+    image_info,
+    intrinsics_problem,
+    load_color,
+    load_depth,
+    load_intrinsics_txt,
+)
+from reloc.data.readers import (
+    SEVEN_SCENES_DEPTH_K,
+    SEVEN_SCENES_SIZE,
+    TUMRGBD,
+    SizeCheck,
+    _read_tum_list,
+    associate_one_to_one,
+    scale_intrinsics,
+    scan_frame_files,
+)
+from reloc.scoring.scorer import POSE_FIELDS, pick_device
+from reloc.common.geometry import pose_to_matrix
+from reloc.inference.relocalizer import Relocalizer, resize_inputs
+
+log = logging.getLogger("reloc.predict")
+
+__all__ = [
+    "FORMATS",
+    "FrameFiles",
+    "InputFrame",
+    "dataset_frames",
+    "list_frames",
+    "predict",
+    "predict_frames",
+    "write_predictions",
+]
+
+FORMATS = ("auto", "7scenes", "tum")
+_FRAME_FILE = re.compile(r"^frame-(\d+)\.(color|depth)\.([A-Za-z]+)$")
+_SEQ_DIR = re.compile(r"^seq-(\d+)$")
+
+
+@dataclass(frozen=True)
+class InputFrame:
+    """One frame to relocalize: its files, intrinsics and how it is named in the outputs."""
+
+    color_path: Path
+    depth_path: Path | None  # None: the model reads colour only
+    K: np.ndarray  # (3, 3) float64, the depth camera's, at the stored resolution
+    depth_scale: float  # stored depth units per metre
+    sequence: str
+    timestamp: str  # TUM: the rgb.txt timestamp; 7-Scenes: the frame number
+    number: int  # poses/frame-XXXXXX.pose.txt
+
+
+# --------------------------------------------------------------------------------- listing
+
+
+def _user_K(intrinsics: Any) -> np.ndarray | str | None:
+    """``intrinsics=``: ``None``, a TUM preset name, or a 3x3 matrix (checked)."""
+    if intrinsics is None:
+        return None
+    if isinstance(intrinsics, (DictConfig, ListConfig)):
+        intrinsics = OmegaConf.to_container(intrinsics)
+    if isinstance(intrinsics, str):
+        return intrinsics
+    try:
+        K = np.asarray(intrinsics, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"intrinsics={intrinsics!r}: expected a 3x3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] ({e})") from e
+    problem = intrinsics_problem(K)
+    if problem is not None:
+        raise ValueError(f"intrinsics={intrinsics!r}: not a pinhole intrinsics matrix: {problem}")
+    return K
+
+
+def _seven_scenes_folder(folder: Path, sequence: str, need_depth: bool, K_user, scene_K: np.ndarray | None,
+                         depth_scale: float, sizes: SizeCheck) -> list[InputFrame]:
+    files = scan_frame_files(folder)
+    color, depth = files["color"], files["depth"]
+    if isinstance(K_user, str):
+        raise ValueError(f"intrinsics={K_user!r}: a named preset is for TUM folders; give a 3x3 matrix for {folder}")
+    own_K = folder / "camera-intrinsics.txt"
+    K = K_user if K_user is not None else (load_intrinsics_txt(own_K) if own_K.is_file() else scene_K)
+    frames = []
+    for num in sorted(color):
+        c = color[num]
+        sizes(c, image_info(c)[0], "colour")
+        d = None
+        if need_depth:
+            if num not in depth:
+                raise DataError(
+                    f"frame {c} has no depth file: expected {folder / (c.name.split('.')[0] + '.depth.png')} (a 16-bit "
+                    "PNG); this model uses depth (an RGB-only checkpoint, e.g. model=posenet_rgb, reads colour only)"
+                )
+            d = depth[num]
+            sizes(d, check_depth_header(d), "depth")
+        frames.append(InputFrame(c, d, np.zeros((3, 3)), depth_scale, sequence, str(num), num))
+    if K is None:
+        K = scale_intrinsics(SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE, sizes.size)
+    return [InputFrame(f.color_path, f.depth_path, np.asarray(K, np.float64), f.depth_scale, f.sequence, f.timestamp,
+                       f.number) for f in frames]
+
+
+def _tum_folder(root: Path, need_depth: bool, K_user, depth_scale: float, max_dt: float,
+                sizes: SizeCheck) -> list[InputFrame]:
+    if not max_dt > 0:
+        raise ValueError(f"max_dt={max_dt}: expected a positive number of seconds")
+    t_rgb, rgb_rows = _read_tum_list(root / "rgb.txt", 2, "rgb")
+    order = [int(i) for i in np.argsort(t_rgb, kind="stable")]
+    depth_of: dict[int, int] = {}
+    depth_rows: list[list[str]] = []
+    if need_depth:
+        t_depth, depth_rows = _read_tum_list(root / "depth.txt", 2, "depth")
+        depth_of = associate_one_to_one(t_rgb, t_depth, max_dt)
+        missing = [i for i in order if i not in depth_of]
+        if missing:
+            warnings.warn(f"TUM RGB-D {root}: dropped {len(missing)} of {len(t_rgb)} colour frame(s) without a depth "
+                          f"image within max_dt={max_dt}s (first: {root / rgb_rows[missing[0]][0]})", DataWarning,
+                          stacklevel=3)
+            order = [i for i in order if i in depth_of]
+        if not order:
+            raise DataError(f"TUM RGB-D {root}: no colour frame has a depth image within max_dt={max_dt}s, and this "
+                            "model uses depth")
+    frames = []
+    for n, i in enumerate(order):
+        c = root / rgb_rows[i][0]
+        sizes(c, image_info(c)[0], "colour")
+        d = None
+        if need_depth:
+            d = root / depth_rows[depth_of[i]][0]
+            sizes(d, check_depth_header(d), "depth")
+        frames.append((c, d, f"{t_rgb[i]:.6f}", n))
+    K = TUMRGBD._intrinsics(K_user if K_user is not None else "auto", root, sizes.size)
+    return [InputFrame(c, d, K, depth_scale, root.name, t, n) for c, d, t, n in frames]
+
+
+def list_frames(
+    folder: str | Path,
+    fmt: str = "auto",
+    need_depth: bool = True,
+    intrinsics: Any = None,
+    depth_scale: float | None = None,
+    max_dt: float = 0.02,
+) -> tuple[list[InputFrame], str]:
+    """The frames of a 7-Scenes sequence (or scene) folder or a TUM sequence folder, and the format found.
+
+    No ground truth is read. See the module docstring for the layouts and the intrinsics rules.
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"input_format={fmt!r}: expected one of {', '.join(FORMATS)}")
+    root = Path(folder).expanduser()
+    if not root.exists():
+        raise DataError(f"input={root}: no such folder")
+    if not root.is_dir():
+        raise DataError(f"input={root}: not a folder (expected a 7-Scenes or TUM RGB-D sequence folder)")
+    K_user = _user_K(intrinsics)
+    names = [e.name for e in os.scandir(root)]
+    if fmt == "auto":
+        if "rgb.txt" in names:
+            fmt = "tum"
+        elif any(_FRAME_FILE.match(n) for n in names) or any(_SEQ_DIR.match(n) for n in names):
+            fmt = "7scenes"
+        else:
+            what = "is empty" if not names else "has no frame-XXXXXX.color.png files, seq-XX folders or rgb.txt"
+            raise DataError(f"input={root} {what}; expected a 7-Scenes sequence (or scene) folder or a TUM RGB-D "
+                            "sequence folder")
+    sizes = SizeCheck("the input")  # its frames are batched
+    if fmt == "tum":
+        scale = 5000.0 if depth_scale is None else float(depth_scale)
+        return _tum_folder(root, need_depth, K_user, scale, max_dt, sizes), fmt
+    scale = 1000.0 if depth_scale is None else float(depth_scale)
+    if not scale > 0:
+        raise ValueError(f"depth_scale={depth_scale}: expected a positive number of units per metre")
+    seq_dirs = sorted((int(m.group(1)), root / n) for n in names if (m := _SEQ_DIR.match(n)) and (root / n).is_dir())
+    if seq_dirs and not any(_FRAME_FILE.match(n) for n in names):  # a scene: every sequence
+        scene_file = root / "camera-intrinsics.txt"
+        scene_K = load_intrinsics_txt(scene_file) if scene_file.is_file() else None
+        frames = []
+        for _, d in seq_dirs:
+            frames += _seven_scenes_folder(d, d.name, need_depth, K_user, scene_K, scale, sizes)
+        return frames, fmt
+    parent_file = root.parent / "camera-intrinsics.txt"  # a sequence of a scene that has one
+    scene_K = load_intrinsics_txt(parent_file) if parent_file.is_file() else None
+    return _seven_scenes_folder(root, root.name, need_depth, K_user, scene_K, scale, sizes), fmt
+
+
+def dataset_frames(cfg: DictConfig, split: str, need_depth: bool, who: str) -> tuple[list[InputFrame], str]:
+    """The frames of ``split`` of the configured dataset (through its reader, not the cache)."""
+    dm = instantiate(cfg.data, _recursive_=False, cache=False)
+    ds = dm.dataset(split)
+    if need_depth:
+        ds.require_depth(who)
+    frames = []
+    counters: dict[str, int] = {}
+    for f in ds.frames:
+        n = counters.get(f.sequence, 0)
+        counters[f.sequence] = n + 1
+        number = int(f.extra.get("frame", n))
+        stamp = f"{f.extra['timestamp']:.6f}" if "timestamp" in f.extra else str(number)
+        frames.append(InputFrame(Path(f.color_path), Path(f.depth_path) if need_depth and f.depth_path else None,
+                                 np.asarray(f.K, np.float64), float(f.depth_scale), f.sequence, stamp, number))
+    return frames, dm.reader_kind
+
+
+# --------------------------------------------------------------------------------- running
+
+
+class FrameFiles(Dataset):
+    """Decodes frames and resizes them like the data module's cache (in DataLoader workers)."""
+
+    def __init__(self, frames: Sequence[InputFrame], short_side: int | None):
+        self.frames = list(frames)
+        self.short_side = short_side
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict:
+        f = self.frames[i]
+        color = torch.from_numpy(load_color(f.color_path))
+        depth = torch.from_numpy(load_depth(f.depth_path, f.depth_scale)) if f.depth_path is not None else None
+        if depth is not None and tuple(depth.shape[-2:]) != tuple(color.shape[-2:]):
+            raise DataError(f"depth file {f.depth_path} is {depth.shape[-1]}x{depth.shape[-2]} (WxH), but its colour "
+                            f"image {f.color_path} is {color.shape[-1]}x{color.shape[-2]}")
+        K = torch.from_numpy(np.asarray(f.K, np.float32))
+        out = resize_inputs(color, depth, K, self.short_side)
+        out["index"] = i
+        return out
+
+
+def predict_frames(reloc: Relocalizer, frames: Sequence[InputFrame], batch_size: int = 32,
+                   num_workers: int = 0) -> dict[str, np.ndarray]:
+    """Poses (and the uncertainty when sampling) of every frame, in order, as float64 arrays."""
+    if not frames:
+        raise DataError("no frames to predict")
+    loader = DataLoader(FrameFiles(frames, reloc.short_side), batch_size=max(1, int(batch_size)), shuffle=False,
+                        num_workers=int(num_workers), persistent_workers=False)
+    parts: dict[str, list[np.ndarray]] = {}
+    for batch in loader:
+        if not reloc.needs_depth:
+            batch.pop("depth")
+        for k, v in reloc.run(batch).items():
+            parts.setdefault(k, []).append(v)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+# --------------------------------------------------------------------------------- writing
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))  # the shortest text that reads back as the same float64
+
+
+def pose_file_name(frame: InputFrame, several: bool) -> str:
+    """Where a frame's 4x4 pose goes, relative to ``poses/``."""
+    name = f"frame-{frame.number:06d}.pose.txt"
+    return f"{frame.sequence}/{name}" if several else name
+
+
+def _write_pose_folder(out_dir: Path, frames: Sequence[InputFrame], matrices: np.ndarray, several: bool) -> None:
+    """``poses/`` built under a temporary name, then swapped in (no mix of two runs' files)."""
+    final = out_dir / "poses"
+    tmp = out_dir / f".poses.{uuid.uuid4().hex[:8]}.tmp"
+    old = out_dir / f".poses.{uuid.uuid4().hex[:8]}.old"
+    try:
+        for f, T in zip(frames, matrices):
+            path = tmp / pose_file_name(f, several)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("".join("\t".join(_fmt(v) for v in row) + "\n" for row in T))
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def write_predictions(out_dir: Path, frames: Sequence[InputFrame], result: dict[str, np.ndarray],
+                      meta: dict | None = None) -> dict:
+    """Write ``poses/``, ``predictions.csv``, ``trajectory.tum.txt`` and last ``predict.json``; returns the latter."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pose = np.asarray(result["pose"], dtype=np.float64)
+    if len(pose) != len(frames):
+        raise ValueError(f"{len(pose)} poses for {len(frames)} frames")
+    sequences = list(dict.fromkeys(f.sequence for f in frames))
+    several = len(sequences) > 1
+    matrices = pose_to_matrix(torch.from_numpy(pose)).numpy()
+    _write_pose_folder(out_dir, frames, matrices, several)
+
+    bayes = "position_std_m" in result
+    depth = "depth_fallback" in result
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["path", "sequence", "timestamp", *(f"pred_{k}" for k in POSE_FIELDS),
+                *(["position_std_m", "orientation_std_deg"] if bayes else []),
+                *(["depth_valid_fraction", "depth_fallback"] if depth else [])])
+    for i, f in enumerate(frames):
+        row = [str(f.color_path), f.sequence, f.timestamp, *(_fmt(v) for v in pose[i])]
+        if bayes:
+            row += [_fmt(result["position_std_m"][i]), _fmt(result["orientation_std_deg"][i])]
+        if depth:
+            row += [_fmt(result["depth_valid_fraction"][i]), int(bool(result["depth_fallback"][i]))]
+        w.writerow(row)
+    write_text(out_dir / "predictions.csv", buf.getvalue())
+
+    lines = [f"# camera-to-world poses predicted by reloc.predict ({(meta or {}).get('checkpoint', '')})",
+             "# timestamp tx ty tz qx qy qz qw"]
+    current = None
+    for i, f in enumerate(frames):
+        if several and f.sequence != current:
+            lines.append(f"# sequence {f.sequence}")
+            current = f.sequence
+        x, y, z, qw, qx, qy, qz = pose[i]
+        lines.append(" ".join([f.timestamp, *(_fmt(v) for v in (x, y, z, qx, qy, qz, qw))]))
+    write_text(out_dir / "trajectory.tum.txt", "\n".join(lines) + "\n")
+
+    payload = dict(meta or {})
+    payload.update({"frames": len(frames), "sequences": sequences,
+                    "files": {"trajectory": "trajectory.tum.txt", "predictions": "predictions.csv",
+                              "poses": "poses/" + ("<sequence>/" if several else "") + "frame-XXXXXX.pose.txt"}})
+    write_json(out_dir / "predict.json", payload)
+    return payload
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+
+def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
+    """Relocalize the configured input; writes ``out_dir`` and returns the ``predict.json`` payload."""
+    check_added_keys(overrides)
+    check_config(cfg, "reloc.predict")
+    from reloc.experiment.checkpoints import default_out_dir, find_checkpoint
+
+    t0 = time.perf_counter()
+    bcfg = cfg.get("bayesian") or {}
+    samples = int(bcfg.get("samples", 0) or 0)
+    if samples < 0:
+        raise ValueError(f"bayesian.samples={samples}: expected 0 (deterministic) or a number of samples")
+    ckpt, _ = find_checkpoint(cfg, overrides)
+    device = pick_device(cfg.trainer.get("accelerator", "auto"))
+    reloc = Relocalizer.from_checkpoint(ckpt, device=device, samples=samples, dropout=bool(bcfg.get("dropout", True)),
+                                        short_side=cfg.get("short_side"), head=cfg.get("head"),
+                                        max_rows=bcfg.get("max_rows"), backend=str(cfg.get("backend", "auto")),
+                                        min_valid_depth=float(cfg.get("min_valid_depth", 0.1)))
+    src = cfg.get("input")
+    if src:
+        frames, fmt = list_frames(str(src), str(cfg.get("input_format", "auto")), need_depth=reloc.needs_depth,
+                                  intrinsics=cfg.get("intrinsics"), depth_scale=cfg.get("depth_scale"),
+                                  max_dt=float(cfg.get("max_dt", 0.02)))
+        name, where = Path(str(src)).expanduser().resolve().name, str(Path(str(src)).expanduser().resolve())
+    else:
+        split = str(cfg.get("split", "test"))
+        if split not in ("test", "val", "train"):
+            raise ValueError(f"split={split!r}: expected test, val or train")
+        frames, fmt = dataset_frames(cfg, split, reloc.needs_depth,
+                                     f"the {reloc.stage!r} checkpoint {ckpt} (depth encoding {reloc.encoding!r})")
+        name, where = split, f"split {split!r} of data={cfg.data.source}"
+    out_dir = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_out_dir(ckpt, name, samples, prefix="predict")
+    out_dir = check_writable(out_dir.resolve(), "set out_dir=... to a writable folder")
+    L.seed_everything(int(cfg.get("seed", 0)), verbose=False)  # the random crops of Bayesian sampling
+    log.info("predicting %d frames of %s (%s) with %s on %s", len(frames), where, fmt, reloc, device)
+    data = cfg.data
+    tp = time.perf_counter()
+    result = predict_frames(reloc, frames, batch_size=int(cfg.get("batch_size") or data.get("eval_batch_size") or 32),
+                            num_workers=int(cfg.get("num_workers") if cfg.get("num_workers") is not None
+                                            else data.get("num_workers", 0)))
+    fps = len(frames) / max(time.perf_counter() - tp, 1e-9)
+    meta = reloc.describe()
+    meta.update({"input": where, "input_format": fmt, "seconds": round(time.perf_counter() - t0, 3),
+                 "frames_per_second": round(fps, 2)})
+    payload = write_predictions(out_dir, frames, result, meta)
+    if "depth_fallback" in result and result["depth_fallback"].any():
+        n = int(result["depth_fallback"].sum())
+        log.warning("%d of %d frames had a valid depth in less than min_valid_depth=%g of their pixels: their poses "
+                    "come from the colour stream (depth_fallback=1 in predictions.csv)", n, len(frames),
+                    reloc.min_valid_depth)
+    print(f"\nPredicted {len(frames)} frames of {where} with {ckpt} ({reloc.head} head, {reloc.backend_name} backend) "
+          f"at {fps:.1f} frames/s (reading, decoding and relocalizing) -> {out_dir}\n", flush=True)
+    return payload

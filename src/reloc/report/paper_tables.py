@@ -1,0 +1,725 @@
+"""The paper's tables from one command (``python -m reloc.reproduce``, the app :mod:`reloc.reproduce`, over ``conf/reproduce.yaml``).
+
+A Hydra app over ``conf/reproduce.yaml`` (which composes ``conf/train.yaml``, so every training override
+works) that trains the runs a table needs, reuses the ones already trained, and writes the table::
+
+    python -m reloc.reproduce table=table4                        # Table IV on the rendered benchmark
+    python -m reloc.reproduce table=table1 experiment=smoke       # any training override applies to every run
+    python -m reloc.reproduce table=table3 sevenscenes_root=/data/7scenes
+    python -m reloc.reproduce -m table=table1,table2,table4       # several tables (shared runs train once)
+
+Tables (``conf/table/<table>.yaml``): ``rows`` maps a row id to a run key, the stage and head of that run
+whose test results fill the row, and the labels shown (``architecture``, ``input``), and optionally ``bayesian: N``
+(a Bayesian row: the same checkpoint evaluated with MC dropout over N random crops per frame, written to the
+stage's ``eval-test-bayes<N>/`` exactly as ``python -m reloc.evaluate bayesian.samples=N`` does, seeded with
+``seed``, and reused while it is newer than ``final.ckpt``; Table III's last three columns); ``conditions`` are the
+test conditions shown; ``improvement`` (Table IV) names a baseline and a model row; ``scenes`` (Table III)
+trains every run once per scene folder of ``sevenscenes_root`` (``data=sevenscenes
+data.root=${sevenscenes_root}/<scene>``) and lays the table out with one line per scene.
+
+Runs (``runs:`` in ``conf/reproduce.yaml``, shared by the tables) map a run key to training overrides. A run
+is composed exactly as ``python -m reloc.train <the command line's training overrides> <the run's overrides>
+name=runs/<key>`` (Table III: ``name=runs/7scenes-<scene>/<key>`` after the scene's data overrides) and
+trained with :class:`reloc.experiment.runner.Runner` in ``${paths.output_root}/runs/<key>/``, only the stages the table's
+rows need (a dual-stream run up to the deepest stage asked for, a PoseNet its ``single`` stage). A run's
+overrides are changed on the command line as a quoted list, ``"runs.posenet_rgb=['model=posenet_rgb',
+'model.backbone=resnet18']"``; a row's with ``table.rows.<id>.stage=...``; ``~table.rows.<id>`` drops a row.
+
+Reuse: a stage folder that holds ``final.ckpt``, ``metrics.json`` and ``config.yaml`` is reused when its
+``config.yaml`` (the resolved config it was trained with) equals the config the run is composed with now,
+compared on what determines the weights (:func:`weight_config`: everything except the output paths,
+``name``, loggers, callbacks, progress bar / model summary / logging interval, ``evaluate_at_end``, the
+sweep keys, data loading keys that do not change the data, the budgets of stages outside the stage's chain,
+and the depth encoding of a model that reads no depth; a key the recorded config lacks counts only when its
+value differs from the current ``conf/`` default, so options added later do not invalidate old runs). A
+stage whose config differs, or whose previous stage was trained after it, is never replaced silently: the
+command stops before training anything, naming each such folder and the keys that differ, unless
+``retrain=true``, which retrains those stages (and the stages after them) and still reuses the rest. Missing or interrupted stages are simply trained (an interrupted one resumes from
+its ``last.ckpt``). A reused stage without test results (trained with ``evaluate_at_end=false``) is
+evaluated with :func:`reloc.scoring.scorer.evaluate_stage`, the end-of-stage evaluation of training.
+
+Outputs (atomically) in ``${paths.output_root}/tables/<table>/``: ``table.md`` (the table in the paper's
+layout with its title and data, Table IV's improvement in percent, and which checkpoint each row came
+from), ``table.json`` (the numbers, the run, stage, head, checkpoint and config of every row, the
+improvements), ``cumulative.png`` (cumulative position and orientation error histograms of every row, from
+each row's ``eval-test/predictions-<head>.csv``, restricted to the table's conditions) and, for a table with
+several conditions, ``cumulative-<condition>.png`` (the paper's Fig. 7). The table is printed at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.utils import instantiate
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from reloc.common.atomic import check_writable, write_json, write_text
+from reloc.common.paths import CONF_DIR
+from reloc.report.figures import cumulative_histogram, load_predictions
+from reloc.report.tables import (
+    ORIENTATION_KEY,
+    POSITION_KEY,
+    condition_label,
+    improvement_percent,
+    improvement_table,
+    order_conditions,
+    paper_table,
+    scene_label,
+    scene_table,
+)
+from reloc.experiment.provenance import IGNORED_KEYS, REPRODUCE_KEYS, config_differences, weight_config
+from reloc.experiment.stages.modules import PIPELINE
+from reloc.experiment.runner import Runner
+
+log = logging.getLogger("reloc.reproduce")
+
+__all__ = [
+    "IGNORED_KEYS",
+    "REPRODUCE_KEYS",
+    "ReproduceError",
+    "Row",
+    "RunPlan",
+    "TableSpec",
+    "config_differences",
+    "merge_overrides",
+    "plan_runs",
+    "reproduce",
+    "table_spec",
+    "training_overrides",
+    "weight_config",
+]
+
+#: the heads each stage reports in metrics.json["test"]
+STAGE_HEADS = {
+    "separate": ("color", "depth"),
+    "finetune_fc": ("color", "depth", "fused"),
+    "finetune_all": ("color", "depth", "fused"),
+    "single": ("pose",),
+}
+ROW_KEYS = ("run", "stage", "head", "architecture", "input")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_MAX_LISTED = 12  # differing keys listed per stage in a message
+
+
+class ReproduceError(ValueError):
+    """A table cannot be reproduced as configured (the message names the key or folder and what is expected)."""
+
+
+# ------------------------------------------------------------------------------ the table
+
+
+@dataclass
+class Row:
+    """One row (Table III: one column) of a table: which run, stage and head, and its labels."""
+
+    id: str
+    run: str
+    stage: str
+    head: str
+    architecture: str
+    input: str
+    bayesian: int = 0  # > 1: evaluated with Bayesian sampling (MC dropout, that many random crops per frame)
+
+    @property
+    def label(self) -> str:
+        return f"{self.architecture} ({self.input})"
+
+
+@dataclass
+class TableSpec:
+    """A validated ``conf/table/<table>.yaml``."""
+
+    name: str
+    title: str
+    conditions: list[str]
+    rows: list[Row]
+    scenes: list[str] | None = None
+    scene_data: str = "sevenscenes"
+    improvement: tuple[str, str] | None = None  # (baseline row id, model row id)
+
+    def row(self, row_id: str) -> Row:
+        return next(r for r in self.rows if r.id == row_id)
+
+
+def _strings(value: Any, where: str) -> list[str]:
+    if isinstance(value, str) or not isinstance(value, (list, tuple, ListConfig)):
+        raise ReproduceError(f"{where}: expected a list of names, got {value!r}")
+    out = [str(v) for v in value]
+    if not out:
+        raise ReproduceError(f"{where}: empty list")
+    return out
+
+
+def table_spec(cfg: DictConfig) -> TableSpec:
+    """The ``table`` of ``cfg`` as a :class:`TableSpec`; ReproduceError naming the key when it is malformed."""
+    t = cfg.get("table")
+    if not isinstance(t, (DictConfig, Mapping)) or not t.get("name"):
+        raise ReproduceError("table: no table selected; pick one with table=table1|table2|table3|table4|bayesian")
+    name = str(t.name)
+    where = f"table={name}"
+    runs = cfg.get("runs") or {}
+    rows_cfg = t.get("rows")
+    if not isinstance(rows_cfg, (DictConfig, Mapping)) or not rows_cfg:
+        raise ReproduceError(f"{where}: table.rows must map a row id to {{{', '.join(ROW_KEYS)}}}")
+    rows = []
+    for rid, r in rows_cfg.items():
+        if not isinstance(r, (DictConfig, Mapping)):
+            raise ReproduceError(f"{where}: table.rows.{rid} must be a mapping with keys {', '.join(ROW_KEYS)}")
+        missing = [k for k in ROW_KEYS if r.get(k) in (None, "")]
+        if missing:
+            raise ReproduceError(f"{where}: table.rows.{rid} lacks {', '.join(missing)} (a row needs {', '.join(ROW_KEYS)})")
+        bayesian = r.get("bayesian", 0)
+        if bayesian is None:
+            bayesian = 0
+        if isinstance(bayesian, bool) or not isinstance(bayesian, int) or bayesian < 0 or bayesian == 1:
+            raise ReproduceError(f"{where}: table.rows.{rid}.bayesian={bayesian!r}: expected 0 (deterministic) or a "
+                                 "number of samples >= 2 (the paper's Bayesian networks use 30)")
+        row = Row(str(rid), *(str(r[k]) for k in ROW_KEYS), bayesian=bayesian)
+        if row.run not in runs:
+            raise ReproduceError(f"{where}: table.rows.{rid}.run={row.run} is not a key of runs: "
+                                 f"(defined: {', '.join(runs) or 'none'})")
+        if row.stage not in STAGE_HEADS:
+            raise ReproduceError(f"{where}: table.rows.{rid}.stage={row.stage}: expected one of {', '.join(STAGE_HEADS)}")
+        if row.head not in STAGE_HEADS[row.stage]:
+            raise ReproduceError(f"{where}: table.rows.{rid}.head={row.head}: stage {row.stage} reports the heads "
+                                 f"{', '.join(STAGE_HEADS[row.stage])}")
+        rows.append(row)
+    conditions = _strings(t.get("conditions"), f"{where}: table.conditions")
+    scenes = t.get("scenes")
+    if scenes is not None:
+        scenes = _strings(scenes, f"{where}: table.scenes")
+        bad = [s for s in scenes if not _NAME.match(s)]
+        if bad:
+            raise ReproduceError(f"{where}: table.scenes: {bad} are not folder names")
+        if len(conditions) != 1:
+            raise ReproduceError(f"{where}: a table over scenes shows one condition; table.conditions={conditions}")
+    improvement = t.get("improvement")
+    if improvement is not None:
+        if not isinstance(improvement, (DictConfig, Mapping)) or set(improvement) != {"baseline", "model"}:
+            raise ReproduceError(f"{where}: table.improvement must be {{baseline: <row id>, model: <row id>}} or null")
+        ids = [r.id for r in rows]
+        for k in ("baseline", "model"):
+            if improvement[k] not in ids:
+                raise ReproduceError(f"{where}: table.improvement.{k}={improvement[k]} is not a row id ({', '.join(ids)})")
+        improvement = (str(improvement.baseline), str(improvement.model))
+    return TableSpec(name=name, title=str(t.get("title") or name), conditions=conditions, rows=rows, scenes=scenes,
+                     scene_data=str(t.get("scene_data") or "sevenscenes"), improvement=improvement)
+
+
+# ------------------------------------------------------------------------------ composing the runs
+
+
+def _parse(overrides: Sequence[str], where: str):
+    try:
+        return OverridesParser.create().parse_overrides([str(o) for o in overrides])
+    except Exception as e:  # hydra's OverrideParseException carries the position of the error
+        raise ReproduceError(f"{where}: cannot parse the overrides {list(overrides)}: {e}") from e
+
+
+def _override_key(o) -> str:
+    return o.key_or_group + (f"@{o.package}" if o.package else "")
+
+
+def training_overrides(overrides: Sequence[str]) -> list[str]:
+    """The command line's overrides that are training keys (``table=...``, ``runs.*``, ``sevenscenes_root``,
+    ``retrain`` and ``hydra.*`` left out); ``name`` and ``stage`` are left out with a warning (every run is
+    named ``runs/<key>``, and the table's rows choose the stages)."""
+    keep = []
+    for o in _parse(overrides, "command line"):
+        top = o.key_or_group.split(".")[0].split("/")[0]
+        if top in REPRODUCE_KEYS:
+            continue
+        if top in ("name", "stage"):
+            log.warning("%s ignored: %s", o.input_line,
+                        "each run is named runs/<run key>" if top == "name" else "the table's rows choose the stages")
+            continue
+        keep.append(o.input_line)
+    return keep
+
+
+def merge_overrides(*groups: Sequence[str]) -> list[str]:
+    """The override lists concatenated, a later override of the same key replacing an earlier one."""
+    merged: dict[str, str] = {}
+    for group in groups:
+        for o in _parse(group, f"overrides {list(group)}"):
+            key = _override_key(o)
+            merged.pop(key, None)  # re-insert: the later one's position
+            merged[key] = o.input_line
+    return list(merged.values())
+
+
+def group_overrides(overrides: Sequence[str]) -> list[str]:
+    """The config-group choices among ``overrides`` (``model=posenet_rgb``, ``experiment=smoke``; not
+    ``model.backbone=tiny``): what the defaults of a run are composed from."""
+    return [o.input_line for o in _parse(overrides, "overrides")
+            if "." not in o.key_or_group and not o.is_delete() and (CONF_DIR / o.key_or_group.split("@")[0]).is_dir()]
+
+
+def _quote(value: str) -> str:
+    """``value`` as a quoted Hydra override value (any path, spaces and commas included): quotes are escaped,
+    and so are the backslashes before a quote or at the end (Hydra's quoted-string rule)."""
+    escaped = re.sub(r"(\\*)'", lambda m: m.group(1) * 2 + "\\'", value)
+    escaped = re.sub(r"(\\+)$", lambda m: m.group(1) * 2, escaped)
+    return f"'{escaped}'"
+
+
+def compose_run(overrides: Sequence[str]) -> DictConfig:
+    """``conf/train.yaml`` composed with ``overrides`` (within the running Hydra app's search path if there is
+    one, else from :data:`reloc.common.paths.CONF_DIR`)."""
+    if GlobalHydra.instance().is_initialized():
+        return compose(config_name="train", overrides=list(overrides))
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="train", overrides=list(overrides))
+
+
+@dataclass
+class RunPlan:
+    """One run of a table (a run key, on one scene for Table III): its composed config and what to train."""
+
+    key: str
+    scene: str | None
+    overrides: list[str]
+    cfg: DictConfig
+    stages: list[str]  # the stages the table needs, in training order
+    _defaults: DictConfig | None = field(default=None, repr=False)
+    train: list[str] = field(default_factory=list)  # the stages this invocation trains
+    reasons: dict[str, str] = field(default_factory=dict)  # stage -> why it is (re)trained
+    blocked: dict[str, str] = field(default_factory=dict)  # stage -> why it would be replaced (needs retrain=true)
+
+    @property
+    def label(self) -> str:
+        return self.key if self.scene is None else f"{self.key} ({self.scene})"
+
+    @property
+    def exp_dir(self) -> Path:
+        return Path(self.cfg.paths.exp_dir).expanduser().resolve()
+
+    def stage_dir(self, stage: str) -> Path:
+        return self.exp_dir / stage
+
+    @property
+    def defaults(self) -> DictConfig:
+        """The config of the same config-group choices without the value overrides (composed when first needed)."""
+        if self._defaults is None:
+            self._defaults = compose_run(group_overrides(self.overrides))
+        return self._defaults
+
+
+def _scene_root(cfg: DictConfig, spec: TableSpec) -> Path:
+    """``sevenscenes_root``, checked to hold every scene folder of ``spec``."""
+    root = cfg.get("sevenscenes_root")
+    if root in (None, ""):
+        raise ReproduceError(
+            f"table={spec.name} trains on Microsoft 7-Scenes: set sevenscenes_root=/path/to/7scenes, the folder "
+            f"holding the scene folders {', '.join(spec.scenes)} (or choose scenes with table.scenes=[...])"
+        )
+    path = Path(str(root)).expanduser()
+    if not path.is_dir():
+        raise ReproduceError(f"sevenscenes_root={root}: no such folder (expected the folder holding "
+                             f"{', '.join(spec.scenes)})")
+    missing = [s for s in spec.scenes if not (path / s).is_dir()]
+    if missing:
+        raise ReproduceError(
+            f"sevenscenes_root={root}: missing scene folder(s) {', '.join(missing)} "
+            f"(expected {', '.join(str(path / s) for s in missing)}); table.scenes=[...] picks the scenes to use"
+        )
+    return path
+
+
+def plan_runs(cfg: DictConfig, overrides: Sequence[str]) -> tuple[TableSpec, list[RunPlan]]:
+    """The table of ``cfg`` and the runs it needs, each composed from the command line's training overrides
+    (``overrides``), the run's overrides, the scene's data (Table III) and ``name=runs/...``."""
+    spec = table_spec(cfg)
+    user = training_overrides(overrides)
+    scenes: list[str | None] = list(spec.scenes) if spec.scenes else [None]
+    root = _scene_root(cfg, spec) if spec.scenes else None
+    plans: list[RunPlan] = []
+    for scene in scenes:
+        for key in dict.fromkeys(r.run for r in spec.rows):
+            if not _NAME.match(key):
+                raise ReproduceError(f"runs.{key}: a run key is a folder name (letters, digits, _ . -)")
+            run = cfg.runs[key]
+            if run is None:
+                run = []
+            if isinstance(run, str) or not isinstance(run, (list, tuple, ListConfig)):
+                raise ReproduceError(f"runs.{key}: expected a list of training overrides, got {run!r}")
+            extra = [str(o) for o in run]
+            if scene is None:
+                place = [f"name=runs/{key}"]
+            else:
+                place = [f"data={spec.scene_data}", f"data.root={_quote(str(root / scene))}",
+                         f"name=runs/7scenes-{scene}/{key}"]
+            ovr = merge_overrides(user, extra, place, ["evaluate_at_end=true"])
+            try:
+                run_cfg = compose_run(ovr)
+            except Exception as e:  # a composition error (unknown key or option), named with the run
+                raise ReproduceError(f"run {key}{'' if scene is None else f' (scene {scene})'}: cannot compose "
+                                     f"`python -m reloc.train {' '.join(ovr)}`: {e}") from e
+            model = str(run_cfg.model.name)
+            wanted = [r for r in spec.rows if r.run == key]
+            for r in wanted:
+                if (model == "dual_stream") != (r.stage in PIPELINE):
+                    raise ReproduceError(
+                        f"table={spec.name}: table.rows.{r.id}.stage={r.stage}, but run {key} is a {model} model "
+                        f"(stages: {', '.join(PIPELINE) if model == 'dual_stream' else 'single'})"
+                    )
+            if model == "dual_stream":
+                deepest = max(PIPELINE.index(r.stage) for r in wanted)
+                stages = list(PIPELINE[: deepest + 1])
+            else:
+                stages = ["single"]
+            plans.append(RunPlan(key=key, scene=scene, overrides=ovr, cfg=run_cfg, stages=stages))
+    return spec, plans
+
+
+# ------------------------------------------------------------------------------ reuse
+
+
+def _stage_state(plan: RunPlan, stage: str, previous: str | None) -> tuple[str, str]:
+    """``("train" | "reuse" | "differs", why)`` for one stage folder of ``plan``."""
+    d = plan.stage_dir(stage)
+    final, metrics, recorded = d / "final.ckpt", d / "metrics.json", d / "config.yaml"
+    if not final.is_file() or not metrics.is_file():
+        if (d / "last.ckpt").is_file():
+            return "train", f"{d} holds an interrupted run (last.ckpt, no final.ckpt): resuming it"
+        return "train", f"{d} has no final.ckpt and metrics.json yet"
+    if not recorded.is_file():
+        return "differs", f"{d} has no config.yaml (it was trained before stages recorded their config)"
+    try:
+        trained = OmegaConf.to_container(OmegaConf.load(recorded), resolve=False)
+    except (OSError, ValueError, yaml.YAMLError) as e:
+        return "differs", f"{recorded} cannot be read ({type(e).__name__}: {e})"
+    trained_w, now_w = weight_config(trained, stage), weight_config(plan.cfg, stage)
+    defaults = weight_config(plan.defaults, stage) if set(now_w) - set(trained_w) else None
+    diff = config_differences(trained_w, now_w, defaults)
+    if diff:
+        shown = "; ".join(diff[:_MAX_LISTED]) + (f"; and {len(diff) - _MAX_LISTED} more" if len(diff) > _MAX_LISTED else "")
+        return "differs", f"{d} was trained with a different configuration ({shown})"
+    if previous is not None:
+        prev = plan.stage_dir(previous) / "final.ckpt"
+        if prev.is_file() and prev.stat().st_mtime > final.stat().st_mtime:
+            return "differs", f"{d} started from an older {previous} checkpoint ({prev} was trained again after it)"
+    return "reuse", f"{d} matches (reused)"
+
+
+def check_plans(plans: Sequence[RunPlan], retrain: bool) -> None:
+    """Decide per stage whether to reuse or train it; a finished stage whose config differs stops the command
+    (before anything trains) unless ``retrain``. Sets ``plan.train``, ``plan.reasons`` and ``plan.blocked``."""
+    blocked = []
+    for plan in plans:
+        plan.train, plan.reasons, plan.blocked = [], {}, {}
+        for i, stage in enumerate(plan.stages):
+            previous = plan.stages[i - 1] if i else None
+            if plan.train:  # an earlier stage of the chain trains: this one starts from new weights
+                plan.train.append(stage)
+                plan.reasons[stage] = f"it starts from stage {plan.train[0]}, trained in this invocation"
+                continue
+            state, why = _stage_state(plan, stage, previous)
+            if state == "reuse":
+                log.info("run %s: stage %s reused (%s)", plan.label, stage, plan.stage_dir(stage) / "final.ckpt")
+                continue
+            if state == "differs":
+                plan.blocked[stage] = why
+                blocked.append(f"run {plan.label}, stage {stage}: {why}")
+            plan.train.append(stage)
+            plan.reasons[stage] = why
+    if blocked and not retrain:
+        raise ReproduceError(
+            "these finished stages would be replaced, so nothing was trained:\n  - " + "\n  - ".join(blocked)
+            + "\nRerun with retrain=true to retrain them (their checkpoints are replaced; matching runs are still "
+            "reused), or write the runs elsewhere with paths.output_root=..."
+        )
+    for plan in plans:
+        for stage in plan.train:
+            level = logging.WARNING if stage in plan.blocked else logging.INFO
+            log.log(level, "run %s: training stage %s (%s)", plan.label, stage, plan.reasons[stage])
+
+
+def _evaluate(plan: RunPlan, stage: str, out: Path, samples: int = 0) -> dict:
+    """The end-of-stage evaluation of reloc.train of the stage's ``final.ckpt`` into ``out``; with ``samples`` > 1
+    Bayesian, seeded with ``seed`` as ``python -m reloc.evaluate`` seeds it. Returns ``{head: {condition: ...}}``."""
+    import lightning as L
+
+    from reloc.experiment.checkpoints import load_module
+    from reloc.scoring.scorer import evaluate_stage, pick_device
+
+    ckpt = plan.stage_dir(stage) / "final.ckpt"
+    module = load_module(ckpt, plan.cfg)
+    dm = instantiate(plan.cfg.data, _recursive_=False)
+    if samples:
+        L.seed_everything(int(plan.cfg.get("seed", 0)), verbose=False)  # the random crops
+    return evaluate_stage(module, dm, out, checkpoint=ckpt, samples=samples,
+                          device=pick_device(plan.cfg.trainer.get("accelerator", "auto")),
+                          precision=plan.cfg.trainer.get("precision"))
+
+
+def _evaluate_reused(plan: RunPlan, stage: str) -> dict:
+    """Evaluate a reused stage that has no test results (the end-of-stage evaluation of reloc.train)."""
+    d = plan.stage_dir(stage)
+    log.info("run %s: stage %s has no test results: evaluating %s", plan.label, stage, d / "final.ckpt")
+    heads = _evaluate(plan, stage, d / "eval-test")
+    result = json.loads((d / "metrics.json").read_text())
+    result["test"] = heads
+    write_json(d / "metrics.json", result)
+    return result
+
+
+def _bayesian_results(plan: RunPlan, stage: str, samples: int) -> tuple[dict, Path]:
+    """``({head: {condition: summary}}, metrics.json)`` of the stage's Bayesian evaluation with ``samples``
+    crops per frame: reused when its ``metrics.json`` is newer than ``final.ckpt`` and records the same
+    checkpoint and samples, computed otherwise (seeded with ``seed``, like ``python -m reloc.evaluate``)."""
+    from reloc.experiment.checkpoints import default_out_dir
+
+    ckpt = plan.stage_dir(stage) / "final.ckpt"
+    out = default_out_dir(ckpt, "test", samples)  # eval-test-bayes<N>/, where reloc.evaluate writes it
+    metrics_file = out / "metrics.json"
+    if metrics_file.is_file() and metrics_file.stat().st_mtime >= ckpt.stat().st_mtime:
+        old = json.loads(metrics_file.read_text())
+        if old.get("samples") == samples and old.get("checkpoint") == str(ckpt) and "heads" in old:
+            log.info("run %s: reusing the Bayesian evaluation %s", plan.label, out)
+            return old["heads"], metrics_file
+    log.info("run %s: Bayesian evaluation of stage %s, %d samples per frame -> %s", plan.label, stage, samples, out)
+    return _evaluate(plan, stage, out, samples), metrics_file
+
+
+def train_plan(plan: RunPlan) -> None:
+    """Train the stages of ``plan.train`` (each from the previous stage's ``final.ckpt`` in the run's folder)."""
+    if not plan.train:
+        return
+    t0 = time.perf_counter()
+    runner = Runner(plan.cfg)
+    for stage in plan.train:
+        runner.run_stage(stage, requested=True, init_from="auto")
+    log.info("run %s: trained %s in %.1fs -> %s", plan.label, ", ".join(plan.train), time.perf_counter() - t0,
+             plan.exp_dir)
+
+
+# ------------------------------------------------------------------------------ the results
+
+
+def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
+    d = plan.stage_dir(row.stage)
+    if row.bayesian:
+        test, metrics_file = _bayesian_results(plan, row.stage, row.bayesian)
+        predictions = metrics_file.parent / f"predictions-{row.head}.csv"
+    else:
+        metrics_file = d / "metrics.json"
+        metrics = json.loads(metrics_file.read_text())
+        predictions = d / "eval-test" / f"predictions-{row.head}.csv"
+        if "test" not in metrics or not predictions.is_file():
+            metrics = _evaluate_reused(plan, row.stage)
+        test = metrics["test"]
+    if row.head not in test:
+        raise ReproduceError(f"table={spec.name}, row {row.id}: {metrics_file} has no test results of head "
+                             f"{row.head!r} (it has {', '.join(test)})")
+    per = test[row.head]
+    results = {c: dict(per[c]) for c in spec.conditions if c in per}
+    missing = [c for c in spec.conditions if c not in per]
+    if not results:
+        raise ReproduceError(
+            f"table={spec.name}, row {row.id}: the test split of run {plan.label} has no frames of condition(s) "
+            f"{', '.join(spec.conditions)} ({metrics_file} has {', '.join(per)}); choose them with "
+            "table.conditions=[...]"
+        )
+    if missing:
+        log.warning("table %s, row %s: the test split of run %s has no %s frames (shown as —)",
+                    spec.name, row.id, plan.label, ", ".join(missing))
+    return {
+        "id": row.id,
+        "architecture": row.architecture,
+        "input": row.input,
+        "run": row.run,
+        "scene": plan.scene,
+        "stage": row.stage,
+        "head": row.head,
+        "bayesian_samples": row.bayesian,
+        "experiment_dir": str(plan.exp_dir),
+        "checkpoint": str(d / "final.ckpt"),
+        "metrics_file": str(metrics_file),
+        "predictions": str(predictions),
+        "config": str(d / "config.yaml"),
+        "overrides": list(plan.overrides),
+        "trained_now": row.stage in plan.train,
+        "results": results,
+    }
+
+
+def _mean_errors(entries: Sequence[Mapping]) -> dict[str, float]:
+    return {POSITION_KEY: float(np.mean([e[POSITION_KEY] for e in entries])),
+            ORIENTATION_KEY: float(np.mean([e[ORIENTATION_KEY] for e in entries]))}
+
+
+def _curves(records: Sequence[dict], spec: TableSpec, conditions: Sequence[str] | None) -> dict[str, dict]:
+    """``{legend: {"position_error_m", "orientation_error_deg"}}`` of every row, from its predictions CSV, for
+    the frames of ``conditions`` (``None`` or containing ``all``: every frame)."""
+    runs = {}
+    for rec in records:
+        p = load_predictions(rec["predictions"])
+        keep = np.ones(len(p["condition"]), dtype=bool)
+        if conditions is not None and "all" not in conditions:
+            keep = np.isin(p["condition"], list(conditions))
+        if not keep.any():
+            continue
+        name = f"{rec['architecture']} ({rec['input']})" + (f" · {scene_label(rec['scene'])}" if rec["scene"] else "")
+        if name in runs:  # two rows with the same labels keep a curve each
+            name += f" [{rec['id']}]"
+        runs[name] = {"position_error_m": p["position_error_m"][keep],
+                      "orientation_error_deg": p["orientation_error_deg"][keep]}
+    return runs
+
+
+def _relative(path: str, base: Path) -> str:
+    try:
+        return str(Path(path).relative_to(base))
+    except ValueError:
+        return path
+
+
+def _data_line(spec: TableSpec, plans: Sequence[RunPlan], cfg: DictConfig, records: Sequence[dict]) -> str:
+    """The sentence under the title: which data, which split, how many test frames."""
+    if spec.scenes:
+        where = f"Microsoft 7-Scenes (`sevenscenes_root={cfg.sevenscenes_root}`), the test split of each scene"
+        counts = [(scene_label(r["scene"]), next(iter(r["results"].values()))["n"])
+                  for r in records if r["id"] == spec.rows[0].id]
+    else:
+        data = plans[0].cfg.data
+        if data.source == "rendered" and data.get("root") is None:
+            where = f"the rendered benchmark (data.synth, seed {data.synth.seed}), test split"
+        else:
+            where = f"{data.source} data (`data.root={data.get('root')}`), test split"
+        n = records[0]["results"]
+        counts = [(condition_label(c), n[c]["n"]) for c in order_conditions(n)]
+    frames = ", ".join(f"{name} {count}" for name, count in counts)
+    return f"Median position / orientation error on {where}; test frames: {frames}."
+
+
+def render_markdown(spec: TableSpec, records: Sequence[dict], improvement: dict | None, data_line: str,
+                    user_overrides: Sequence[str], base: Path) -> str:
+    """``table.md``: title, data, the table in the paper's layout, the improvement table, the checkpoints."""
+    parts = [f"# {spec.title}", "", data_line,
+             f"Training overrides (every run): `{' '.join(user_overrides)}`." if user_overrides
+             else "Training settings: the defaults of `conf/train.yaml`.", ""]
+    if spec.scenes:
+        cond = spec.conditions[0]
+        cells: dict[str, dict] = {}
+        for rec in records:
+            if cond in rec["results"]:
+                cells.setdefault(rec["scene"], {})[f"{rec['architecture']} ({rec['input']})"] = rec["results"][cond]
+        cells = {s: cells.get(s, {}) for s in spec.scenes}
+        parts.append(scene_table(cells, [r.label for r in spec.rows]))
+    else:
+        rows = [{"architecture": rec["architecture"], "input": rec["input"], "condition": c, **e}
+                for rec in records for c, e in rec["results"].items()]
+        parts.append(paper_table(rows))
+    if improvement is not None:
+        b, m = spec.row(improvement["baseline"]), spec.row(improvement["model"])
+        caption = (f"**Improvement of {m.architecture} ({m.input}) over {b.architecture} ({b.input})** "
+                   "(100 × (baseline − model) / baseline; positive: smaller error)")
+        parts += [caption, "",
+                  improvement_table(improvement["baseline_errors"], improvement["model_errors"], b.architecture,
+                                    m.architecture)]
+    parts += ["Checkpoints:", ""]
+    for rec in records:
+        scene = f" · {scene_label(rec['scene'])}" if rec["scene"] else ""
+        state = "trained now" if rec["trained_now"] else "reused"
+        bayes = f", Bayesian: {rec['bayesian_samples']} samples per frame" if rec.get("bayesian_samples") else ""
+        parts.append(f"- {rec['architecture']} ({rec['input']}){scene}: run `{rec['run']}`, stage `{rec['stage']}`, "
+                     f"head `{rec['head']}`{bayes}: `{_relative(rec['checkpoint'], base)}` ({state})")
+    return "\n".join(parts) + "\n"
+
+
+def _improvement(spec: TableSpec, records: Sequence[dict]) -> dict | None:
+    if spec.improvement is None:
+        return None
+    bid, mid = spec.improvement
+    if spec.scenes:
+        cond = spec.conditions[0]
+        base = {scene_label(r["scene"]): r["results"][cond] for r in records if r["id"] == bid and cond in r["results"]}
+        model = {scene_label(r["scene"]): r["results"][cond] for r in records if r["id"] == mid and cond in r["results"]}
+        if len(base) == len(model) == len(spec.scenes):  # the mean over the scenes, as the table's last line
+            base_avg, model_avg = _mean_errors(list(base.values())), _mean_errors(list(model.values()))
+            base["Average"], model["Average"] = base_avg, model_avg
+    else:
+        base = next(r for r in records if r["id"] == bid)["results"]
+        model = next(r for r in records if r["id"] == mid)["results"]
+    percent = {c: improvement_percent(base[c], model[c], f"improvement, {c}") for c in base if c in model}
+    return {"baseline": bid, "model": mid, "percent": percent, "baseline_errors": base, "model_errors": model}
+
+
+def _write_figures(spec: TableSpec, records: Sequence[dict], out_dir: Path) -> list[str]:
+    written = []
+    title = spec.title
+    runs = _curves(records, spec, spec.conditions)
+    if runs:
+        cumulative_histogram(runs, out_dir / "cumulative.png", title=title)
+        written.append("cumulative.png")
+    present = order_conditions(c for r in records for c in r["results"])
+    if len(present) > 1 and not spec.scenes:
+        for c in present:
+            if c == "all":
+                continue
+            runs = _curves(records, spec, [c])
+            if runs:
+                cumulative_histogram(runs, out_dir / f"cumulative-{c}.png", title=f"{title}: {condition_label(c)}")
+                written.append(f"cumulative-{c}.png")
+    return written
+
+
+def reproduce(cfg: DictConfig, overrides: Sequence[str]) -> dict:
+    """Train (or reuse) the runs of ``cfg.table`` and write its table; returns the ``table.json`` payload.
+
+    ``cfg`` is the composed ``conf/reproduce.yaml``; ``overrides`` are the command line's overrides (the
+    training ones among them are applied to every run).
+    """
+    torch.set_float32_matmul_precision("high")  # as reloc.train does
+    spec, plans = plan_runs(cfg, overrides)
+    base = Path(str(cfg.paths.output_root)).expanduser().resolve()
+    out_dir = check_writable(base / "tables" / spec.name, "set paths.output_root=... to a writable folder")
+    check_plans(plans, retrain=bool(cfg.get("retrain", False)))
+    t0 = time.perf_counter()
+    for plan in plans:
+        train_plan(plan)
+    by_run = {(p.key, p.scene): p for p in plans}
+    scenes: list[str | None] = list(spec.scenes) if spec.scenes else [None]
+    records = [_row_record(spec, row, by_run[row.run, scene]) for scene in scenes for row in spec.rows]
+    improvement = _improvement(spec, records)
+    user = training_overrides(overrides)
+    md = render_markdown(spec, records, improvement, _data_line(spec, plans, cfg, records), user, base)
+    write_text(out_dir / "table.md", md)
+    figures = _write_figures(spec, records, out_dir)
+    payload = {
+        "table": spec.name,
+        "title": spec.title,
+        "conditions": spec.conditions,
+        "scenes": spec.scenes,
+        "training_overrides": user,
+        "rows": records,
+        "improvement": None if improvement is None else
+        {k: improvement[k] for k in ("baseline", "model", "percent")},
+        "files": ["table.md", "table.json", *figures],
+    }
+    if spec.scenes:
+        cond = spec.conditions[0]
+        payload["average"] = {}
+        for row in spec.rows:
+            entries = [r["results"][cond] for r in records if r["id"] == row.id and cond in r["results"]]
+            if len(entries) == len(spec.scenes):
+                payload["average"][row.id] = _mean_errors(entries)
+    write_json(out_dir / "table.json", payload)
+    trained = sum(len(p.train) for p in plans)
+    print(f"\n{md}\n{spec.name}: {trained} stage(s) trained in {time.perf_counter() - t0:.1f}s, "
+          f"{sum(len(p.stages) for p in plans) - trained} reused -> {out_dir}\n", flush=True)
+    return payload
