@@ -1,7 +1,7 @@
 """reloc.evaluate and the evaluation core on one tiny trained run (dual-stream, three stages; and a PoseNet).
 
 The numbers in the files are checked against independent numpy computations from the files themselves
-(and the dataset's own pose files), not against reloc.common.geometry / reloc.scoring.errors.
+(and the dataset's own pose files), not against reloc.common.geometry / reloc.common.errors.
 """
 
 import csv

@@ -9,6 +9,7 @@ import os
 import numpy as np
 import pytest
 
+from reloc.common.atomic import atomic_open
 from reloc.report import tables
 from reloc.report.tables import improvement_table, order_conditions, paper_table
 
@@ -251,12 +252,12 @@ def test_atomic_write_keeps_old_file_on_error(tmp_path):
     target = tmp_path / "x.txt"
     target.write_text("old")
     with pytest.raises(RuntimeError):
-        with figures.atomic_write(target, "w") as f:
+        with atomic_open(target, "w") as f:
             f.write("half")
             raise RuntimeError("boom")
     assert target.read_text() == "old"
     assert os.listdir(tmp_path) == ["x.txt"]
-    with figures.atomic_write(target, "w") as f:
+    with atomic_open(target, "w") as f:
         f.write("new")
     assert target.read_text() == "new" and os.listdir(tmp_path) == ["x.txt"]
 

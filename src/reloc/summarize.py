@@ -8,7 +8,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from reloc.experiment.sweep import ObjectiveError
+from reloc.experiment.objective import ObjectiveError
 from reloc.report.sweep_summary import SummaryError, summarize
 
 

@@ -12,7 +12,7 @@ from omegaconf import DictConfig
 from reloc.common.cli import errors_logged, task_overrides
 from reloc.common.paths import CONF_DIR
 from reloc.experiment.runner import EXPECTED_ERRORS, train_job
-from reloc.experiment.sweep import ObjectiveError
+from reloc.experiment.objective import ObjectiveError
 
 log = logging.getLogger("reloc.train")
 

@@ -8,6 +8,8 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
+from reloc.experiment.layout import EVAL_PREFIX, FINAL, ExperimentLayout, eval_folder_name, stage_dir_of
+from reloc.experiment.registry import ALL, DUAL_ORDER, FINAL_ORDER, PIPELINE, STAGE_NAMES
 from reloc.experiment.stages.base import to_container
 from reloc.experiment.stages.modules import STAGES
 
@@ -16,26 +18,24 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, not ours, or of another model/encoding."""
 
 
-#: the stage folders of an experiment folder whose ``final.ckpt`` a folder stands for, best first
-FINAL_ORDER = ("finetune_all", "finetune_fc", "separate", "single")
-
 
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint file from ``path``: the file itself; a stage folder's ``final.ckpt``; or, for an experiment
-    (run) folder, the ``final.ckpt`` of its last trained stage (:data:`FINAL_ORDER`, as ``reloc.evaluate``
-    picks it). Anything else raises :class:`CheckpointError` saying what was looked for."""
+    (run) folder, the ``final.ckpt`` of its last trained stage (:data:`reloc.experiment.registry.FINAL_ORDER`,
+    as ``reloc.evaluate`` picks it). Anything else raises :class:`CheckpointError` saying what was looked for."""
     path = Path(path).expanduser()
     if path.is_file():
         return path
     if not path.is_dir():
         raise CheckpointError(f"{path}: no such checkpoint file or run folder")
-    candidates = [path / "final.ckpt"] + [path / s / "final.ckpt" for s in FINAL_ORDER]
+    layout = ExperimentLayout(path)
+    candidates = [path / FINAL] + [layout.final(s) for s in FINAL_ORDER]
     for c in candidates:
         if c.is_file():
             return c
     raise CheckpointError(
-        f"{path}: a folder without a trained checkpoint (looked for final.ckpt in it and in its "
-        f"{', '.join(FINAL_ORDER)} stage folders); name the checkpoint file, e.g. {path / 'finetune_all' / 'final.ckpt'}"
+        f"{path}: a folder without a trained checkpoint (looked for {FINAL} in it and in its "
+        f"{', '.join(FINAL_ORDER)} stage folders); name the checkpoint file, e.g. {layout.final(FINAL_ORDER[0])}"
     )
 
 
@@ -111,8 +111,6 @@ def load_weights(module, path: str | Path, from_stages: tuple[str, ...]) -> dict
     return meta
 
 
-#: the stages whose final checkpoint is picked by default, most trained first
-DUAL_ORDER = ("finetune_all", "finetune_fc", "separate")
 #: keys that only evaluation has (left out of the training command it suggests)
 EVAL_ONLY_KEYS = ("ckpt_path", "split", "out_dir", "bayesian", "report", "hydra")
 _PRETRAINED_KEYS = ("pretrained", "color_pretrained", "depth_pretrained")
@@ -124,8 +122,8 @@ def requested_stage(cfg: DictConfig) -> str | None:
     if st is None:
         return None
     name = st if isinstance(st, str) else st.get("name")
-    if name not in (*STAGES, "all"):
-        raise ValueError(f"stage {name!r}: expected one of {', '.join((*STAGES, 'all'))}")
+    if name not in (*STAGE_NAMES, ALL):
+        raise ValueError(f"stage {name!r}: expected one of {', '.join((*STAGE_NAMES, ALL))}")
     return name
 
 
@@ -147,23 +145,23 @@ def find_checkpoint(cfg: DictConfig, overrides: list[str] | None = None) -> tupl
         if not path.is_file():
             raise FileNotFoundError(f"ckpt_path={path}: no such checkpoint file")
         return path.resolve(), False
-    exp_dir = Path(cfg.paths.exp_dir).expanduser().resolve()
+    layout = ExperimentLayout(Path(cfg.paths.exp_dir).expanduser().resolve())
     stage = requested_stage(cfg)
-    if stage == "all":
-        candidates: tuple[str, ...] = ("finetune_all",)
+    if stage == ALL:
+        candidates: tuple[str, ...] = (PIPELINE[-1],)
     elif stage:
         candidates = (stage,)
     else:
         candidates = DUAL_ORDER if cfg.model.name == "dual_stream" else ("single",)
     for s in candidates:
-        path = exp_dir / s / "final.ckpt"
+        path = layout.final(s)
         if path.is_file():
             return path, True
-    looked = ", ".join(str(exp_dir / s / "final.ckpt") for s in candidates)
+    looked = ", ".join(str(layout.final(s)) for s in candidates)
     raise FileNotFoundError(
         f"no trained checkpoint for experiment {cfg.name!r} (looked for {looked}). It is written by "
         f"`{train_command(cfg, overrides, stage)}` run from this folder ({Path.cwd()}); "
-        "or name a checkpoint with ckpt_path=/path/to/final.ckpt"
+        f"or name a checkpoint with ckpt_path=/path/to/{FINAL}"
     )
 
 
@@ -197,12 +195,7 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     return module
 
 
-def default_out_dir(ckpt: Path, split: str, samples: int, prefix: str = "eval") -> Path:
+def default_out_dir(ckpt: Path, split: str, samples: int, prefix: str = EVAL_PREFIX) -> Path:
     """``<checkpoint folder>/<prefix>-<split>[-bayes<N>][-<checkpoint name unless final>]`` (``reloc.predict``:
-    prefix ``predict``, the input folder's name for the split)."""
-    name = f"{prefix}-{split}"
-    if samples > 1:
-        name += f"-bayes{samples}"
-    if ckpt.stem != "final":
-        name += f"-{ckpt.stem}"
-    return ckpt.parent / name
+    prefix ``predict``, the input folder's name for the split; :func:`reloc.experiment.layout.eval_folder_name`)."""
+    return stage_dir_of(ckpt) / eval_folder_name(split, samples, Path(ckpt).stem, prefix)

@@ -61,6 +61,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.common.atomic import write_text
+from reloc.experiment.layout import BEST, FINAL, LAST, METRICS_CSV
 
 log = logging.getLogger(__name__)
 
@@ -207,8 +208,8 @@ class StageWandbLogger(WandbLogger):
                  checkpoints: Sequence[str | Path] = (), artifact_name: str | None = None,
                  stage: str | None = None, **kwargs: Any):
         if not isinstance(log_model, bool):
-            raise ValueError(f"logger.wandb.log_model={log_model!r}: expected true (upload each stage's final.ckpt "
-                             "and best.ckpt as a W&B artifact) or false")
+            raise ValueError(f"logger.wandb.log_model={log_model!r}: expected true (upload each stage's {FINAL} "
+                             f"and {BEST} as a W&B artifact) or false")
         if run_config is not None:
             kwargs["config"] = dict(run_config)
         super().__init__(*args, log_model=False, **kwargs)
@@ -353,7 +354,7 @@ class HistoryCSVLogger(CSVLogger):
         if getattr(self, "_history_read", False) or rank_zero_only.rank != 0:  # other DDP ranks write nothing
             return super().experiment
         self._history_read = True
-        path = Path(self.log_dir) / "metrics.csv"
+        path = Path(self.log_dir) / METRICS_CSV
         old = path.read_text(encoding="utf-8") if path.is_file() else None
         with warnings.catch_warnings():  # "previous log files will be deleted": not this history, it is put back
             warnings.filterwarnings("ignore", message="Experiment logs directory")
@@ -381,7 +382,7 @@ def build_loggers(cfg: DictConfig, stage: str, stage_dir: Path) -> list[Logger]:
     run_config = OmegaConf.to_container(cfg, resolve=True)
     wandb_config = {**run_config, **({"hydra": job} if job else {})}
     # the stage continues an interrupted run (reloc.train resumes from last.ckpt when final.ckpt is missing)
-    resume = (stage_dir / "last.ckpt").is_file() and not (stage_dir / "final.ckpt").is_file()
+    resume = (stage_dir / LAST).is_file() and not (stage_dir / FINAL).is_file()
     for key, lcfg in entries:
         lcfg = OmegaConf.to_container(lcfg, resolve=True)
         target = lcfg["_target_"]
@@ -408,7 +409,7 @@ def build_loggers(cfg: DictConfig, stage: str, stage_dir: Path) -> list[Logger]:
                 if mode is not None:
                     lcfg["mode"] = mode
                 extra.update(run_config=wandb_config, stage=stage, artifact_name=_artifact_name(str(cfg.name), stage),
-                             checkpoints=[stage_dir / "final.ckpt", stage_dir / "best.ckpt"])
+                             checkpoints=[stage_dir / FINAL, stage_dir / BEST])
             else:  # Lightning's own class: its offline flag (and its log_model rules)
                 if lcfg.get("offline") is None:
                     lcfg["offline"] = _wandb_mode(None, save_dir) == "offline"

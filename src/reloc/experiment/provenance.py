@@ -15,7 +15,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from reloc.experiment.stages.base import model_inputs
-from reloc.experiment.stages.modules import PIPELINE
+from reloc.experiment.registry import stage_chain
 
 log = logging.getLogger(__name__)
 
@@ -62,10 +62,6 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _chain(stage: str) -> tuple[str, ...]:
-    return PIPELINE[: PIPELINE.index(stage) + 1] if stage in PIPELINE else (stage,)
-
-
 def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
     """The flattened (``a.b.c`` keys) resolved config entries that determine the weights of ``stage``.
 
@@ -79,7 +75,7 @@ def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
     else:
         data = json.loads(json.dumps(cfg, default=str))
     flat = _flatten(data)
-    keep_stages = _chain(stage)
+    keep_stages = stage_chain(stage)
 
     def ignored(key: str) -> bool:
         if any(key == p or key.startswith(p + ".") for p in IGNORED_KEYS):

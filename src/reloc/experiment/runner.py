@@ -50,11 +50,22 @@ from reloc.experiment.provenance import config_differences, weight_config
 from reloc.scoring.scorer import evaluate_stage
 from reloc.experiment.loggers import build_loggers, finish_loggers
 from reloc.common.paths import CONF_DIR
-from reloc.experiment.stages.modules import PIPELINE, PREVIOUS, STAGES, FinetuneFCStage
+from reloc.experiment.layout import (
+    BEST_STEM,
+    FINAL,
+    LAST,
+    LAST_STEM,
+    METRICS_JSON,
+    STAGE_FILES,
+    ExperimentLayout,
+    stage_dir_of,
+)
+from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_NAMES, STAGE_TABLE
+from reloc.experiment.stages.modules import STAGES, FinetuneFCStage
 
 log = logging.getLogger("reloc.train")
 
-KNOWN_STAGES = (*STAGES, "all")
+KNOWN_STAGES = (*STAGE_NAMES, ALL)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -97,7 +108,7 @@ def use_channels_last(setting: Any, device: torch.device) -> bool:
 
 
 def default_stage(cfg: DictConfig) -> str:
-    return "all" if cfg.model.name == "dual_stream" else "single"
+    return ALL if cfg.model.name == "dual_stream" else "single"
 
 
 def requested_stage(cfg: DictConfig) -> str:
@@ -118,6 +129,7 @@ class Runner:
     def __init__(self, cfg: DictConfig):
         self.cfg = cfg
         self.exp_dir = Path(cfg.paths.exp_dir).expanduser().resolve()
+        self.layout = ExperimentLayout(self.exp_dir)
         check_writable(self.exp_dir, "set paths.output_root=... to a writable folder")
         self.dm = instantiate(cfg.data, _recursive_=False)
         self.results: dict[str, dict] = {}
@@ -128,7 +140,7 @@ class Runner:
             return None
         prev = PREVIOUS[name]
         if init_from in (None, "auto"):
-            path = self.exp_dir / prev / "final.ckpt"
+            path = self.layout.final(prev)
             if not path.is_file():
                 log.warning("stage %s starts from %s, which is missing: training stage %s first", name, path, prev)
                 self.run_stage(prev, requested=False)
@@ -137,7 +149,7 @@ class Runner:
         if not path.is_file():
             raise FileNotFoundError(
                 f"stage {name}: stage.init_from={path} does not exist. It is written by stage {prev}: "
-                f"`python -m reloc.train +stage={prev} name={self.cfg.name}` (then {self.exp_dir / prev / 'final.ckpt'}), "
+                f"`python -m reloc.train +stage={prev} name={self.cfg.name}` (then {self.layout.final(prev)}), "
                 "or leave stage.init_from=auto to train it first"
             )
         return path
@@ -182,10 +194,10 @@ class Runner:
         callbacks += [
             # after each validation (every val_every steps), when that step's rows of metrics.csv are written: a run
             # killed after it resumes with its history complete (keep_history)
-            ModelCheckpoint(dirpath=stage_dir, filename="last", save_on_train_epoch_end=False,
+            ModelCheckpoint(dirpath=stage_dir, filename=LAST_STEM, save_on_train_epoch_end=False,
                             save_top_k=1, enable_version_counter=False),
             # weights only: best.ckpt is for evaluation, last.ckpt (with optimiser state) for resuming
-            ModelCheckpoint(dirpath=stage_dir, filename="best", monitor="val/median_position_m", mode="min",
+            ModelCheckpoint(dirpath=stage_dir, filename=BEST_STEM, monitor="val/median_position_m", mode="min",
                             save_top_k=1, save_weights_only=True, enable_version_counter=False),
         ]
         return instantiate(
@@ -210,8 +222,8 @@ class Runner:
         ``reloc.reproduce`` uses) and stops naming the keys otherwise; ``force`` continues with the new values
         (listed in ``metrics.json``'s ``resumed.changed``); ``never`` starts the stage again.
         """
-        last = stage_dir / "last.ckpt"
-        if not last.is_file() or (stage_dir / "final.ckpt").is_file():
+        last = stage_dir / LAST
+        if not last.is_file() or (stage_dir / FINAL).is_file():
             return None, None
         mode = str(self.cfg.get("resume", "auto"))
         if mode not in ("auto", "force", "never"):
@@ -238,7 +250,7 @@ class Runner:
             raise ValueError(
                 f"stage {name}: {last} is an interrupted run of another configuration ({shown}). Run the same command "
                 "as before to resume it, add resume=force to continue it with these values (recorded in "
-                "metrics.json), or resume=never to train the stage again"
+                f"{METRICS_JSON}), or resume=never to train the stage again"
             )
         loops = (ck.get("loops") or {}).get("fit_loop") or {}
         # saved in on_train_batch_end: the epoch's batches "processed" include this step's, "completed" not yet
@@ -268,7 +280,7 @@ class Runner:
         def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
             trainer.save_checkpoint(self.path)
             if trainer.is_global_zero:  # final.ckpt holds all of last.ckpt's state (and is newer): no resume needs it
-                (self.path.parent / "last.ckpt").unlink(missing_ok=True)
+                (stage_dir_of(self.path) / LAST).unlink(missing_ok=True)
 
     @staticmethod
     def spawned(trainer: L.Trainer) -> bool:
@@ -330,11 +342,11 @@ class Runner:
 
     def run_stage(self, name: str, requested: bool = True, init_from: str | None = "auto") -> dict:
         cfg = self.cfg
-        stage_dir = self.exp_dir / name
-        final = stage_dir / "final.ckpt"
-        if not requested and final.is_file() and (stage_dir / "metrics.json").is_file():
+        stage_dir = self.layout.stage_dir(name)
+        final = self.layout.final(name)
+        if not requested and final.is_file() and self.layout.metrics_json(name).is_file():
             log.info("stage %s: reusing %s", name, final)
-            self.results[name] = json.loads((stage_dir / "metrics.json").read_text())
+            self.results[name] = json.loads(self.layout.metrics_json(name).read_text())
             return self.results[name]
         init = self.init_checkpoint(name, init_from)
         t0 = time.perf_counter()
@@ -355,11 +367,11 @@ class Runner:
         module.run_config = OmegaConf.to_container(cfg, resolve=True)  # recorded in every checkpoint (resume check)
         resume, resumed = self.resume_point(name, stage_dir, module)
         if resume is None:  # a fresh start: nothing of an earlier run of this stage stays
-            for old in ("last.ckpt", "best.ckpt", "final.ckpt", "metrics.json", "config.yaml", "metrics.csv"):
+            for old in STAGE_FILES:
                 (stage_dir / old).unlink(missing_ok=True)
-            shutil.rmtree(stage_dir / "eval-test", ignore_errors=True)  # the old weights' predictions
+            shutil.rmtree(self.layout.eval_dir(name, "test"), ignore_errors=True)  # the old weights' predictions
         else:
-            keep_history(stage_dir / "metrics.csv", resumed["step"])
+            keep_history(self.layout.metrics_csv(name), resumed["step"])
         trainer = self.build_trainer(name, stage_dir)
         self.check_ddp_launch(trainer)
         module.accelerate(channels_last=use_channels_last(cfg.get("channels_last", "auto"), trainer.strategy.root_device),
@@ -400,12 +412,12 @@ class Runner:
             if zero:
                 if cfg.evaluate_at_end:
                     # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
-                    result["test"] = evaluate_stage(module, self.dm, stage_dir / "eval-test", checkpoint=final,
-                                                    device=trainer.strategy.root_device,
+                    result["test"] = evaluate_stage(module, self.dm, self.layout.eval_dir(name, "test"),
+                                                    checkpoint=final, device=trainer.strategy.root_device,
                                                     precision=cfg.trainer.precision, loggers=eval_loggers, step=steps)
                 # the resolved config this stage was trained with (reloc.reproduce reuses a stage when it matches)
-                write_text(stage_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-                write_json(stage_dir / "metrics.json", result)
+                write_text(self.layout.config(name), OmegaConf.to_yaml(cfg, resolve=True))
+                write_json(self.layout.metrics_json(name), result)
                 # one dashboard run per stage: W&B run finished, TensorBoard closed
                 finish_loggers(trainer.loggers, result)
         self.results[name] = result
@@ -414,13 +426,13 @@ class Runner:
 
     def run(self) -> dict[str, dict]:
         name = requested_stage(self.cfg)
-        if name == "all":
+        if name == ALL:
             for s in PIPELINE:
                 self.run_stage(s, requested=True, init_from="auto")
         else:
             init_from = self.cfg.stage.get("init_from", "auto") if self.cfg.get("stage") is not None else "auto"
             self.run_stage(name, requested=True, init_from=init_from)
-        if name in ("all", "finetune_all") and self.cfg.get("baseline"):
+        if name in (ALL, PIPELINE[-1]) and self.cfg.get("baseline"):
             self.results["baseline"] = self.run_baseline(self.cfg.baseline)
         return self.results
 
@@ -439,7 +451,7 @@ class Runner:
             st = self.cfg.stages
             cfg.stages.single.max_steps = int(st.separate.max_steps + st.finetune_all.max_steps)
             cfg.stages.single.val_every = int(cfg.stages.single.max_steps)
-            cfg.paths.exp_dir = str(self.exp_dir / f"baseline-{model}")
+            cfg.paths.exp_dir = str(self.layout.baseline_dir(model))
             cfg.stage = {"name": "single"}
         return cfg
 
@@ -471,17 +483,18 @@ def keep_history(csv_path: Path, step: int) -> None:
     write_text(csv_path, buf.getvalue())
 
 
+#: the heads' names in :func:`results_table` (followed by the stage's label)
+_TABLE_HEADS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream"}
+
+
 def results_table(results: dict[str, dict]) -> str:
     """The per-condition test medians of the trained heads as a text table."""
     rows = []
-    if "separate" in results and "test" in results["separate"]:
-        rows += [("colour stream (stage 1)", results["separate"]["test"]["color"]),
-                 ("depth stream (stage 1)", results["separate"]["test"]["depth"])]
-    for s, label in (("finetune_fc", "dual-stream (stage 2)"), ("finetune_all", "dual-stream (stage 3)")):
-        if s in results and "test" in results[s]:
-            rows.append((label, results[s]["test"]["fused"]))
-    if "single" in results and "test" in results["single"]:
-        rows.append(("PoseNet", results["single"]["test"]["pose"]))
+    for info in STAGE_TABLE:  # each stage's headline heads, e.g. "dual-stream (stage 2)"; the PoseNet by its label
+        test = results.get(info.name, {}).get("test")
+        if test is not None:
+            rows += [(f"{_TABLE_HEADS[h]} ({info.label})" if h in _TABLE_HEADS else info.label, test[h])
+                     for h in info.headline_heads]
     if "baseline" in results and "test" in results["baseline"]:
         name = {"posenet_rgb": "PoseNet RGB"}.get(results["baseline"].get("baseline"), results["baseline"].get("baseline"))
         rows.append((f"{name}, same budget", results["baseline"]["test"]["pose"]))

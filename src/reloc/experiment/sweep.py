@@ -42,13 +42,11 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import logging
-import math
 import os
 import socket
 import time
 import traceback
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +57,16 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from reloc.common.atomic import write_json
+from reloc.experiment.layout import ExperimentLayout
+from reloc.experiment.objective import (  # noqa: F401  (re-exported: the sweep's vocabulary)
+    DEFAULT_OBJECTIVE,
+    STATUS_FILE,
+    Objective,
+    ObjectiveError,
+    final_stage,
+    read_status,
+    val_metric_names,
+)
 
 log = logging.getLogger(__name__)
 
@@ -78,15 +86,7 @@ __all__ = [
     "val_metric_names",
 ]
 
-#: the file every multirun job writes into its folder
-STATUS_FILE = "status.json"
-#: ``objective.metrics`` when a config has none: metres + 0.02 x degrees
-DEFAULT_OBJECTIVE: dict[str, float] = {"val/median_position_m": 1.0, "val/median_orientation_deg": 0.02}
 BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
-
-
-class ObjectiveError(ValueError):
-    """``objective.metrics`` is malformed, names a metric the run does not produce, or evaluates to NaN/Inf."""
 
 
 class SweepAborted(SystemExit):
@@ -95,123 +95,6 @@ class SweepAborted(SystemExit):
     A :class:`SystemExit` because Hydra turns an ``Exception`` raised by a callback into a warning and goes on;
     uncaught, Python prints the message and exits with status 1.
     """
-
-
-# ------------------------------------------------------------------------------- the objective
-
-
-def final_stage(requested: str) -> str:
-    """The stage whose metrics a run ends with: ``all`` ends with ``finetune_all``, any other stage is itself."""
-    return "finetune_all" if requested == "all" else requested
-
-
-def val_metric_names(stage: str) -> list[str]:
-    """The validation metrics a stage logs (what ``objective.metrics`` may name).
-
-    Every stage logs ``val/median_position_m`` and ``val/median_orientation_deg`` for its primary head
-    (stage one: the mean of its two streams) and ``val/<head>/median_*`` for its other heads
-    (:meth:`reloc.experiment.stages.base.PoseStage.on_validation_epoch_end`).
-    """
-    from reloc.experiment.stages.modules import STAGES
-
-    if stage not in STAGES:
-        raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
-    cls = STAGES[stage]
-    heads = tuple(getattr(cls, "report_heads", ("pose",)))
-    primary = cls.primary_head(None)  # a constant per stage class
-    names = ["val/median_position_m", "val/median_orientation_deg"]
-    for head in heads:
-        if head != primary:
-            names += [f"val/{head}/median_position_m", f"val/{head}/median_orientation_deg"]
-    return names
-
-
-@dataclass(frozen=True)
-class Objective:
-    """A weighted sum of validation metrics, lower is better (``objective.metrics: {name: weight}``)."""
-
-    weights: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_OBJECTIVE))
-
-    @classmethod
-    def from_mapping(cls, metrics: Any, where: str = "objective.metrics") -> Objective:
-        """Check ``{metric name: weight}`` (non-empty, names ``val/...``, finite numeric weights)."""
-        if isinstance(metrics, DictConfig):
-            metrics = OmegaConf.to_container(metrics, resolve=True)
-        if not isinstance(metrics, Mapping) or not metrics:
-            raise ObjectiveError(f"{where} must be a non-empty mapping of validation metric -> weight, e.g. "
-                                 f"{{val/median_position_m: 1.0, val/median_orientation_deg: 0.02}}; got {metrics!r}")
-        weights: dict[str, float] = {}
-        for name, w in metrics.items():
-            if not isinstance(name, str) or not name.startswith("val/"):
-                raise ObjectiveError(f"{where}: {name!r} is not a validation metric name (they start with 'val/', "
-                                     "e.g. val/median_position_m)")
-            if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w):
-                raise ObjectiveError(f"{where}.{name}: the weight must be a finite number, got {w!r}")
-            weights[name] = float(w)
-        if not any(weights.values()):
-            raise ObjectiveError(f"{where}: every weight is 0; give at least one metric a non-zero weight")
-        return cls(weights)
-
-    @classmethod
-    def from_config(cls, cfg: DictConfig | Mapping) -> Objective:
-        """The ``objective`` section of a training config (the default when it has none)."""
-        section = cfg.get("objective") if hasattr(cfg, "get") else None
-        if section is None:
-            return cls()
-        if not hasattr(section, "get") or section.get("metrics") is None:
-            raise ObjectiveError(f"objective must have a 'metrics' mapping of validation metric -> weight; got {section!r}")
-        return cls.from_mapping(section.get("metrics"))
-
-    @classmethod
-    def parse(cls, spec: str) -> Objective:
-        """``"val/median_position_m=1,val/median_orientation_deg=0.02"`` (the ``--objective`` of reloc.summarize)."""
-        weights: dict[str, Any] = {}
-        for part in (p.strip() for p in spec.split(",")):
-            if not part:
-                continue
-            name, eq, w = part.partition("=")
-            if not eq:
-                raise ObjectiveError(f"--objective: {part!r} is not METRIC=WEIGHT (e.g. val/median_position_m=1)")
-            try:
-                weights[name.strip()] = float(w)
-            except ValueError:
-                raise ObjectiveError(f"--objective: the weight of {name.strip()} must be a number, got {w.strip()!r}") from None
-        return cls.from_mapping(weights, where="--objective")
-
-    @property
-    def terms(self) -> dict[str, float]:
-        """The metrics with a non-zero weight (a weight of 0 turns a term off)."""
-        return {name: w for name, w in self.weights.items() if w != 0}
-
-    def describe(self) -> str:
-        """``1 x val/median_position_m + 0.02 x val/median_orientation_deg``."""
-        return " + ".join(f"{w:g} x {name}" for name, w in self.terms.items())
-
-    def check_stage(self, stage: str) -> None:
-        """Raise :class:`ObjectiveError` (before any training) if ``stage`` does not log every metric."""
-        known = val_metric_names(stage)
-        missing = [m for m in self.terms if m not in known]
-        if missing:
-            raise ObjectiveError(
-                f"objective.metrics names {', '.join(missing)}, which the final stage ({stage}) does not log; "
-                f"it logs: {', '.join(known)}"
-            )
-
-    def value(self, metrics: Mapping[str, Any], where: str = "the final stage") -> float:
-        """The weighted sum over ``metrics``; :class:`ObjectiveError` if one is missing or it is not finite."""
-        missing = [m for m in self.terms if m not in metrics]
-        if missing:
-            have = ", ".join(sorted(metrics)) or "none"
-            raise ObjectiveError(f"objective.metrics names {', '.join(missing)}, which {where} did not produce; "
-                                 f"it produced: {have}")
-        try:
-            total = sum(w * float(metrics[m]) for m, w in self.terms.items())
-        except (TypeError, ValueError) as e:
-            raise ObjectiveError(f"objective: a metric of {where} is not a number ({e})") from None
-        if not math.isfinite(total):
-            terms = ", ".join(f"{m}={metrics[m]}" for m in self.terms)
-            raise ObjectiveError(f"objective is {total} ({terms}) for {where}: the run diverged or validated on no frames")
-        return total
 
 
 # ---------------------------------------------------------------------------------- job status
@@ -234,15 +117,6 @@ def _now() -> str:
 def _error_line(exc: BaseException) -> str:
     message = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
-
-
-def read_status(folder: str | Path) -> dict | None:
-    """A job folder's ``status.json`` as a dict; ``None`` if it is missing or unreadable (a job that died)."""
-    try:
-        data = json.loads((Path(folder) / STATUS_FILE).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
 
 
 def global_rank() -> int:
@@ -303,7 +177,7 @@ class SweepJob:
         """Status ``ok``: the objective, its weights, the final stage and its validation metrics."""
         if not self.active:
             return
-        metrics_file = Path(exp_dir).expanduser().resolve() / stage / "metrics.json"
+        metrics_file = ExperimentLayout(Path(exp_dir).expanduser().resolve()).metrics_json(stage)
         try:
             val = json.loads(metrics_file.read_text(encoding="utf-8")).get("val", {})
         except (OSError, ValueError) as e:

@@ -34,6 +34,7 @@ import torch
 
 from reloc.common.geometry import normalize_pose
 from reloc.common.paths import cache_root
+from reloc.inference.networks import export_onnx, input_spec, pose_network, quiet
 
 log = logging.getLogger(__name__)
 
@@ -84,10 +85,9 @@ class TorchScriptBackend:
     name = "torchscript"
 
     def __init__(self, module, head: str, example: tuple[torch.Tensor, ...]):
-        from reloc.inference.deploy import _quiet, pose_network
 
         net = pose_network(module, head)
-        with torch.no_grad(), _quiet():
+        with torch.no_grad(), quiet():
             traced = torch.jit.trace(net, example, check_trace=False)
             self.net = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
 
@@ -105,7 +105,6 @@ class OnnxBackend:
 
     def __init__(self, module, head: str, example: tuple[torch.Tensor, ...], device: torch.device,
                  checkpoint: str | Path | None = None):
-        from reloc.inference.deploy import export_onnx, input_spec, pose_network
 
         ort = _onnxruntime()
         self.names = [s["name"] for s in input_spec(module)]

@@ -42,7 +42,7 @@ folded) agree with it within float32 rounding. ``samples > 1`` is :func:`reloc.i
 (dropout active when ``dropout``, that many random crops per frame, averaged; the random crops and
 dropout masks come from torch's global RNG, so ``torch.manual_seed`` makes them reproducible).
 
-Which head: the one ``predictions.csv`` of ``reloc.evaluate`` reports (:data:`reloc.scoring.scorer.PRIMARY_ORDER`):
+Which head: the one ``predictions.csv`` of ``reloc.evaluate`` reports (:data:`reloc.experiment.registry.PRIMARY_ORDER`):
 ``fused`` for the dual-stream stages two and three, ``pose`` for a PoseNet, and for a stage-one
 (``separate``) checkpoint, whose fusion layers are untrained, the colour stream. ``head="depth"``
 (or ``"color"``) picks a stream of a dual-stream checkpoint instead. Both streams always run:
@@ -65,11 +65,12 @@ import torch
 
 from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
 from reloc.inference.bayesian import predict as bayesian_predict
+from reloc.inference.networks import choose_head, example_inputs, module_heads, placeholder_K
 from reloc.experiment.checkpoints import resolve_checkpoint
 from reloc.data.cache import resize_frame
 from reloc.data.io import intrinsics_problem
 from reloc.data.encodings import valid_depth_mask
-from reloc.scoring.scorer import PRIMARY_ORDER, pick_device
+from reloc.scoring.scorer import pick_device
 from reloc.common.geometry import pose_to_matrix
 
 log = logging.getLogger(__name__)
@@ -113,11 +114,6 @@ class Prediction:
         return self.pose[..., 3:]
 
 
-def placeholder_K(h: int, w: int) -> torch.Tensor:
-    """A nominal ``(3, 3)`` float32 K for models that do not use intrinsics (f = w, centred)."""
-    return torch.tensor([[w, 0.0, (w - 1) / 2], [0.0, w, (h - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float32)
-
-
 def resize_inputs(
     color: torch.Tensor, depth: torch.Tensor | None, K: torch.Tensor | None, short_side: int | None
 ) -> dict[str, torch.Tensor]:
@@ -134,21 +130,6 @@ def resize_inputs(
         K = placeholder_K(H, W)
     c, d, k = resize_frame(color, depth, K, short_side)
     return {"color": c.contiguous(), "depth": d.contiguous(), "K": k}
-
-
-def module_heads(module) -> tuple[str, ...]:
-    """The heads a stage module reports (``color``/``depth``[/``fused``] for dual-stream stages, ``pose``)."""
-    return tuple(getattr(module, "report_heads", ("pose",)))
-
-
-def choose_head(module, head: str | None = None) -> str:
-    """``head`` checked against :func:`module_heads`; ``None``: the primary head of ``reloc.evaluate``."""
-    heads = module_heads(module)
-    if head is None:
-        return next(h for h in PRIMARY_ORDER if h in heads)
-    if head not in heads:
-        raise ValueError(f"head={head!r}: this {module.stage_name!r} checkpoint reports {', '.join(heads)}")
-    return head
 
 
 # ------------------------------------------------------------------------------ input checks
@@ -330,7 +311,6 @@ class Relocalizer:
         if self.samples <= 1:
             example: tuple = ()
             if self.backend_name != "eager":  # tracing and export need inputs of the right shapes
-                from reloc.inference.deploy import example_inputs
 
                 example = tuple(t.to(self.device) for t in example_inputs(self.module.cpu(), 2, seed=0))
                 self.module.to(self.device)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from reloc.data.encodings import encode_depth
-from reloc.report.figures import atomic_write
+from reloc.common.atomic import atomic_open
 
 __all__ = ["DEFAULT_INTRINSICS", "PANELS", "default_intrinsics", "encode_all", "make_figure", "main"]
 
@@ -105,7 +105,7 @@ def make_figure(
 
     out = Path(out)
     try:
-        with atomic_write(out, "wb", suffix=".png") as f:
+        with atomic_open(out, "wb") as f:
             fig.savefig(f, format="png")
     finally:
         plt.close(fig)

@@ -7,7 +7,7 @@
 * :func:`activation_bars` -- the Fig. 2 analysis: mean feature activations per feature set and condition.
 * :func:`load_predictions` -- the evaluation's ``predictions.csv`` as numpy arrays.
 
-Every file is written atomically (:func:`atomic_write`: a temporary file in the same folder, then
+Every file is written atomically (:func:`reloc.common.atomic.atomic_open`: a temporary file in the same folder, then
 ``os.replace``), so a reader never sees a half-written PNG.
 """
 
@@ -28,7 +28,6 @@ __all__ = [
     "PREDICTION_COLUMNS",
     "OPTIONAL_PREDICTION_COLUMNS",
     "activation_bars",
-    "atomic_write",
     "choose_up_axis",
     "cumulative_curve",
     "cumulative_histogram",
@@ -55,12 +54,8 @@ _TRAIN_COLOUR, _GT_COLOUR, _PRED_COLOUR = "tab:red", "tab:blue", "tab:green"
 # ----------------------------------------------------------------------------------- writing
 
 
-def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp"):
-    """Open a file that replaces ``path`` on a clean exit (see :func:`reloc.common.atomic.atomic_open`)."""
-    return atomic_open(path, mode)
 
-
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -69,12 +64,12 @@ def _pyplot():
     return plt
 
 
-def _save(fig, out: str | Path, dpi: int) -> Path:
+def save_figure(fig, out: str | Path, dpi: int) -> Path:
     """Write ``fig`` to ``out`` as PNG atomically and close it."""
-    plt = _pyplot()
+    plt = pyplot()
     out = Path(out)
     try:
-        with atomic_write(out, "wb", suffix=".png") as f:
+        with atomic_open(out, "wb") as f:
             fig.savefig(f, format="png", dpi=dpi)
     finally:
         plt.close(fig)
@@ -146,7 +141,7 @@ def cumulative_histogram(
     if clip_percentile is not None and not 0 < clip_percentile <= 100:
         raise ValueError(f"clip_percentile must be in (0, 100], got {clip_percentile}")
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
     styles = ["-", "--", "-.", ":"]
     for k, (ax, (_, xlabel, unit)) in enumerate(zip(axes, panels)):
@@ -171,7 +166,7 @@ def cumulative_histogram(
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    return _save(fig, out, dpi)
+    return save_figure(fig, out, dpi)
 
 
 # ----------------------------------------------------------------------------------- Fig. 4
@@ -256,7 +251,7 @@ def trajectory_plot(
     h, v = [i for i in range(3) if i != up]
     gt2, pred2 = gt[:, [h, v]], pred[:, [h, v]]
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 6.5))
     if train is not None:
         t = _broken(train[:, [h, v]], train_sequence)
@@ -279,7 +274,7 @@ def trajectory_plot(
     ax.legend(loc="best", fontsize=9, framealpha=0.85)
     ax.set_title(title if title else f"Top-down view ({_AXES[up]} axis dropped)", fontsize=11)
     fig.tight_layout()
-    return _save(fig, out, dpi)
+    return save_figure(fig, out, dpi)
 
 
 # ----------------------------------------------------------------------------------- Fig. 2
@@ -313,7 +308,7 @@ def activation_bars(
                 features.append(feat)
     conditions = order_conditions(stats)
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(6.0, 1.1 + 0.55 * len(features) * (len(conditions) + 0.8)), 4.5))
     width = 0.8 / len(conditions)
     xs = np.arange(len(features), dtype=np.float64)
@@ -335,7 +330,7 @@ def activation_bars(
     ax.legend(title="Condition", fontsize=9, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.set_title(title if title else "Mean feature activations", fontsize=11)
     fig.tight_layout()
-    return _save(fig, out, dpi)
+    return save_figure(fig, out, dpi)
 
 
 # ----------------------------------------------------------------------------------- predictions.csv

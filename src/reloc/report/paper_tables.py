@@ -81,7 +81,8 @@ from reloc.report.tables import (
     scene_table,
 )
 from reloc.experiment.provenance import IGNORED_KEYS, REPRODUCE_KEYS, config_differences, weight_config
-from reloc.experiment.stages.modules import PIPELINE
+from reloc.experiment.layout import CONFIG, FINAL, LAST, METRICS_JSON, ExperimentLayout
+from reloc.experiment.registry import PIPELINE, STAGE_HEADS, stage_chain
 from reloc.experiment.runner import Runner
 
 log = logging.getLogger("reloc.reproduce")
@@ -102,13 +103,6 @@ __all__ = [
     "weight_config",
 ]
 
-#: the heads each stage reports in metrics.json["test"]
-STAGE_HEADS = {
-    "separate": ("color", "depth"),
-    "finetune_fc": ("color", "depth", "fused"),
-    "finetune_all": ("color", "depth", "fused"),
-    "single": ("pose",),
-}
 ROW_KEYS = ("run", "stage", "head", "architecture", "input")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _MAX_LISTED = 12  # differing keys listed per stage in a message
@@ -307,8 +301,12 @@ class RunPlan:
     def exp_dir(self) -> Path:
         return Path(self.cfg.paths.exp_dir).expanduser().resolve()
 
+    @property
+    def layout(self) -> ExperimentLayout:
+        return ExperimentLayout(self.exp_dir)
+
     def stage_dir(self, stage: str) -> Path:
-        return self.exp_dir / stage
+        return self.layout.stage_dir(stage)
 
     @property
     def defaults(self) -> DictConfig:
@@ -378,7 +376,7 @@ def plan_runs(cfg: DictConfig, overrides: Sequence[str]) -> tuple[TableSpec, lis
                     )
             if model == "dual_stream":
                 deepest = max(PIPELINE.index(r.stage) for r in wanted)
-                stages = list(PIPELINE[: deepest + 1])
+                stages = list(stage_chain(PIPELINE[deepest]))
             else:
                 stages = ["single"]
             plans.append(RunPlan(key=key, scene=scene, overrides=ovr, cfg=run_cfg, stages=stages))
@@ -390,14 +388,14 @@ def plan_runs(cfg: DictConfig, overrides: Sequence[str]) -> tuple[TableSpec, lis
 
 def _stage_state(plan: RunPlan, stage: str, previous: str | None) -> tuple[str, str]:
     """``("train" | "reuse" | "differs", why)`` for one stage folder of ``plan``."""
-    d = plan.stage_dir(stage)
-    final, metrics, recorded = d / "final.ckpt", d / "metrics.json", d / "config.yaml"
+    d, layout = plan.stage_dir(stage), plan.layout
+    final, metrics, recorded = layout.final(stage), layout.metrics_json(stage), layout.config(stage)
     if not final.is_file() or not metrics.is_file():
-        if (d / "last.ckpt").is_file():
-            return "train", f"{d} holds an interrupted run (last.ckpt, no final.ckpt): resuming it"
-        return "train", f"{d} has no final.ckpt and metrics.json yet"
+        if layout.last(stage).is_file():
+            return "train", f"{d} holds an interrupted run ({LAST}, no {FINAL}): resuming it"
+        return "train", f"{d} has no {FINAL} and {METRICS_JSON} yet"
     if not recorded.is_file():
-        return "differs", f"{d} has no config.yaml (it was trained before stages recorded their config)"
+        return "differs", f"{d} has no {CONFIG} (it was trained before stages recorded their config)"
     try:
         trained = OmegaConf.to_container(OmegaConf.load(recorded), resolve=False)
     except (OSError, ValueError, yaml.YAMLError) as e:
@@ -409,7 +407,7 @@ def _stage_state(plan: RunPlan, stage: str, previous: str | None) -> tuple[str, 
         shown = "; ".join(diff[:_MAX_LISTED]) + (f"; and {len(diff) - _MAX_LISTED} more" if len(diff) > _MAX_LISTED else "")
         return "differs", f"{d} was trained with a different configuration ({shown})"
     if previous is not None:
-        prev = plan.stage_dir(previous) / "final.ckpt"
+        prev = plan.layout.final(previous)
         if prev.is_file() and prev.stat().st_mtime > final.stat().st_mtime:
             return "differs", f"{d} started from an older {previous} checkpoint ({prev} was trained again after it)"
     return "reuse", f"{d} matches (reused)"
@@ -429,7 +427,7 @@ def check_plans(plans: Sequence[RunPlan], retrain: bool) -> None:
                 continue
             state, why = _stage_state(plan, stage, previous)
             if state == "reuse":
-                log.info("run %s: stage %s reused (%s)", plan.label, stage, plan.stage_dir(stage) / "final.ckpt")
+                log.info("run %s: stage %s reused (%s)", plan.label, stage, plan.layout.final(stage))
                 continue
             if state == "differs":
                 plan.blocked[stage] = why
@@ -456,7 +454,7 @@ def _evaluate(plan: RunPlan, stage: str, out: Path, samples: int = 0) -> dict:
     from reloc.experiment.checkpoints import load_module
     from reloc.scoring.scorer import evaluate_stage, pick_device
 
-    ckpt = plan.stage_dir(stage) / "final.ckpt"
+    ckpt = plan.layout.final(stage)
     module = load_module(ckpt, plan.cfg)
     dm = instantiate(plan.cfg.data, _recursive_=False)
     if samples:
@@ -468,12 +466,12 @@ def _evaluate(plan: RunPlan, stage: str, out: Path, samples: int = 0) -> dict:
 
 def _evaluate_reused(plan: RunPlan, stage: str) -> dict:
     """Evaluate a reused stage that has no test results (the end-of-stage evaluation of reloc.train)."""
-    d = plan.stage_dir(stage)
-    log.info("run %s: stage %s has no test results: evaluating %s", plan.label, stage, d / "final.ckpt")
-    heads = _evaluate(plan, stage, d / "eval-test")
-    result = json.loads((d / "metrics.json").read_text())
+    layout = plan.layout
+    log.info("run %s: stage %s has no test results: evaluating %s", plan.label, stage, layout.final(stage))
+    heads = _evaluate(plan, stage, layout.eval_dir(stage, "test"))
+    result = json.loads(layout.metrics_json(stage).read_text())
     result["test"] = heads
-    write_json(d / "metrics.json", result)
+    write_json(layout.metrics_json(stage), result)
     return result
 
 
@@ -483,9 +481,9 @@ def _bayesian_results(plan: RunPlan, stage: str, samples: int) -> tuple[dict, Pa
     checkpoint and samples, computed otherwise (seeded with ``seed``, like ``python -m reloc.evaluate``)."""
     from reloc.experiment.checkpoints import default_out_dir
 
-    ckpt = plan.stage_dir(stage) / "final.ckpt"
+    ckpt = plan.layout.final(stage)
     out = default_out_dir(ckpt, "test", samples)  # eval-test-bayes<N>/, where reloc.evaluate writes it
-    metrics_file = out / "metrics.json"
+    metrics_file = out / METRICS_JSON
     if metrics_file.is_file() and metrics_file.stat().st_mtime >= ckpt.stat().st_mtime:
         old = json.loads(metrics_file.read_text())
         if old.get("samples") == samples and old.get("checkpoint") == str(ckpt) and "heads" in old:
@@ -511,14 +509,14 @@ def train_plan(plan: RunPlan) -> None:
 
 
 def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
-    d = plan.stage_dir(row.stage)
+    layout = plan.layout
     if row.bayesian:
         test, metrics_file = _bayesian_results(plan, row.stage, row.bayesian)
         predictions = metrics_file.parent / f"predictions-{row.head}.csv"
     else:
-        metrics_file = d / "metrics.json"
+        metrics_file = layout.metrics_json(row.stage)
         metrics = json.loads(metrics_file.read_text())
-        predictions = d / "eval-test" / f"predictions-{row.head}.csv"
+        predictions = layout.eval_dir(row.stage, "test") / f"predictions-{row.head}.csv"
         if "test" not in metrics or not predictions.is_file():
             metrics = _evaluate_reused(plan, row.stage)
         test = metrics["test"]
@@ -547,10 +545,10 @@ def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
         "head": row.head,
         "bayesian_samples": row.bayesian,
         "experiment_dir": str(plan.exp_dir),
-        "checkpoint": str(d / "final.ckpt"),
+        "checkpoint": str(layout.final(row.stage)),
         "metrics_file": str(metrics_file),
         "predictions": str(predictions),
-        "config": str(d / "config.yaml"),
+        "config": str(layout.config(row.stage)),
         "overrides": list(plan.overrides),
         "trained_now": row.stage in plan.train,
         "results": results,

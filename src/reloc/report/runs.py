@@ -51,10 +51,12 @@ from typing import Any
 import numpy as np
 
 from reloc.common.atomic import atomic_open
+from reloc.experiment.layout import EVAL_PREFIX, METRICS_JSON, eval_folder_name
+from reloc.experiment.registry import FINAL_ORDER, STAGE_NAMES
 from reloc.scoring.scorer import HEAD_LABELS, KEEP_FRACTIONS, table_rows
-from reloc.scoring.errors import THRESHOLDS
+from reloc.common.errors import THRESHOLDS
 from reloc.common.paths import CONF_DIR
-from reloc.report.figures import load_predictions
+from reloc.report.figures import load_predictions, pyplot, save_figure
 from reloc.report.tables import markdown_table, order_conditions
 
 log = logging.getLogger(__name__)
@@ -87,9 +89,7 @@ __all__ = [
 #: the environment variable the notebook reads its runs from (``os.pathsep``-separated paths or globs)
 RUNS_ENV = "RELOC_RUNS"
 #: what an evaluation folder holds (for error messages)
-EXPECTED = "metrics.json and predictions*.csv (an eval-* folder written by reloc.train or reloc.evaluate)"
-#: stage order of the listing (the pipeline's order; anything else after it)
-STAGE_ORDER = ("separate", "finetune_fc", "finetune_all", "single")
+EXPECTED = f"{METRICS_JSON} and predictions*.csv (an {EVAL_PREFIX}-* folder written by reloc.train or reloc.evaluate)"
 _SUMMARY_KEYS = ("median_position_m", "median_orientation_deg")
 _NEEDS_NBCLIENT = ("executing a notebook needs nbclient, nbformat and ipykernel: pip install 'reloc[dev]' "
                    "(or nbclient nbformat ipykernel)")
@@ -177,7 +177,8 @@ def _is_glob(s: str) -> bool:
 
 
 def _stage_rank(stage: str) -> int:
-    return STAGE_ORDER.index(stage) if stage in STAGE_ORDER else len(STAGE_ORDER)
+    """Listing order: the registry's stage order (the pipeline's, then the PoseNet's); anything else after it."""
+    return STAGE_NAMES.index(stage) if stage in STAGE_NAMES else len(STAGE_NAMES)
 
 
 def read_metrics(path: str | Path) -> dict[str, Any]:
@@ -193,16 +194,16 @@ def read_metrics(path: str | Path) -> dict[str, Any]:
         m = json.loads(text)
     except json.JSONDecodeError as e:
         raise RunsError(
-            f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}); expected the metrics.json "
+            f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}); expected the {METRICS_JSON} "
             "that reloc.scoring.scorer writes (a half-written or hand-edited file?)"
         ) from None
     if not isinstance(m, dict) or not isinstance(m.get("heads"), dict) or not m["heads"]:
         hint = ""
         if isinstance(m, dict) and "test" in m and "stage" in m:
-            hint = (" It is a training stage's metrics.json; that stage's evaluation folder is "
-                    f"{path.parent / 'eval-test'}.")
+            hint = (f" It is a training stage's {METRICS_JSON}; that stage's evaluation folder is "
+                    f"{path.parent / eval_folder_name('test')}.")
         raise RunsError(
-            f"{path}: not an evaluation's metrics.json: expected a JSON object with 'heads' "
+            f"{path}: not an evaluation's {METRICS_JSON}: expected a JSON object with 'heads' "
             "({head: {condition: {median_position_m, ...}}}) and 'primary_head', as reloc.scoring.scorer writes."
             f"{hint}"
         )
@@ -238,18 +239,19 @@ def _prediction_files(folder: Path, metrics: dict) -> dict[str, Path]:
 
 
 def _has_outputs(folder: Path) -> bool:
-    return (folder / "metrics.json").is_file() and any(folder.glob("predictions*.csv"))
+    return (folder / METRICS_JSON).is_file() and any(folder.glob("predictions*.csv"))
 
 
 def _record(folder: Path) -> EvaluationFolder:
-    metrics_path = folder / "metrics.json"
+    metrics_path = folder / METRICS_JSON
     m = read_metrics(metrics_path)
     preds = _prediction_files(folder, m)
     if not preds:
-        raise RunsError(f"{folder}: metrics.json but no predictions-<head>.csv for its heads ({', '.join(m['heads'])})")
+        raise RunsError(f"{folder}: {METRICS_JSON} but no predictions-<head>.csv for its heads "
+                        f"({', '.join(m['heads'])})")
     stage = str(m.get("stage") or folder.parent.name)
     run = str(m.get("name") or (folder.parent.parent.name if folder.parent.name == stage else folder.parent.name))
-    split = str(m.get("split") or (folder.name.split("-")[1] if folder.name.startswith("eval-") else "test"))
+    split = str(m.get("split") or (folder.name.split("-")[1] if folder.name.startswith(f"{EVAL_PREFIX}-") else "test"))
     return EvaluationFolder(
         folder=folder, label=f"{run}/{stage}/{folder.name}", run=run, stage=stage, split=split,
         samples=int(m.get("samples", 0)), heads=tuple(m["heads"]), primary_head=str(m["primary_head"]),
@@ -264,7 +266,7 @@ def _search(root: Path) -> list[Path]:
     found = []
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        if "metrics.json" in filenames and any(f.startswith("predictions") and f.endswith(".csv") for f in filenames):
+        if METRICS_JSON in filenames and any(f.startswith("predictions") and f.endswith(".csv") for f in filenames):
             found.append(Path(dirpath))
     return found
 
@@ -321,15 +323,15 @@ def find_evaluations(paths: str | Path | Iterable[str | Path]) -> list[Evaluatio
         for root in roots:
             root = root.resolve()
             if root.is_file():
-                if pattern is not None and (root.name != "metrics.json" or not _has_outputs(root.parent)):
+                if pattern is not None and (root.name != METRICS_JSON or not _has_outputs(root.parent)):
                     continue  # a pattern's other matches (checkpoints, a stage's metrics.json, ...)
-                if root.name != "metrics.json":
-                    raise RunsError(f"{root}: expected a folder or an evaluation's metrics.json, not a "
+                if root.name != METRICS_JSON:
+                    raise RunsError(f"{root}: expected a folder or an evaluation's {METRICS_JSON}, not a "
                                     f"{root.suffix or 'plain'} file")
                 root = root.parent
                 if not _has_outputs(root):
                     raise RunsError(
-                        f"{root}: has metrics.json but no predictions*.csv; an evaluation folder holds {EXPECTED}")
+                        f"{root}: has {METRICS_JSON} but no predictions*.csv; an evaluation folder holds {EXPECTED}")
             folders = _search(root)
             if not folders and pattern is None:
                 raise RunsError(
@@ -373,12 +375,12 @@ def load_evaluation(folder: str | Path | EvaluationFolder) -> Evaluation:
     for h in metrics["heads"]:
         csv_path = info.predictions.get(h)
         if csv_path is None:
-            raise RunsError(f"{info.folder}: metrics.json lists head {h!r} but there is no predictions-{h}.csv")
+            raise RunsError(f"{info.folder}: {METRICS_JSON} lists head {h!r} but there is no predictions-{h}.csv")
         cols = load_predictions(csv_path)
         n_rows, n_expected = len(cols["position_error_m"]), int(metrics["heads"][h]["all"]["n"])
         if n_rows != n_expected:
             raise RunsError(
-                f"{csv_path}: {n_rows} frames, but metrics.json (heads.{h}.all.n) says {n_expected}; the folder "
+                f"{csv_path}: {n_rows} frames, but {METRICS_JSON} (heads.{h}.all.n) says {n_expected}; the folder "
                 "mixes the outputs of two evaluations"
             )
         predictions[h] = cols
@@ -532,7 +534,7 @@ def pick_focus(evals: Sequence[EvaluationFolder | Evaluation], label: str | None
             raise RunsError(f"focus {label!r}: {'no' if not hits else 'several'} evaluation(s) match; known: {known}")
         return hits[0]
     pool = [e for e in evals if bayesian is None or _info(e).bayesian == bayesian] or list(evals)
-    trained = {"finetune_all": 3, "finetune_fc": 2, "separate": 1, "single": 0}
+    trained = {s: len(FINAL_ORDER) - 1 - i for i, s in enumerate(FINAL_ORDER)}  # finetune_all 3, ..., single 0
     return max(pool, key=lambda e: (trained.get(_info(e).stage, -1), -pool.index(e)))
 
 
@@ -563,11 +565,7 @@ def uncertainty_figure(ev: Evaluation, out: str | Path, head: str | None = None,
     h = head or ev.info.primary_head
     if "position_std_m" not in cols or "orientation_std_deg" not in cols:
         raise RunsError(f"{ev.info.folder}: head {h!r} has no uncertainty columns (not a Bayesian evaluation)")
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     unc = (ev.metrics.get("uncertainty") or {}).get(h) or {}
     panels = (("position", "position_std_m", "position_error_m", "m", "by_position_std", "median_position_m"),
               ("orientation", "orientation_std_deg", "orientation_error_deg", "°", "by_orientation_std",
@@ -591,7 +589,7 @@ def uncertainty_figure(ev: Evaluation, out: str | Path, head: str | None = None,
         points = [(r["keep"], r[by][med_key]) for r in unc.get("rejection") or []]
         if points:
             ax.plot([100 * k for k, _ in points], [v for _, v in points], "o", ms=6, mfc="none",
-                    label="metrics.json")
+                    label=METRICS_JSON)
         ax.invert_xaxis()
         ax.set_xlabel(f"Frames kept, least uncertain first (%) — rejected by {what} std")
         ax.set_ylabel(f"Median {what} error ({unit})")
@@ -599,13 +597,7 @@ def uncertainty_figure(ev: Evaluation, out: str | Path, head: str | None = None,
         ax.legend(fontsize=8)
     fig.suptitle(f"{ev.label} · {HEAD_LABELS.get(h, h)} · {ev.info.samples} samples per frame", fontsize=11)
     fig.tight_layout()
-    out = Path(out)
-    try:
-        with atomic_open(out, "wb") as f:
-            fig.savefig(f, format="png", dpi=dpi)
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi)
 
 
 def activation_conditions(ev: EvaluationFolder | Evaluation, conditions: Sequence[str] = ("normal", "night")

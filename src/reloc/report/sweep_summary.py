@@ -53,16 +53,16 @@ from typing import Any
 import yaml
 
 from reloc.common.atomic import write_text
-from reloc.experiment.sweep import STATUS_FILE, Objective, ObjectiveError, read_status
+from reloc.experiment.layout import METRICS_JSON
+from reloc.experiment.objective import STATUS_FILE, Objective, ObjectiveError, read_status
+from reloc.experiment.registry import HEADLINE_HEADS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Job", "Summary", "SummaryError", "find_jobs", "load_job", "main", "objective_figure", "summarize"]
+__all__ = ["Job", "Summary", "SummaryError", "find_jobs", "load_job", "objective_figure", "summarize"]
 
 STATUS_ORDER = {"ok": 0, "running": 1, "failed": 2}
 OPTUNA_RESULTS = "optimization_results.yaml"
-#: the heads shown in summary.md, in order of preference (summary.csv has every head)
-PRIMARY_HEADS = (("fused",), ("pose",), ("color", "depth"))
 
 
 class SummaryError(RuntimeError):
@@ -202,7 +202,7 @@ def _stage_metrics(data: Any, notes: list[str], name: str) -> dict[str, float]:
     out: dict[str, float] = {}
     if not isinstance(data, dict):
         if data is not None:
-            notes.append(f"{name} is not a training stage's metrics.json")
+            notes.append(f"{name} is not a training stage's {METRICS_JSON}")
         return out
     for k, v in (data.get("val") or {}).items() if isinstance(data.get("val"), dict) else ():
         if (f := _number(v)) is not None:
@@ -363,7 +363,7 @@ def _md_escape(text: str) -> str:
 
 def _primary_heads(jobs: Sequence[Job]) -> list[str]:
     heads = {k.split("/")[1] for j in jobs for k in j.metrics if k.startswith("test/")}
-    for choice in PRIMARY_HEADS:
+    for choice in HEADLINE_HEADS:  # the first present of fused, pose, color + depth (summary.csv has every head)
         if any(h in heads for h in choice):
             return [h for h in choice if h in heads]
     return sorted(heads)
@@ -459,9 +459,9 @@ def objective_figure(s: Summary, log_params: set[str] = frozenset()):
         return None
     import textwrap
 
-    from reloc.report.figures import _pyplot
+    from reloc.report.figures import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.ticker import FuncFormatter, NullFormatter
 
     params = s.swept or ["job"]
@@ -525,9 +525,9 @@ def _plot(s: Summary, out: Path, log_params: set[str]) -> Path | None:
     fig = objective_figure(s, log_params)
     if fig is None:
         return None
-    from reloc.report.figures import _save
+    from reloc.report.figures import save_figure
 
-    return _save(fig, out, dpi=110)
+    return save_figure(fig, out, dpi=110)
 
 
 def summarize(folder: str | Path, objective: Objective | str | None = None, out: str | Path | None = None) -> Summary:

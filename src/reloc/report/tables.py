@@ -26,6 +26,8 @@ import numbers
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+from reloc.common.atomic import write_text
+
 __all__ = [
     "CONDITION_LABELS",
     "CONDITION_ORDER",
@@ -260,12 +262,7 @@ def improvement_table(
 
 def write_table(text: str, out: str | Path) -> Path:
     """Write a table (or any text) to ``out`` atomically (UTF-8); returns ``out``."""
-    from reloc.report.figures import atomic_write
-
-    out = Path(out)
-    with atomic_write(out, "w") as f:
-        f.write(text)
-    return out
+    return write_text(out, text)
 
 
 # ----------------------------------------------------------------------------------- added for reloc.reproduce

@@ -26,7 +26,7 @@ Files written into an output folder (each atomically: a temporary file, then ``o
   activation of the colour and depth halves of the concatenated stream features and of the fused
   features after the fusion FC; ``fused`` only from stages that trained the fusion layers).
 - ``metrics.json``: ``heads`` = ``{head: {"all" | condition: summary}}`` with the summaries of
-  :func:`reloc.scoring.errors.summarize_by_condition` (``n``, median/mean position and orientation errors,
+  :func:`reloc.common.errors.summarize_by_condition` (``n``, median/mean position and orientation errors,
   fractions within (0.25 m, 5°), (0.5 m, 5°), (1 m, 10°)); ``primary_head``; with sampling
   ``uncertainty`` = ``{head: {"position": {"pearson", "spearman"}, "orientation": {...},
   "rejection": [{"keep", "n", "by_position_std": summary, "by_orientation_std": summary}, ...]}}``
@@ -59,9 +59,11 @@ import numpy as np
 import torch
 
 from reloc.common.atomic import atomic_path, write_text
+from reloc.experiment.layout import METRICS_JSON, eval_folder_name
+from reloc.experiment.registry import FUSION_TRAINED_STAGES, HEAD_ORDER, primary_of
 from reloc.inference.bayesian import aggregate, forward_samples, frame_chunks, slice_batch
 from reloc.common.geometry import normalize_pose, pose_errors
-from reloc.scoring.errors import error_summary, summarize_by_condition
+from reloc.common.errors import error_summary, summarize_by_condition
 
 log = logging.getLogger(__name__)
 
@@ -87,9 +89,7 @@ __all__ = [
     "KEEP_FRACTIONS",
 ]
 
-#: report order of the heads, and which one is primary (first present of PRIMARY_ORDER)
-HEAD_ORDER = ("color", "depth", "fused", "pose")
-PRIMARY_ORDER = ("fused", "pose", "color", "depth")
+#: the heads' names in tables and figures (their report order and the primary one: reloc.experiment.registry)
 HEAD_LABELS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream (fused)", "pose": "PoseNet"}
 #: fractions of the frames kept (the least uncertain) in the rejection analysis
 KEEP_FRACTIONS = (0.9, 0.75, 0.5)
@@ -100,8 +100,6 @@ ACTIVATION_COLUMNS = {
     "fused": "activation_fused",
 }
 POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-#: stages whose fusion layers are trained (their fused features mean something)
-FUSION_TRAINED_STAGES = ("finetune_fc", "finetune_all")
 
 
 class EvaluationError(ValueError):
@@ -136,7 +134,7 @@ class EvalResult:
 
     @property
     def primary(self) -> str:
-        return next(h for h in PRIMARY_ORDER if h in self.heads)
+        return primary_of(self.heads)
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -309,7 +307,7 @@ def run_model(
 
 
 def head_metrics(result: EvalResult) -> dict[str, dict[str, dict]]:
-    """``{head: {"all" | condition: summary}}`` (:func:`reloc.scoring.errors.summarize_by_condition`)."""
+    """``{head: {"all" | condition: summary}}`` (:func:`reloc.common.errors.summarize_by_condition`)."""
     return {
         h: summarize_by_condition(
             torch.from_numpy(r.position_error_m), torch.from_numpy(r.orientation_error_deg), result.conditions
@@ -587,7 +585,7 @@ def write_outputs(
         if errors:
             metrics["report_errors"] = errors
     metrics["files"] = files
-    write_text(out_dir / "metrics.json", _json_text(metrics))
+    write_text(out_dir / METRICS_JSON, _json_text(metrics))
     return metrics
 
 
@@ -629,7 +627,7 @@ def log_figures(loggers: Iterable, out_dir: Path, files: dict, step: int = 0, sp
     that show images (TensorBoard, W&B; :func:`reloc.experiment.loggers.log_images`). Returns ``{tag: path}``."""
     from reloc.experiment.loggers import log_images
 
-    images = {f"eval-{split}/{Path(name).stem}": Path(out_dir) / name
+    images = {f"{eval_folder_name(split)}/{Path(name).stem}": Path(out_dir) / name
               for name in files.values() if isinstance(name, str) and name.endswith(".png")}
     log_images(loggers, images, step)
     return images

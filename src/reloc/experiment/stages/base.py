@@ -24,12 +24,9 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from reloc.data.transforms import BatchPreprocessor
 from reloc.data.encodings import CHANNELS
 from reloc.common.geometry import normalize_pose, pose_errors
-from reloc.scoring.errors import error_summary
+from reloc.common.errors import error_summary
 
 log = logging.getLogger(__name__)
-
-#: the stream heads whose poses a dual-stream stage reports
-HEADS_DUAL = ("color", "depth", "fused")
 
 
 def to_container(cfg: Any) -> Any:

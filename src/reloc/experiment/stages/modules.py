@@ -20,7 +20,8 @@ from torch import nn
 
 from reloc.models.losses import build_loss
 from reloc.models import build_model
-from reloc.experiment.stages.base import HEADS_DUAL, PoseStage, stream_loss_config
+from reloc.experiment.registry import STAGE_INFO
+from reloc.experiment.stages.base import PoseStage, stream_loss_config
 
 log = logging.getLogger(__name__)
 
@@ -62,16 +63,12 @@ class _DualStage(PoseStage):
             heads["fused"] = out["pose"]
         return heads
 
-    report_heads: tuple[str, ...] = HEADS_DUAL
-
-    def primary_head(self) -> str:
-        return "fused"
-
 
 class SeparateStage(_DualStage):
-    stage_name = "separate"
+    stage_info = STAGE_INFO["separate"]
+    stage_name = stage_info.name
     loss_terms = ("color", "depth")
-    report_heads = ("color", "depth")
+    report_heads = stage_info.heads
 
     def __init__(self, *args, same_init: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
@@ -80,7 +77,7 @@ class SeparateStage(_DualStage):
             copy_matching(self.model.color_stream, self.model.depth_stream)
 
     def primary_head(self) -> str:
-        return "mean"
+        return SeparateStage.stage_info.primary_head
 
     def on_validation_epoch_end(self) -> None:
         super().on_validation_epoch_end()
@@ -92,8 +89,13 @@ class SeparateStage(_DualStage):
 
 
 class FinetuneFCStage(_DualStage):
-    stage_name = "finetune_fc"
+    stage_info = STAGE_INFO["finetune_fc"]
+    stage_name = stage_info.name
     loss_terms = ("fused",)
+    report_heads = stage_info.heads
+
+    def primary_head(self) -> str:
+        return FinetuneFCStage.stage_info.primary_head
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -140,8 +142,13 @@ class FinetuneAllStage(_DualStage):
     batch-norm layer in eval mode while training: its statistics stay those stage two ran with (the weights
     and biases of the layers still train)."""
 
-    stage_name = "finetune_all"
+    stage_info = STAGE_INFO["finetune_all"]
+    stage_name = stage_info.name
     loss_terms = ("fused",)
+    report_heads = stage_info.heads
+
+    def primary_head(self) -> str:
+        return FinetuneAllStage.stage_info.primary_head
 
     def __init__(self, *args, freeze_bn: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
@@ -161,7 +168,12 @@ class FinetuneAllStage(_DualStage):
 class SingleStage(PoseStage):
     """A single network trained on its own (PoseNet RGB, RGB+depth early fusion, depth only)."""
 
-    stage_name = "single"
+    stage_info = STAGE_INFO["single"]
+    stage_name = stage_info.name
+    report_heads = stage_info.heads
+
+    def primary_head(self) -> str:
+        return SingleStage.stage_info.primary_head
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -191,13 +203,7 @@ def copy_matching(src: nn.Module, dst: nn.Module) -> int:
     return len(same)
 
 
-#: the dual-stream stages in training order, and the stage each starts from
-PIPELINE = ("separate", "finetune_fc", "finetune_all")
-PREVIOUS = {"finetune_fc": "separate", "finetune_all": "finetune_fc"}
-
+#: the stage classes by name, in the order of :data:`reloc.experiment.registry.STAGE_NAMES`
 STAGES: dict[str, type[PoseStage]] = {
-    "separate": SeparateStage,
-    "finetune_fc": FinetuneFCStage,
-    "finetune_all": FinetuneAllStage,
-    "single": SingleStage,
+    cls.stage_name: cls for cls in (SeparateStage, FinetuneFCStage, FinetuneAllStage, SingleStage)
 }

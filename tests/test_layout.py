@@ -1,0 +1,123 @@
+"""The package's layout (docs/architecture.md): apps are thin and imported by nothing, there is no import cycle,
+and each library package imports only the packages before it, apart from the three exceptions the docs name."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+APPS = ("train", "evaluate", "predict", "export", "reproduce", "summarize")
+#: the library packages in their order (a package may import the ones before it)
+ORDER = ("common", "data", "models", "experiment", "scoring", "inference", "report")
+#: the imports against that order that docs/architecture.md names
+EXCEPTIONS = {
+    ("reloc.experiment.runner", "reloc.scoring.scorer"),
+    ("reloc.experiment.sweep", "reloc.report.sweep_summary"),
+    ("reloc.scoring.scorer", "reloc.inference.bayesian"),
+}
+
+
+def module_names() -> dict[str, Path]:
+    out = {}
+    for p in (SRC / "reloc").rglob("*.py"):
+        parts = p.relative_to(SRC).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        out[name] = p
+    return out
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Every import of every module (also those inside functions), as module names of the package. An import of a
+    module's own parent package is left out (it runs before the module anyway)."""
+    mods = module_names()
+    graph: dict[str, set[str]] = {m: set() for m in mods}
+    for m, p in mods.items():
+        pkg = m if p.name == "__init__.py" else m.rsplit(".", 1)[0]
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parts = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                    base = ".".join(parts) + (f".{base}" if base else "")
+                subs = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in mods]
+                targets = subs or [base]
+            else:
+                continue
+            graph[m].update(t for t in targets if t in mods and t != m and not m.startswith(t + "."))
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_cycle_finder_finds_a_planted_cycle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(graph) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle():
+    assert cycles(import_graph()) == []
+
+
+def test_no_library_module_imports_an_app():
+    apps = {f"reloc.{a}" for a in APPS}
+    bad = {m: sorted(ts & apps) for m, ts in import_graph().items() if m not in apps and ts & apps}
+    assert bad == {}
+
+
+@pytest.mark.parametrize("app", APPS)
+def test_apps_are_thin(app):
+    lines = (SRC / "reloc" / f"{app}.py").read_text(encoding="utf-8").splitlines()
+    assert len(lines) <= 40, f"reloc/{app}.py has {len(lines)} lines: its logic belongs in the library"
+
+
+def test_packages_import_only_those_before_them():
+    rank = {p: i for i, p in enumerate(ORDER)}
+    against = set()
+    for m, targets in import_graph().items():
+        parts = m.split(".")
+        if len(parts) < 3 or parts[1] not in rank:
+            continue
+        for t in targets:
+            tp = t.split(".")
+            if len(tp) >= 2 and tp[1] in rank and rank[tp[1]] > rank[parts[1]]:
+                against.add((m, t))
+    assert against == EXCEPTIONS
+    # only runner imports sweep inside experiment/, and nothing in the library imports runner but paper_tables
+    users = {m for m, ts in import_graph().items() if "reloc.experiment.runner" in ts}
+    assert users <= {"reloc.train", "reloc.report.paper_tables"}
