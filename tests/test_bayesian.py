@@ -1,4 +1,4 @@
-"""Bayesian sampling (reloc.inference.bayesian): Monte Carlo dropout over random crops, averaged with sign-aligned quaternions.
+"""Bayesian sampling (reloc.experiment.stages.sampling): Monte Carlo dropout over random crops, averaged with sign-aligned quaternions.
 
 Untrained tiny networks (no training needed) on random raw batches, and a stub network with known outputs.
 """
@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from conftest import compose_train
-from reloc.inference.bayesian import aggregate, predict
+from reloc.experiment.stages.sampling import aggregate, predict
 from reloc.scoring.scorer import run_model
 from reloc.common.geometry import normalize_pose
 from reloc.models import dropout_modules
@@ -125,7 +125,7 @@ class StubNet(nn.Module):
 
 
 class StubStage(nn.Module):
-    """The interface reloc.inference.bayesian uses: preprocess, net_inputs, model, head_poses."""
+    """The interface reloc.experiment.stages.sampling uses: preprocess, net_inputs, model, head_poses."""
 
     def __init__(self, poses, samples):
         super().__init__()
@@ -201,7 +201,7 @@ def test_bad_sample_counts(cfg):
 
 
 def test_run_model_sampling_matches_predict(cfg):
-    """The evaluation core's Bayesian path is reloc.inference.bayesian.predict (same seed, same numbers)."""
+    """The evaluation core's Bayesian path is reloc.experiment.stages.sampling.predict (same seed, same numbers)."""
     module = build(cfg, "finetune_all")
     batch = raw_batch(n=4, seed=5)
     torch.manual_seed(7)

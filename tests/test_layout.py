@@ -16,7 +16,7 @@ ORDER = ("common", "data", "models", "experiment", "scoring", "inference", "repo
 EXCEPTIONS = {
     ("reloc.experiment.runner", "reloc.scoring.scorer"),
     ("reloc.experiment.sweep", "reloc.report.sweep_summary"),
-    ("reloc.scoring.scorer", "reloc.inference.bayesian"),
+    ("reloc.scoring.scorer", "reloc.experiment.stages.sampling"),
 }
 
 

@@ -18,7 +18,7 @@ from PIL import Image
 
 from conftest import train_dual_and_posenet
 from fakedata import quat_to_matrix, seven_scenes_K, write_seven_scenes
-from reloc.inference.bayesian import forward_samples
+from reloc.experiment.stages.sampling import forward_samples
 from reloc.experiment.checkpoints import CheckpointError
 from reloc.scoring.run import evaluate
 from reloc.scoring.scorer import read_predictions

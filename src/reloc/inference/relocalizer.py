@@ -38,7 +38,7 @@ on the half-pixel grid), as the data module's cache does; then the stage module'
 frame, the centre crop, colour normalisation), then the network, run by a backend (:mod:`reloc.inference.backends`;
 ``backend=``): ``eager`` has the same arithmetic as :func:`reloc.scoring.scorer.run_model` (bit for bit), ``onnx``
 (ONNX Runtime, what ``auto`` picks on a CPU: about 3x faster there) and ``torchscript`` (frozen, batch norm
-folded) agree with it within float32 rounding. ``samples > 1`` is :func:`reloc.inference.bayesian.predict`
+folded) agree with it within float32 rounding. ``samples > 1`` is :func:`reloc.experiment.stages.sampling.predict`
 (dropout active when ``dropout``, that many random crops per frame, averaged; the random crops and
 dropout masks come from torch's global RNG, so ``torch.manual_seed`` makes them reproducible).
 
@@ -64,7 +64,7 @@ import numpy as np
 import torch
 
 from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
-from reloc.inference.bayesian import predict as bayesian_predict
+from reloc.experiment.stages.sampling import predict as bayesian_predict
 from reloc.inference.networks import choose_head, example_inputs, module_heads, placeholder_K
 from reloc.experiment.checkpoints import resolve_checkpoint
 from reloc.data.cache import resize_frame

@@ -12,7 +12,7 @@ A module is a stage LightningModule (``reloc.experiment.stages``). Its heads are
 one, else ``pose``, else ``color``.
 
 Predictions: the deterministic evaluation (``samples`` 0 or 1) is one centre crop per frame with
-dropout off; ``samples > 1`` is Bayesian sampling (:mod:`reloc.inference.bayesian`: that many random crops per
+dropout off; ``samples > 1`` is Bayesian sampling (:mod:`reloc.experiment.stages.sampling`: that many random crops per
 frame with dropout active, averaged, their spread the uncertainty). Predicted poses are normalised
 (unit quaternion, ``qw >= 0``) and the errors computed in float64 with :func:`reloc.common.geometry.pose_errors`.
 
@@ -50,19 +50,20 @@ import json
 import logging
 import math
 import os
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import lightning as L
 import numpy as np
 import torch
 
 from reloc.common.atomic import atomic_path, write_text
 from reloc.experiment.layout import METRICS_JSON, eval_folder_name
-from reloc.experiment.registry import FUSION_TRAINED_STAGES, HEAD_ORDER, primary_of
-from reloc.inference.bayesian import aggregate, forward_samples, frame_chunks, slice_batch
-from reloc.common.geometry import normalize_pose, pose_errors
+from reloc.experiment.registry import HEAD_ORDER, primary_of
+from reloc.common.geometry import pose_errors
 from reloc.common.errors import error_summary, summarize_by_condition
 
 log = logging.getLogger(__name__)
@@ -155,16 +156,6 @@ def pick_device(accelerator: Any = "auto") -> torch.device:
     return torch.device("cpu")
 
 
-def _autocast(precision: Any, device: torch.device):
-    """The autocast context of Lightning's mixed ``precision`` settings (none for full precision)."""
-    p = str(precision or "32-true")
-    if p in ("16-mixed", "16"):
-        return torch.autocast(device.type, dtype=torch.float16)
-    if p in ("bf16-mixed", "bf16"):
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
 def split_loader(dm, split: str):
     """The evaluation loader (frames in order, evaluation batch size) of ``split`` of a RelocDataModule."""
     if split == "test":
@@ -193,28 +184,42 @@ def check_ground_truth(poses: torch.Tensor | np.ndarray, paths: Sequence[str], w
         )
 
 
-def _dual_halves(model) -> int | None:
-    """Width of the colour half of a dual-stream model's ``concat`` (None for a PoseNet)."""
-    if not hasattr(model, "color_stream") or not hasattr(model, "concat_dim"):
-        return None
-    stream = model.color_stream
-    return int(stream.feat_dim if getattr(model, "fusion_point", "final") == "final" else stream.aux_fc_dim)
+class _Batches:
+    """An iterable of batches handed to ``trainer.predict`` as one dataloader (a list would be read as several)."""
+
+    def __init__(self, batches: Iterable[dict]):
+        self.batches = batches
+
+    def __iter__(self):
+        return iter(self.batches)
+
+    def __len__(self) -> int:
+        return len(self.batches)  # type: ignore[arg-type]
 
 
-def _row_activations(module, out: dict) -> dict[str, torch.Tensor]:
-    """Per-row mean activations of the colour/depth halves of ``concat`` and of ``fused_feat``."""
-    dc = _dual_halves(module.model)
-    if dc is None or "concat" not in out:
-        return {}
-    concat = out["concat"].detach().double()
-    acts = {"colour (concat)": concat[:, :dc].mean(dim=1), "depth (concat)": concat[:, dc:].mean(dim=1)}
-    if getattr(module, "stage_name", None) in FUSION_TRAINED_STAGES and "fused_feat" in out:
-        acts["fused"] = out["fused_feat"].detach().double().mean(dim=1)
-    return acts
+@contextlib.contextmanager
+def _quiet_trainer():
+    """Lightning's per-Trainer banners ("GPU available: ...") and its few-workers hint off the console."""
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda")]
+    levels = [lg.level for lg in loggers]
+    try:
+        for lg in loggers:
+            lg.setLevel(logging.WARNING)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
 
 
-def _to_device(batch: dict, device: torch.device) -> dict:
-    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+def predict_trainer(device: torch.device, precision: Any = None) -> L.Trainer:
+    """A Lightning ``Trainer`` that predicts on ``device`` with Lightning's ``precision`` (no logger, no files)."""
+    accelerator = {"cuda": "gpu", "mps": "mps"}.get(device.type, "cpu")
+    devices = [device.index or 0] if device.type == "cuda" else 1
+    with _quiet_trainer():
+        return L.Trainer(accelerator=accelerator, devices=devices, precision=precision or "32-true", logger=False,
+                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
 
 
 def run_model(
@@ -227,79 +232,56 @@ def run_model(
     max_rows: int | None = None,
     split: str = "",
 ) -> EvalResult:
-    """Predict every frame of ``loader`` (raw collated batches) with every head of ``module``.
+    """Predict every frame of ``loader`` (raw collated batches) with every head of ``module``: ``trainer.predict``
+    over the stage's :meth:`~reloc.experiment.stages.base.PoseStage.predict_step`.
 
     ``samples`` 0 or 1: deterministic (centre crop, dropout off); ``> 1``: Bayesian sampling with that
-    many random crops per frame, dropout active when ``dropout`` (see :mod:`reloc.inference.bayesian`).
+    many random crops per frame, dropout active when ``dropout`` (see :mod:`reloc.experiment.stages.sampling`).
     ``device``: where to run (default: where the module is); ``precision``: Lightning's precision
-    setting (``16-mixed`` / ``bf16-mixed`` autocast). ``max_rows`` bounds the rows of one sampling pass.
-    The module's device and train/eval mode are restored afterwards.
+    setting (``bf16-mixed`` autocast, ...). ``max_rows`` bounds the rows of one sampling pass.
+    The module's device, train/eval mode and trainer are restored afterwards.
     """
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
         raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
     bayes = samples > 1
-    n_samples = samples if bayes else 1
     old_device = next(module.parameters()).device
     device = torch.device(device) if device is not None else old_device
-    was_training = module.training
-    module.to(device)
-    paths: list[str] = []
-    sequences: list[str] = []
-    conditions: list[str] = []
-    gts: list[torch.Tensor] = []
-    heads: dict[str, list[list[torch.Tensor]]] = {}
-    acts: dict[str, list[torch.Tensor]] = {}
+    was_training, old_trainer, old_sampling = module.training, module._trainer, module.sampling
+    module.sampling = {"samples": samples, "dropout": dropout, "max_rows": max_rows}
     try:
-        module.eval()
-        for batch in loader:
-            n = int(batch["color"].shape[0])
-            bpaths = [str(p) for p in batch["path"]]
-            check_ground_truth(batch["pose"], bpaths, where=f"split {split!r}" if split else "")
-            batch = _to_device(batch, device)
-            chunks = frame_chunks(n, n_samples, max_rows) if bayes else [slice(0, n)]
-            for sl in chunks:
-                sub = batch if (sl.start == 0 and sl.stop == n) else slice_batch(batch, sl, n)
-                with _autocast(precision, device), torch.inference_mode():
-                    inputs, out = forward_samples(module, sub, n_samples, dropout=dropout and bayes)
-                    if bayes:
-                        per_head = aggregate(module, inputs, out, n_samples)
-                    else:
-                        per_head = {h: (normalize_pose(p.detach().double()),) for h, p in module.head_poses(out).items()}
-                    row_acts = _row_activations(module, out)
-                for h, vals in per_head.items():
-                    heads.setdefault(h, []).append([v.cpu() for v in vals])
-                for k, v in row_acts.items():
-                    acts.setdefault(k, []).append(v.reshape(-1, n_samples).mean(dim=1).cpu())
-            gts.append(batch["pose"].detach().double().cpu())
-            paths += bpaths
-            sequences += [str(s) for s in batch.get("sequence", [""] * n)]
-            conditions += [str(c) for c in batch.get("condition", ["normal"] * n)]
+        trainer = predict_trainer(device, precision)
+        with _quiet_trainer():
+            batches = trainer.predict(module, dataloaders=_Batches(loader)) or []
     finally:
+        module.sampling = old_sampling
         module.to(old_device)
         module.train(was_training)
-    if not paths:
+        module.trainer = old_trainer
+    for b in batches:
+        check_ground_truth(b["pose"], b["path"], where=f"split {split!r}" if split else "")
+    if not batches:
         raise EvaluationError(f"no frames to evaluate{f' in split {split!r}' if split else ''}")
-    gt = torch.cat(gts)
+    gt = torch.cat([b["pose"] for b in batches])
+    heads = batches[0]["heads"]
     results: dict[str, HeadResult] = {}
     for h in [h for h in HEAD_ORDER if h in heads] + [h for h in heads if h not in HEAD_ORDER]:
-        cols = list(zip(*heads[h]))
-        pose = torch.cat(cols[0])
-        pos, ori = pose_errors(pose, gt)
+        cols = [torch.cat([b["heads"][h][i] for b in batches]) for i in range(len(heads[h]))]
+        pos, ori = pose_errors(cols[0], gt)
         results[h] = HeadResult(
-            pose=pose.numpy(),
+            pose=cols[0].numpy(),
             position_error_m=pos.numpy(),
             orientation_error_deg=ori.numpy(),
-            position_std_m=torch.cat(cols[1]).numpy() if bayes else None,
-            orientation_std_deg=torch.cat(cols[2]).numpy() if bayes else None,
+            position_std_m=cols[1].numpy() if bayes else None,
+            orientation_std_deg=cols[2].numpy() if bayes else None,
         )
     return EvalResult(
-        paths=paths,
-        sequences=sequences,
-        conditions=conditions,
+        paths=[p for b in batches for p in b["path"]],
+        sequences=[s for b in batches for s in b["sequence"]],
+        conditions=[c for b in batches for c in b["condition"]],
         gt=gt.numpy(),
         heads=results,
         samples=samples if bayes else 0,
-        activations={k: torch.cat(v).numpy() for k, v in acts.items()},
+        activations={k: torch.cat([b["activations"][k] for b in batches]).numpy() for k in batches[0]["activations"]},
     )
 
 

@@ -25,6 +25,7 @@ from reloc.data.transforms import BatchPreprocessor
 from reloc.data.encodings import CHANNELS
 from reloc.common.geometry import normalize_pose, pose_errors
 from reloc.common.errors import error_summary
+from reloc.experiment.stages.sampling import predict_batch
 
 log = logging.getLogger(__name__)
 
@@ -178,8 +179,25 @@ class PoseStage(L.LightningModule):
     def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
         if not isinstance(batch, dict) or "color" not in batch:
             return batch  # e.g. precomputed features of stage two
+        if self._trainer is not None and self.trainer.predicting:
+            return batch  # predict_step crops the raw frames itself (one or several crops per frame)
         train = bool(self.trainer.training) if self._trainer is not None else self.training
         return self.preprocess(batch, train=train)
+
+    #: how :meth:`predict_step` samples (``trainer.predict``; set by :func:`reloc.scoring.scorer.run_model`):
+    #: crops per frame (0/1: the deterministic centre crop), dropout active when sampling, rows per network pass
+    sampling: dict[str, Any] = {"samples": 0, "dropout": True, "max_rows": None}
+
+    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
+        """Every head's pose for the frames of a raw batch (:func:`reloc.experiment.stages.sampling.predict_batch`,
+        the sampling path of evaluation and of the Relocalizer), with the batch's ground truth and labels."""
+        out = predict_batch(self, batch, **self.sampling)
+        n = int(batch["color"].shape[0])
+        out.update(pose=batch["pose"].detach().double().cpu() if "pose" in batch else None,
+                   path=[str(p) for p in batch.get("path", [""] * n)],
+                   sequence=[str(s) for s in batch.get("sequence", [""] * n)],
+                   condition=[str(c) for c in batch.get("condition", ["normal"] * n)])
+        return out
 
     def net_inputs(self, b: dict) -> tuple:
         """The model's positional inputs from a preprocessed batch."""

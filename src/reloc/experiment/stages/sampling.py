@@ -4,7 +4,7 @@ Kendall & Cipolla's Bayesian PoseNet, and the paper's Bayesian dual-stream CNN (
 dropout layers stay active at test time, every frame is cropped ``samples`` times at random (30 in
 the paper), the network's outputs are averaged, and their spread is the per-frame uncertainty::
 
-    from reloc.inference.bayesian import predict
+    from reloc.experiment.stages.sampling import predict
     heads = predict(module, batch, samples=30)   # module: a stage LightningModule, batch: raw, on its device
     pose, position_std_m, orientation_std_deg = heads["fused"]
 
@@ -33,9 +33,10 @@ from typing import Any
 import torch
 
 from reloc.common.geometry import mean_pose, normalize_pose
+from reloc.experiment.registry import FUSION_TRAINED_STAGES
 from reloc.models import dropout_active
 
-__all__ = ["predict", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
+__all__ = ["predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
 
 #: one head's Bayesian prediction: (mean pose (B, 7), position_std_m (B,), orientation_std_deg (B,))
 HeadPrediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -136,3 +137,54 @@ def predict(
         inputs, outputs = forward_samples(module, sub, samples, dropout)
         parts.append(aggregate(module, inputs, outputs, samples))
     return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]
+
+
+def _dual_halves(model) -> int | None:
+    """Width of the colour half of a dual-stream model's ``concat`` (None for a PoseNet)."""
+    if not hasattr(model, "color_stream") or not hasattr(model, "concat_dim"):
+        return None
+    stream = model.color_stream
+    return int(stream.feat_dim if getattr(model, "fusion_point", "final") == "final" else stream.aux_fc_dim)
+
+
+def row_activations(module, out: dict) -> dict[str, torch.Tensor]:
+    """Per-row mean activations of the colour/depth halves of ``concat`` and of ``fused_feat`` (dual-stream)."""
+    dc = _dual_halves(module.model)
+    if dc is None or "concat" not in out:
+        return {}
+    concat = out["concat"].detach().double()
+    acts = {"colour (concat)": concat[:, :dc].mean(dim=1), "depth (concat)": concat[:, dc:].mean(dim=1)}
+    if getattr(module, "stage_name", None) in FUSION_TRAINED_STAGES and "fused_feat" in out:
+        acts["fused"] = out["fused_feat"].detach().double().mean(dim=1)
+    return acts
+
+
+def predict_batch(module, batch: dict, samples: int = 0, dropout: bool = True,
+                  max_rows: int | None = None) -> dict[str, dict]:
+    """Every head of ``module`` for a raw batch, what :meth:`PoseStage.predict_step` returns.
+
+    ``samples`` 0 or 1: one centre crop, dropout off (the deterministic evaluation); ``> 1``: :func:`predict`'s
+    sampling (that many random crops per frame, dropout active when ``dropout``, at most ``max_rows`` rows per
+    pass). Returns ``{"heads": {head: (pose (B, 7) float64[, position_std_m, orientation_std_deg])},
+    "activations": {name: (B,)}}`` on the CPU.
+    """
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
+        raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
+    bayes = samples > 1
+    n_samples = samples if bayes else 1
+    n = int(batch["color"].shape[0])
+    heads: dict[str, list[list[torch.Tensor]]] = {}
+    acts: dict[str, list[torch.Tensor]] = {}
+    for sl in frame_chunks(n, n_samples, max_rows) if bayes else [slice(0, n)]:
+        sub = batch if (sl.start == 0 and sl.stop == n) else slice_batch(batch, sl, n)
+        inputs, out = forward_samples(module, sub, n_samples, dropout=dropout and bayes)
+        if bayes:
+            per_head = aggregate(module, inputs, out, n_samples)
+        else:
+            per_head = {h: (normalize_pose(p.detach().double()),) for h, p in module.head_poses(out).items()}
+        for h, vals in per_head.items():
+            heads.setdefault(h, []).append([v.cpu() for v in vals])
+        for k, v in row_activations(module, out).items():
+            acts.setdefault(k, []).append(v.reshape(-1, n_samples).mean(dim=1).cpu())
+    return {"heads": {h: tuple(torch.cat(col) for col in zip(*parts)) for h, parts in heads.items()},
+            "activations": {k: torch.cat(v) for k, v in acts.items()}}
