@@ -166,7 +166,9 @@ def find_checkpoint(cfg: DictConfig, overrides: list[str] | None = None) -> tupl
 
 
 def load_module(path: Path, cfg: DictConfig | None = None):
-    """Rebuild the stage module a reloc checkpoint holds and load its weights (``CheckpointError`` if it cannot)."""
+    """The stage module a reloc checkpoint holds, with its weights: Lightning's ``load_from_checkpoint`` of the
+    checkpoint's stage class, with the model rebuilt from the checkpoint's own ``reloc`` metadata
+    (``CheckpointError`` naming the file if it cannot)."""
     ckpt = read_checkpoint(path)
     meta = ckpt["reloc"]
     stage = meta.get("stage")
@@ -177,21 +179,23 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     # the weights come from the checkpoint: do not look for pretrained files (they may not be on this machine)
     pretrained = {k: model_cfg[k] for k in _PRETRAINED_KEYS if model_cfg.get(k)}
     model_cfg.update({k: None for k in pretrained})
-    loss = hp.get("loss") or (to_container(cfg.loss) if cfg is not None else {"kind": "euclidean"})
-    crop = hp.get("crop", cfg.crop if cfg is not None else 224)
+    init = {"model": model_cfg, "encoding": meta["encoding"], "short_side": meta.get("short_side", hp.get("short_side")),
+            "augment": None, "depth_augment": None}  # evaluation and prediction never augment
+    if not hp.get("loss"):  # written before the loss was recorded
+        init["loss"] = to_container(cfg.loss) if cfg is not None else {"kind": "euclidean"}
+    if "crop" not in hp:
+        init["crop"] = cfg.crop if cfg is not None else 224
+    del ckpt  # read once to check it; Lightning reads it again
     try:
-        module = STAGES[stage](model=model_cfg, encoding=meta["encoding"], loss=loss, crop=crop,
-                               short_side=meta.get("short_side", hp.get("short_side")))
+        module = STAGES[stage].load_from_checkpoint(path, map_location="cpu", strict=True, weights_only=False, **init)
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the model it describes ({e})") from e
     except (ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"{path}: cannot rebuild its {stage!r} model ({type(e).__name__}: {e})") from e
     module.hparams.model.update(pretrained)
     module.match_input_norm()  # colour normalised as in training (pretrained weights expect their own)
     if module.inputs != meta.get("inputs"):
         raise CheckpointError(f"{path}: records inputs {meta.get('inputs')}, but its model config gives {module.inputs}")
-    try:
-        module.load_state_dict(ckpt["state_dict"], strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not fit the model it describes ({e})") from e
     return module
 
 

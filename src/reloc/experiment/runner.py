@@ -37,12 +37,11 @@ import torch
 from hydra.utils import instantiate
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
-from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher, _SubprocessScriptLauncher
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import TensorDataset
 
-from reloc.common.atomic import atomic_path, check_writable, write_json, write_text
+from reloc.common.atomic import check_writable, write_json, write_text
 from reloc.experiment.checkpoints import CheckpointError, load_weights
 from reloc.experiment.config_check import check_added_keys, check_config
 from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume_loader
@@ -66,14 +65,6 @@ from reloc.experiment.stages.modules import STAGES, FinetuneFCStage
 log = logging.getLogger("reloc.train")
 
 KNOWN_STAGES = (*STAGE_NAMES, ALL)
-
-
-class AtomicCheckpointIO(TorchCheckpointIO):
-    """Lightning checkpoints written to a temporary file and renamed: a kill never leaves half a file."""
-
-    def save_checkpoint(self, checkpoint, path, storage_options=None):
-        with atomic_path(path) as tmp:
-            super().save_checkpoint(checkpoint, tmp, storage_options)
 
 
 class FeatureDataModule(L.LightningDataModule):
@@ -209,7 +200,6 @@ class Runner:
             default_root_dir=str(stage_dir),
             callbacks=callbacks,
             logger=build_loggers(cfg, name, stage_dir),
-            plugins=[AtomicCheckpointIO()],
         )
 
     # -- resuming a killed stage ------------------------------------------------------------------

@@ -111,8 +111,13 @@ class PoseStage(L.LightningModule):
         short_side: int | None = None,
         augment: Any = None,
         depth_augment: Any = None,
+        stage: str | None = None,
     ):
+        """``stage``: the stage name a checkpoint's hyper-parameters record (``load_from_checkpoint`` passes it
+        back); it must be this class's."""
         super().__init__()
+        if stage is not None and stage != self.stage_name:
+            raise ValueError(f"hyper-parameters of stage {stage!r} given to the {self.stage_name!r} stage module")
         model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
         augment, crop, depth_augment = to_container(augment), to_container(crop), to_container(depth_augment)
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
@@ -395,7 +400,7 @@ class PoseStage(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         """Resuming (``trainer.fit(ckpt_path=...)``): the random state of the step the checkpoint was saved at."""
         rng = (checkpoint.get("reloc") or {}).get("rng")
-        if rng:
+        if rng and self._trainer is not None:  # not when load_from_checkpoint rebuilds a module for evaluation
             set_rng_states(rng)
 
 
