@@ -53,9 +53,10 @@ def _rng(*key) -> np.random.Generator:
 
 
 def seven_scenes_K(size: tuple[int, int] = DEFAULT_SIZE) -> np.ndarray:
-    """The 7-Scenes depth K (f=585, c=(320, 240) at 640x480) scaled to ``size = (W, H)``."""
+    """The 7-Scenes depth K (f=585, c=(320, 240) at 640x480) scaled to ``size = (W, H)`` (pixel centres on the
+    half-pixel grid: ``c' = (c + 0.5)·s − 0.5``)."""
     sx, sy = size[0] / 640, size[1] / 480
-    return np.array([[585 * sx, 0, 320 * sx], [0, 585 * sy, 240 * sy], [0, 0, 1]], dtype=np.float64)
+    return np.array([[585 * sx, 0, 320.5 * sx - 0.5], [0, 585 * sy, 240.5 * sy - 0.5], [0, 0, 1]], dtype=np.float64)
 
 
 # ------------------------------------------------------------------------------- content

@@ -181,7 +181,7 @@ def test_tum_folder_timestamps_intrinsics_and_poses(run, tmp_path):
         raw[(raw == 0) | (raw == 65535)] = 0
         depths.append((raw / 5000).astype(np.float32))
     sx, sy = SIZE[0] / 640, SIZE[1] / 480
-    K = np.array([[FR1[0] * sx, 0, FR1[2] * sx], [0, FR1[1] * sy, FR1[3] * sy], [0, 0, 1]])
+    K = np.array([[FR1[0] * sx, 0, (FR1[2] + 0.5) * sx - 0.5], [0, FR1[1] * sy, (FR1[3] + 0.5) * sy - 0.5], [0, 0, 1]])
     api = Relocalizer.from_checkpoint(run.dual, device="cpu").predict(colors, np.stack(depths), K)
     for (_, v), p in zip(traj, api.pose):
         np.testing.assert_allclose(v, [*p[:3], *p[4:], p[3]], atol=1e-5, rtol=0)

@@ -109,14 +109,14 @@ def test_seven_scenes_splits_and_values(tmp_path, no_warnings):
     _assert_same_pose(test.frames[1].pose, matrix_to_pose(torch.from_numpy(T)).numpy())
     np.testing.assert_allclose(pose_to_matrix(torch.from_numpy(test.frames[1].pose)).numpy(), T, atol=1e-6)
 
-    # K: f=585, c=(320, 240) at 640x480 scaled to 64x48
-    np.testing.assert_allclose(s["K"].numpy(), [[58.5, 0, 32], [0, 58.5, 24], [0, 0, 1]], rtol=1e-6)
+    # K: f=585, c=(320, 240) at 640x480 scaled to 64x48 (c' = (c + 0.5)·0.1 − 0.5)
+    np.testing.assert_allclose(s["K"].numpy(), [[58.5, 0, 31.55], [0, 58.5, 23.55], [0, 0, 1]], rtol=1e-6)
 
 
 def test_seven_scenes_k_scaling_anisotropic(tmp_path):
     scene = write_seven_scenes(tmp_path, sequences={"seq-01": 1}, train=[1], test=None, size=(80, 30))
     K = SevenScenes(scene, "train").frames[0].K
-    np.testing.assert_allclose(K, [[585 * 80 / 640, 0, 40], [0, 585 * 30 / 480, 15], [0, 0, 1]])
+    np.testing.assert_allclose(K, [[585 * 80 / 640, 0, 320.5 / 8 - 0.5], [0, 585 * 30 / 480, 240.5 / 16 - 0.5], [0, 0, 1]])
     np.testing.assert_allclose(scale_intrinsics(K, (80, 30), (640, 480)), seven_scenes_K((640, 480)))
 
 
@@ -406,8 +406,8 @@ def test_tum_association_and_values(tmp_path):
     valid = (raw > 0) & (raw < 65535)
     np.testing.assert_allclose(s["depth"][0].numpy()[valid], raw[valid] / 5000.0, rtol=1e-6)
     assert (s["depth"][0].numpy()[~valid] == 0).all()
-    # freiburg1 (from the folder name), scaled from 640x480 to 64x48
-    np.testing.assert_allclose(s["K"].numpy(), [[51.73, 0, 31.86], [0, 51.65, 25.53], [0, 0, 1]], rtol=1e-5)
+    # freiburg1 (from the folder name: f 517.3 / 516.5, c 318.6 / 255.3), scaled from 640x480 to 64x48
+    np.testing.assert_allclose(s["K"].numpy(), [[51.73, 0, 31.41], [0, 51.65, 25.08], [0, 0, 1]], rtol=1e-5)
 
 
 def test_tum_one_to_one_depth(tmp_path):

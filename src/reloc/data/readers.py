@@ -12,7 +12,7 @@ counted in ``self.skipped``.
 Intrinsics: a ``K`` given explicitly (``intrinsics=`` as a 3x3 matrix) or read from a file is
 taken to be at the resolution of the stored images, as is. Built-in defaults (7-Scenes depth
 camera, TUM presets, the Cambridge default) are defined at a reference resolution and scaled to
-the stored image size with :func:`scale_intrinsics` (``fx·W/W0``, ``cx·W/W0``, same for y).
+the stored image size with :func:`scale_intrinsics` (``fx·W/W0``, ``(cx + ½)·W/W0 − ½``, same for y).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from reloc.data.transforms import scale_intrinsics as _scale_K
 
 from reloc.data.io import (
     DataError,
@@ -88,17 +89,10 @@ _CONDITION = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
 def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """Scale a 3x3 ``K`` defined for images of ``from_size = (W0, H0)`` to ``to_size = (W, H)``.
-
-    ``fx, cx`` are multiplied by ``W / W0`` and ``fy, cy`` by ``H / H0`` (the principal point is
-    scaled as a coordinate, as the datasets' nominal ``c = (W/2, H/2)`` values suggest).
-    """
-    K = np.array(K, dtype=np.float64)
-    sx = to_size[0] / from_size[0]
-    sy = to_size[1] / from_size[1]
-    K[0, :] *= sx
-    K[1, :] *= sy
-    return K
+    """A 3x3 ``K`` defined for images of ``from_size = (W0, H0)``, for images of ``to_size = (W, H)``: the one
+    convention of :func:`reloc.data.transforms.scale_intrinsics` (pixel centres on the half-pixel grid)."""
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    return _scale_K(torch.as_tensor(np.asarray(K, dtype=np.float64)), sx, sy).numpy()
 
 
 def _check_root(root: str | os.PathLike, what: str) -> Path:
