@@ -1,5 +1,5 @@
 """The package's layout (docs/architecture.md): apps are thin and imported by nothing, there is no import cycle,
-and each library package imports only the packages before it, apart from the three exceptions the docs name."""
+and each library package imports only the packages before it, apart from the two exceptions the docs name."""
 
 from __future__ import annotations
 
@@ -16,7 +16,6 @@ ORDER = ("common", "data", "models", "experiment", "scoring", "inference", "repo
 EXCEPTIONS = {
     ("reloc.experiment.runner", "reloc.scoring.scorer"),
     ("reloc.experiment.sweep", "reloc.report.sweep_summary"),
-    ("reloc.scoring.scorer", "reloc.experiment.stages.sampling"),
 }
 
 

@@ -21,7 +21,7 @@ from fakedata import quat_to_matrix, seven_scenes_K, write_seven_scenes
 from reloc.experiment.stages.sampling import forward_samples
 from reloc.experiment.checkpoints import CheckpointError
 from reloc.scoring.run import evaluate
-from reloc.scoring.scorer import read_predictions
+from reloc.scoring.predictions import load_predictions
 from reloc.common.paths import CONF_DIR
 from reloc.inference.relocalizer import Prediction, Relocalizer
 
@@ -64,7 +64,7 @@ def read_frames(paths):
 
 
 def csv_poses(path: Path):
-    cols = read_predictions(path)
+    cols = load_predictions(path)
     return cols["path"], np.stack([cols[f"pred_{k}"] for k in POSE], axis=1)
 
 

@@ -17,6 +17,7 @@ pytest.importorskip("matplotlib")
 from PIL import Image  # noqa: E402
 
 from reloc.report import figures  # noqa: E402
+from reloc.scoring import predictions  # noqa: E402
 
 
 def _row(arch, inp, cond, pos, ori, **extra):
@@ -280,11 +281,11 @@ def _prediction_row(i, cond):
 
 def test_load_predictions(tmp_path):
     path = tmp_path / "predictions.csv"
-    cols = [*figures.PREDICTION_COLUMNS, "position_std_m"]
+    cols = [*predictions.PREDICTION_COLUMNS, "position_std_m"]
     rows = [_prediction_row(0, "normal") + [0.05], _prediction_row(1, "night") + [""],
             _prediction_row(2, "night") + [0.2]]
     _write_predictions(path, cols, rows)
-    p = figures.load_predictions(path)
+    p = predictions.load_predictions(path)
     assert p["condition"].tolist() == ["normal", "night", "night"]
     assert p["path"][1] == "seq-01/frame-000001.color.png" and p["sequence"].dtype.kind == "U"
     assert p["position_error_m"].dtype == np.float64
@@ -304,21 +305,21 @@ def test_load_predictions(tmp_path):
 
 def test_load_predictions_errors(tmp_path):
     path = tmp_path / "predictions.csv"
-    cols = [c for c in figures.PREDICTION_COLUMNS if c != "pred_qz"]
+    cols = [c for c in predictions.PREDICTION_COLUMNS if c != "pred_qz"]
     _write_predictions(path, cols, [])
     with pytest.raises(ValueError, match=r"predictions\.csv: missing column\(s\) 'pred_qz'"):
-        figures.load_predictions(path)
+        predictions.load_predictions(path)
     path.write_text("")
     with pytest.raises(ValueError, match=r"predictions\.csv: empty file"):
-        figures.load_predictions(path)
+        predictions.load_predictions(path)
     bad = _prediction_row(0, "normal")
     bad[3] = "abc"
-    _write_predictions(path, figures.PREDICTION_COLUMNS, [_prediction_row(1, "normal"), bad])
+    _write_predictions(path, predictions.PREDICTION_COLUMNS, [_prediction_row(1, "normal"), bad])
     with pytest.raises(ValueError, match=r"predictions\.csv, line 3: column 'gt_x' has a non-numeric value 'abc'"):
-        figures.load_predictions(path)
-    _write_predictions(path, figures.PREDICTION_COLUMNS, [_prediction_row(1, "normal")[:-1]])
+        predictions.load_predictions(path)
+    _write_predictions(path, predictions.PREDICTION_COLUMNS, [_prediction_row(1, "normal")[:-1]])
     with pytest.raises(ValueError, match=r"line 2: 18 fields but 19 columns"):
-        figures.load_predictions(path)
-    _write_predictions(path, figures.PREDICTION_COLUMNS, [])
-    p = figures.load_predictions(path)
+        predictions.load_predictions(path)
+    _write_predictions(path, predictions.PREDICTION_COLUMNS, [])
+    p = predictions.load_predictions(path)
     assert p["gt_xyz"].shape == (0, 3) and p["position_error_m"].shape == (0,)

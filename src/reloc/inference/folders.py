@@ -46,7 +46,7 @@ name unless final>]``), each written atomically:
   pred_qz`` (unit quaternion, ``qw >= 0``), with ``bayesian.samples > 1`` also ``position_std_m,
   orientation_std_deg``, and for models with a depth input ``depth_valid_fraction, depth_fallback``
   (1 where less than ``min_valid_depth`` of the frame had a valid depth and the dual-stream network's
-  colour stream gave the pose, :class:`reloc.inference.relocalizer.Relocalizer`); :func:`reloc.scoring.scorer.read_predictions`
+  colour stream gave the pose, :class:`reloc.inference.relocalizer.Relocalizer`); :func:`reloc.scoring.predictions.load_predictions`
   reads it.
 - ``predict.json``: provenance (checkpoint, stage, head, inputs, short side, crop, samples, device,
   backend, input, frame count, files) and ``frames_per_second`` (reading, decoding and relocalizing,
@@ -103,7 +103,8 @@ from reloc.data.readers import (
     scale_intrinsics,
     scan_frame_files,
 )
-from reloc.scoring.scorer import POSE_FIELDS, pick_device
+from reloc.scoring.predictions import POSE_FIELDS
+from reloc.scoring.scorer import pick_device
 from reloc.common.geometry import pose_to_matrix
 from reloc.inference.relocalizer import Relocalizer, resize_inputs
 

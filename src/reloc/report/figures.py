@@ -1,11 +1,11 @@
-"""The paper's result figures as PNGs (matplotlib, Agg backend), and a reader for ``predictions.csv``.
+"""The paper's result figures as PNGs (matplotlib, Agg backend).
 
 * :func:`cumulative_histogram` -- Figs. 5 and 7: cumulative fraction of frames against position error (m)
   and orientation error (degrees), one curve per run.
 * :func:`trajectory_plot` -- Fig. 4: top-down view of the ground-truth test path (solid), the predicted
   positions (dots) and the training path (dashed).
 * :func:`activation_bars` -- the Fig. 2 analysis: mean feature activations per feature set and condition.
-* :func:`load_predictions` -- the evaluation's ``predictions.csv`` as numpy arrays.
+* :func:`reloc.scoring.predictions.load_predictions` reads the evaluation's ``predictions.csv`` they draw.
 
 Every file is written atomically (:func:`reloc.common.atomic.atomic_open`: a temporary file in the same folder, then
 ``os.replace``), so a reader never sees a half-written PNG.
@@ -13,7 +13,6 @@ Every file is written atomically (:func:`reloc.common.atomic.atomic_open`: a tem
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,26 +24,13 @@ from reloc.common.atomic import atomic_open
 from reloc.report.tables import condition_label, order_conditions
 
 __all__ = [
-    "PREDICTION_COLUMNS",
-    "OPTIONAL_PREDICTION_COLUMNS",
     "activation_bars",
     "choose_up_axis",
     "cumulative_curve",
     "cumulative_histogram",
-    "load_predictions",
     "trajectory_plot",
 ]
 
-#: the columns ``predictions.csv`` must have
-PREDICTION_COLUMNS = (
-    "path", "sequence", "condition",
-    "gt_x", "gt_y", "gt_z", "gt_qw", "gt_qx", "gt_qy", "gt_qz",
-    "pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz",
-    "position_error_m", "orientation_error_deg",
-)  # fmt: skip
-#: columns read as numbers when present (the Bayesian model's uncertainties)
-OPTIONAL_PREDICTION_COLUMNS = ("position_std_m", "orientation_std_deg")
-_TEXT_COLUMNS = ("path", "sequence", "condition")
 _AXES = "xyz"
 
 # Fig. 4's colours: training red (dashed), ground truth blue (solid), predictions green (dots)
@@ -333,68 +319,3 @@ def activation_bars(
     return save_figure(fig, out, dpi)
 
 
-# ----------------------------------------------------------------------------------- predictions.csv
-
-
-def load_predictions(csv_path: str | Path) -> dict[str, np.ndarray]:
-    """Read the evaluation's ``predictions.csv`` into arrays, one per column.
-
-    ``path``, ``sequence`` and ``condition`` are string arrays; every other column is float64 (an empty cell
-    is NaN), except an unknown column that is not numeric, which stays a string array. Convenience keys are
-    added: ``gt_xyz`` / ``pred_xyz`` (N, 3) and ``gt_quat`` / ``pred_quat`` (N, 4, w x y z). A missing
-    required column (:data:`PREDICTION_COLUMNS`), an unparsable number or a ragged row raise ValueError
-    naming the file (and the column / line).
-    """
-    csv_path = Path(csv_path)
-    with open(csv_path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise ValueError(f"{csv_path}: empty file, expected a header with columns {', '.join(PREDICTION_COLUMNS)}")
-        header = [h.strip() for h in header]
-        missing = [c for c in PREDICTION_COLUMNS if c not in header]
-        if missing:
-            raise ValueError(f"{csv_path}: missing column(s) {', '.join(repr(c) for c in missing)}")
-        dupes = sorted({h for h in header if header.count(h) > 1})
-        if dupes:
-            raise ValueError(f"{csv_path}: duplicate column(s) {', '.join(repr(c) for c in dupes)}")
-        cols: list[list[str]] = [[] for _ in header]
-        lines: list[int] = []  # the file line of each row, for error messages
-        for row in reader:
-            if not row:
-                continue  # a blank line
-            if len(row) != len(header):
-                raise ValueError(f"{csv_path}, line {reader.line_num}: {len(row)} fields but {len(header)} columns")
-            lines.append(reader.line_num)
-            for c, value in zip(cols, row):
-                c.append(value)
-
-    out: dict[str, np.ndarray] = {}
-    for name, values in zip(header, cols):
-        if name in _TEXT_COLUMNS:
-            out[name] = np.array(values, dtype=str)
-            continue
-        required = name in PREDICTION_COLUMNS or name in OPTIONAL_PREDICTION_COLUMNS
-        try:
-            out[name] = np.array([float(v) if v.strip() else np.nan for v in values], dtype=np.float64)
-        except ValueError:
-            if not required:
-                out[name] = np.array(values, dtype=str)
-                continue
-            bad = next(i for i, v in enumerate(values) if v.strip() and not _is_float(v))
-            raise ValueError(
-                f"{csv_path}, line {lines[bad]}: column {name!r} has a non-numeric value {values[bad]!r}"
-            ) from None
-    out["gt_xyz"] = np.stack([out["gt_x"], out["gt_y"], out["gt_z"]], axis=1).reshape(-1, 3)
-    out["pred_xyz"] = np.stack([out["pred_x"], out["pred_y"], out["pred_z"]], axis=1).reshape(-1, 3)
-    out["gt_quat"] = np.stack([out[f"gt_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
-    out["pred_quat"] = np.stack([out[f"pred_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
-    return out
-
-
-def _is_float(v: str) -> bool:
-    try:
-        float(v)
-    except ValueError:
-        return False
-    return True

@@ -68,7 +68,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.common.atomic import check_writable, write_json, write_text
 from reloc.common.paths import CONF_DIR
-from reloc.report.figures import cumulative_histogram, load_predictions
+from reloc.report.figures import cumulative_histogram
+from reloc.scoring.predictions import load_predictions
 from reloc.report.tables import (
     ORIENTATION_KEY,
     POSITION_KEY,

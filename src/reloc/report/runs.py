@@ -11,7 +11,7 @@ per call (``eval-test-bayes30/`` with ``bayesian.samples=30``)::
     [e.label for e in evals]            # ['default/separate/eval-test', ..., 'posenet/single/eval-test']
     ev = runs.load_evaluation(evals[-1])          # metrics.json + every head's predictions as numpy arrays
     ev.metrics["heads"]["fused"]["night"]["median_position_m"]
-    ev.predictions["fused"]["position_error_m"]   # (N,) float64, reloc.report.figures.load_predictions
+    ev.predictions["fused"]["position_error_m"]   # (N,) float64, reloc.scoring.predictions.load_predictions
     print(runs.summary_markdown(runs.summary_rows(evals)))   # run | stage | head | condition | medians | fractions
 
 Nothing is recomputed from the network: every number comes from the files (the rejection curve of
@@ -56,7 +56,8 @@ from reloc.experiment.registry import FINAL_ORDER, STAGE_NAMES
 from reloc.scoring.scorer import HEAD_LABELS, KEEP_FRACTIONS, table_rows
 from reloc.common.errors import THRESHOLDS
 from reloc.common.paths import CONF_DIR
-from reloc.report.figures import load_predictions, pyplot, save_figure
+from reloc.report.figures import pyplot, save_figure
+from reloc.scoring.predictions import load_predictions
 from reloc.report.tables import markdown_table, order_conditions
 
 log = logging.getLogger(__name__)
@@ -356,7 +357,7 @@ def find_evaluations(paths: str | Path | Iterable[str | Path]) -> list[Evaluatio
 
 
 def load_evaluation(folder: str | Path | EvaluationFolder) -> Evaluation:
-    """``metrics.json`` and every head's predictions (:func:`reloc.report.figures.load_predictions`) of a folder.
+    """``metrics.json`` and every head's predictions (:func:`reloc.scoring.predictions.load_predictions`) of a folder.
 
     ``folder`` is an :class:`EvaluationFolder` or a path to an evaluation folder. Each head's CSV must have
     one row per evaluated frame (``heads.<head>.all.n`` of ``metrics.json``).

@@ -61,6 +61,7 @@ import numpy as np
 import torch
 
 from reloc.common.atomic import atomic_path, write_text
+from reloc.scoring.predictions import ACTIVATION_COLUMNS, PREDICTION_COLUMNS
 from reloc.experiment.layout import METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import HEAD_ORDER, primary_of
 from reloc.common.geometry import pose_errors
@@ -83,7 +84,6 @@ __all__ = [
     "log_figures",
     "split_loader",
     "check_ground_truth",
-    "read_predictions",
     "format_summary",
     "pick_device",
     "HEAD_LABELS",
@@ -94,13 +94,6 @@ __all__ = [
 HEAD_LABELS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream (fused)", "pose": "PoseNet"}
 #: fractions of the frames kept (the least uncertain) in the rejection analysis
 KEEP_FRACTIONS = (0.9, 0.75, 0.5)
-#: activation statistics: key in metrics.json / activation_bars → CSV column
-ACTIVATION_COLUMNS = {
-    "colour (concat)": "activation_colour_concat",
-    "depth (concat)": "activation_depth_concat",
-    "fused": "activation_fused",
-}
-POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 
 
 class EvaluationError(ValueError):
@@ -397,8 +390,7 @@ def _fmt(v: float) -> str:
 
 
 def prediction_columns(result: EvalResult) -> list[str]:
-    cols = ["path", "sequence", "condition", *(f"gt_{f}" for f in POSE_FIELDS), *(f"pred_{f}" for f in POSE_FIELDS),
-            "position_error_m", "orientation_error_deg"]
+    cols = list(PREDICTION_COLUMNS)
     if result.samples > 1:
         cols += ["position_std_m", "orientation_std_deg"]
     cols += [ACTIVATION_COLUMNS[k] for k in ACTIVATION_COLUMNS if k in result.activations]
@@ -421,18 +413,6 @@ def predictions_csv(result: EvalResult, head: str) -> str:
         row += [_fmt(result.activations[k][i]) for k in act_keys]
         w.writerow(row)
     return buf.getvalue()
-
-
-def read_predictions(path: Path) -> dict[str, np.ndarray | list[str]]:
-    """Columns of a ``predictions*.csv``: text columns as lists, numeric ones as float64 arrays."""
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    header, body = rows[0], rows[1:]
-    out: dict[str, Any] = {}
-    for j, name in enumerate(header):
-        col = [r[j] for r in body]
-        out[name] = col if name in ("path", "sequence", "condition") else np.array([float(v) for v in col])
-    return out
 
 
 def _json_text(obj: Any) -> str:
