@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import lightning
 import numpy as np
 import pytest
 import torch
@@ -46,7 +47,8 @@ def make_checkpoint(path: Path, stage: str, model: str, encoding: str = "mnd", b
         for name, p in module.named_parameters():
             if name.endswith(("xyz.weight", "wpqr.weight")):
                 p.mul_(20.0)  # N(0, 0.01) at initialisation: poses would hardly depend on the input
-    ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}
+    ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": lightning.__version__}  # as Lightning's own checkpoints
     module.on_save_checkpoint(ckpt)  # the "reloc" metadata training writes
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(ckpt, path)

@@ -185,6 +185,9 @@ def load_module(path: Path, cfg: DictConfig | None = None):
         init["loss"] = to_container(cfg.loss) if cfg is not None else {"kind": "euclidean"}
     if "crop" not in hp:
         init["crop"] = cfg.crop if cfg is not None else 224
+    if "pytorch-lightning_version" not in ckpt:
+        raise CheckpointError(f"{path}: has reloc metadata but is not a Lightning checkpoint (no "
+                              "'pytorch-lightning_version'); it was not written by reloc.train")
     del ckpt  # read once to check it; Lightning reads it again
     try:
         module = STAGES[stage].load_from_checkpoint(path, map_location="cpu", strict=True, weights_only=False, **init)
