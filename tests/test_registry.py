@@ -76,7 +76,7 @@ def test_stage_classes_match_the_registry():
         info = STAGE_INFO[name]
         assert cls.stage_name == info.name == name
         assert tuple(cls.report_heads) == info.heads
-        assert cls.primary_head(None) == info.primary_head  # a constant per class (reloc.experiment.objective)
+        assert cls.primary_head(cls.__new__(cls)) == info.primary_head  # a constant per class
         assert cls.stage_info is info
 
 

@@ -25,6 +25,7 @@ from reloc.data.transforms import BatchPreprocessor
 from reloc.data.encodings import CHANNELS
 from reloc.common.geometry import normalize_pose, pose_errors
 from reloc.common.errors import error_summary
+from reloc.experiment.registry import STAGE_INFO, StageInfo
 from reloc.experiment.stages.sampling import predict_batch
 
 log = logging.getLogger(__name__)
@@ -97,6 +98,16 @@ class PoseStage(L.LightningModule):
     """
 
     stage_name = "base"
+    #: the stage's row of :data:`reloc.experiment.registry.STAGE_INFO` (``class X(PoseStage, stage="name")``), which
+    #: gives ``stage_name`` and ``report_heads``
+    stage_info: StageInfo | None = None
+    report_heads: tuple[str, ...] = ("pose",)
+
+    def __init_subclass__(cls, stage: str | None = None, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if stage is not None:
+            cls.stage_info = STAGE_INFO[stage]
+            cls.stage_name, cls.report_heads = stage, cls.stage_info.heads
 
     def __init__(
         self,
@@ -262,8 +273,9 @@ class PoseStage(L.LightningModule):
     # -- validation -------------------------------------------------------------------------
     # (test-split evaluation, per condition, is reloc.scoring.scorer's, shared with `python -m reloc.evaluate`)
     def primary_head(self) -> str:
-        """The head whose errors are logged as ``val/median_*`` (the others as ``val/<head>/median_*``)."""
-        return "pose"
+        """The head whose errors are logged as ``val/median_*`` (the others as ``val/<head>/median_*``): the
+        registry's (stage one: ``mean``, the mean of its two streams)."""
+        return self.stage_info.primary_head if self.stage_info is not None else "pose"
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         out = self.model(*self.net_inputs(batch))

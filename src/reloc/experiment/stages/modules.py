@@ -20,7 +20,6 @@ from torch import nn
 
 from reloc.models.losses import build_loss
 from reloc.models import build_model
-from reloc.experiment.registry import STAGE_INFO
 from reloc.experiment.stages.base import PoseStage, stream_loss_config
 
 log = logging.getLogger(__name__)
@@ -64,20 +63,14 @@ class _DualStage(PoseStage):
         return heads
 
 
-class SeparateStage(_DualStage):
-    stage_info = STAGE_INFO["separate"]
-    stage_name = stage_info.name
+class SeparateStage(_DualStage, stage="separate"):
     loss_terms = ("color", "depth")
-    report_heads = stage_info.heads
 
     def __init__(self, *args, same_init: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
         self.model.fusion.requires_grad_(False)  # not part of stage one
         if same_init:
             copy_matching(self.model.color_stream, self.model.depth_stream)
-
-    def primary_head(self) -> str:
-        return SeparateStage.stage_info.primary_head
 
     def on_validation_epoch_end(self) -> None:
         super().on_validation_epoch_end()
@@ -88,14 +81,8 @@ class SeparateStage(_DualStage):
                 self.log(f"val/{key}", (s["color"][key] + s["depth"][key]) / 2, sync_dist=False)
 
 
-class FinetuneFCStage(_DualStage):
-    stage_info = STAGE_INFO["finetune_fc"]
-    stage_name = stage_info.name
+class FinetuneFCStage(_DualStage, stage="finetune_fc"):
     loss_terms = ("fused",)
-    report_heads = stage_info.heads
-
-    def primary_head(self) -> str:
-        return FinetuneFCStage.stage_info.primary_head
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -137,18 +124,12 @@ class FinetuneFCStage(_DualStage):
         return torch.cat(feats), torch.cat(poses)
 
 
-class FinetuneAllStage(_DualStage):
+class FinetuneAllStage(_DualStage, stage="finetune_all"):
     """Stage three: everything trains. ``freeze_bn`` (``stages.finetune_all.freeze_bn``, default off) keeps every
     batch-norm layer in eval mode while training: its statistics stay those stage two ran with (the weights
     and biases of the layers still train)."""
 
-    stage_info = STAGE_INFO["finetune_all"]
-    stage_name = stage_info.name
     loss_terms = ("fused",)
-    report_heads = stage_info.heads
-
-    def primary_head(self) -> str:
-        return FinetuneAllStage.stage_info.primary_head
 
     def __init__(self, *args, freeze_bn: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
@@ -165,15 +146,9 @@ class FinetuneAllStage(_DualStage):
         return self
 
 
-class SingleStage(PoseStage):
+class SingleStage(PoseStage, stage="single"):
     """A single network trained on its own (PoseNet RGB, RGB+depth early fusion, depth only)."""
 
-    stage_info = STAGE_INFO["single"]
-    stage_name = stage_info.name
-    report_heads = stage_info.heads
-
-    def primary_head(self) -> str:
-        return SingleStage.stage_info.primary_head
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
