@@ -646,23 +646,12 @@ def evaluate_module(
     return write_outputs(result, out_dir, info, report=report, train_xyz=train_xyz, title=title)
 
 
-def evaluate_stage(
-    module,
-    dm,
-    out_dir: Path,
-    checkpoint: str | Path | None = None,
-    device: torch.device | str | None = None,
-    precision: Any = None,
-    loggers: Iterable = (),
-    step: int = 0,
-    split: str = "test",
-    report: bool | None = None,
-    samples: int = 0,
-) -> dict[str, dict[str, dict]]:
-    """The end-of-stage evaluation of ``reloc.train`` (:func:`evaluate_module`): write ``out_dir``'s
-    predictions and metrics, log the medians, and return ``{head: {"all" | condition: summary}}``.
+def evaluate_stage(module, dm, out_dir: Path, loggers: Iterable = (), step: int = 0, split: str = "test",
+                   report: bool | None = None, **kwargs: Any) -> dict[str, dict[str, dict]]:
+    """The end-of-stage evaluation of ``reloc.train``: :func:`evaluate_module` (``kwargs``: its ``checkpoint``,
+    ``device``, ``precision``, ``samples``, ...) writes ``out_dir``'s predictions and metrics; the medians are
+    logged to ``loggers`` at ``step``; returns ``{head: {"all" | condition: summary}}``.
 
-    ``samples`` > 1: Bayesian sampling, as ``python -m reloc.evaluate bayesian.samples=...``.
     ``report``: also write ``table.md`` and the figures (as ``python -m reloc.evaluate`` does) and log the
     figures as images (:func:`log_figures`); ``None`` (default): when one of ``loggers`` shows images
     (``logger=tensorboard|wandb|many``).
@@ -672,8 +661,7 @@ def evaluate_stage(
     loggers = list(loggers or ())
     if report is None:
         report = bool(image_loggers(loggers))
-    metrics = evaluate_module(module, dm, out_dir, checkpoint=checkpoint, device=device, precision=precision,
-                              split=split, report=report, samples=samples)
+    metrics = evaluate_module(module, dm, out_dir, split=split, report=report, **kwargs)
     if report:
         try:
             log_figures(loggers, out_dir, metrics["files"], step, split)
