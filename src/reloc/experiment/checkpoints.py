@@ -44,7 +44,7 @@ def read_checkpoint(path: str | Path) -> dict:
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)  # tensors read when used
     except Exception as e:  # truncated or not a torch file
         raise CheckpointError(
             f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e}); the file is damaged or truncated "
@@ -188,7 +188,7 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     if "pytorch-lightning_version" not in ckpt:
         raise CheckpointError(f"{path}: has reloc metadata but is not a Lightning checkpoint (no "
                               "'pytorch-lightning_version'); it was not written by reloc.train")
-    del ckpt  # read once to check it; Lightning reads it again
+    del ckpt  # memory-mapped: only its metadata was read; Lightning loads the weights
     try:
         module = STAGES[stage].load_from_checkpoint(path, map_location="cpu", strict=True, weights_only=False, **init)
     except RuntimeError as e:

@@ -130,13 +130,17 @@ def predict(
     Returns ``{head: (pose (B, 7) float64 with qw >= 0, position_std_m (B,), orientation_std_deg (B,))}``.
     """
     samples = _check_samples(samples)
-    n = batch["color"].shape[0]
-    parts: list[dict[str, HeadPrediction]] = []
+    parts = [aggregate(module, inputs, outputs, samples)
+             for inputs, outputs in _passes(module, batch, samples, dropout, max_rows)]
+    return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]
+
+
+def _passes(module, batch: dict, samples: int, dropout: bool, max_rows: int | None) -> Iterator[tuple[dict, dict]]:
+    """:func:`forward_samples` over the frames of a raw batch, at most ``max_rows`` rows a pass."""
+    n = int(batch["color"].shape[0])
     for sl in frame_chunks(n, samples, max_rows):
         sub = batch if (sl.start == 0 and sl.stop == n) else slice_batch(batch, sl, n)
-        inputs, outputs = forward_samples(module, sub, samples, dropout)
-        parts.append(aggregate(module, inputs, outputs, samples))
-    return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]
+        yield forward_samples(module, sub, samples, dropout)
 
 
 def _dual_halves(model) -> int | None:
@@ -172,12 +176,9 @@ def predict_batch(module, batch: dict, samples: int = 0, dropout: bool = True,
         raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
     bayes = samples > 1
     n_samples = samples if bayes else 1
-    n = int(batch["color"].shape[0])
     heads: dict[str, list[list[torch.Tensor]]] = {}
     acts: dict[str, list[torch.Tensor]] = {}
-    for sl in frame_chunks(n, n_samples, max_rows) if bayes else [slice(0, n)]:
-        sub = batch if (sl.start == 0 and sl.stop == n) else slice_batch(batch, sl, n)
-        inputs, out = forward_samples(module, sub, n_samples, dropout=dropout and bayes)
+    for inputs, out in _passes(module, batch, n_samples, dropout and bayes, max_rows if bayes else None):
         if bayes:
             per_head = aggregate(module, inputs, out, n_samples)
         else:
