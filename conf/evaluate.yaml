@@ -3,19 +3,14 @@
 # find that run's experiment folder and checkpoint.
 defaults:
   - train
-  - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
   - _self_
+  - evaluate_options   # its options, typed: reloc.common.options.EvaluateOptions  (last: a typed root refuses new keys)
+  - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
 
-ckpt_path: null     # a checkpoint to evaluate; null: ${paths.exp_dir}/<stage>/final.ckpt of this run
+# ckpt_path=..., and the other options of reloc.common.options.EvaluateOptions (types, defaults and what each
+# does; python -m reloc.evaluate --cfg job lists them with their values)
 stage: null         # +stage=separate|finetune_fc|finetune_all|single picks that stage's final.ckpt;
                     # null: the last one that exists (finetune_all > finetune_fc > separate, or single)
-split: test         # test | val | train
-out_dir: null       # null: <checkpoint folder>/eval-<split>[-bayes<N>][-<checkpoint name unless final>]
-report: true        # also write table.md and the figures (reloc.report)
-bayesian:
-  samples: 0        # 0/1: deterministic (centre crop, dropout off); N > 1: N random crops, dropout on (paper: 30)
-  dropout: true     # keep dropout active while sampling (false: random crops only)
-  max_rows: 512     # at most this many rows (frames x samples) per network pass; a frame's samples stay together
 
 hydra:
   run:

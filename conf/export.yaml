@@ -3,23 +3,14 @@
 # find that run's experiment folder and checkpoint (as python -m reloc.evaluate does).
 defaults:
   - train
-  - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
   - _self_
+  - export_options   # its options, typed: reloc.common.options.ExportOptions  (last: a typed root refuses new keys)
+  - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
 
-ckpt_path: null     # a checkpoint to export; null: ${paths.exp_dir}/<stage>/final.ckpt of this run
+# ckpt_path=..., and the other options of reloc.common.options.ExportOptions (types, defaults and what each
+# does; python -m reloc.export --cfg job lists them with their values)
 stage: null         # +stage=separate|finetune_fc|finetune_all|single picks that stage's final.ckpt;
                     # null: the last one that exists (finetune_all > finetune_fc > separate, or single)
-out_dir: null       # null: <checkpoint folder>/export[-<checkpoint name unless final>]
-head: null          # null: the primary head (fused | pose | stage one: color); or color | depth of a dual-stream checkpoint
-formats: [torchscript, onnx]  # model.ts (torch.jit.trace) and/or model.onnx
-batch_size: 2       # batch of the example inputs the models are traced with (the exported models take any batch)
-short_side: null    # recorded in export.json (and used for frame_size); null: the checkpoint's
-frame_size: null    # [H, W] of the camera's frames: also export pipeline.ts/.onnx (encoding + crop + network, batch 1)
-check: true         # compare the exported models with PyTorch on random inputs of batch batch_size + 1
-atol: 1.0e-4        # largest accepted difference of a pose value in that check
-onnx:
-  opset: 18         # ONNX opset (>= 17)
-  exporter: auto    # auto: torch.export-based (dynamo), the TorchScript-based one if that fails | dynamo | legacy
 
 hydra:
   run:

@@ -3,29 +3,14 @@
 # find that run's experiment folder and checkpoint (as python -m reloc.evaluate does).
 defaults:
   - train
-  - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
   - _self_
+  - predict_options   # its options, typed: reloc.common.options.PredictOptions  (last: a typed root refuses new keys)
+  - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
 
-ckpt_path: null     # a checkpoint to predict with; null: ${paths.exp_dir}/<stage>/final.ckpt of this run
+# ckpt_path=..., and the other options of reloc.common.options.PredictOptions (types, defaults and what each
+# does; python -m reloc.predict --cfg job lists them with their values)
 stage: null         # +stage=separate|finetune_fc|finetune_all|single picks that stage's final.ckpt;
                     # null: the last one that exists (finetune_all > finetune_fc > separate, or single)
-input: null         # a 7-Scenes sequence (or scene) folder or a TUM RGB-D sequence folder; null: `split` of data=...
-input_format: auto  # auto (from the folder's files) | 7scenes | tum
-split: test         # with input=null: test | val | train of the configured dataset
-intrinsics: null    # null: camera-intrinsics.txt / the 7-Scenes or TUM default; a TUM preset (freiburg1|2|3) or [[fx,0,cx],[0,fy,cy],[0,0,1]]
-depth_scale: null   # stored depth units per metre; null: 1000 (7-Scenes millimetres), 5000 (TUM)
-max_dt: 0.02        # TUM: seconds within which a colour frame is paired with a depth image
-short_side: null    # resize frames to this short side before the crop; null: the checkpoint's (data.short_side of its run)
-head: null          # null: the primary head (fused | pose | stage one: color); or color | depth of a dual-stream checkpoint
-out_dir: null       # null: <checkpoint folder>/predict-<input folder or split>[-bayes<N>][-<checkpoint name unless final>]
-batch_size: null    # frames per network pass; null: data.eval_batch_size
-num_workers: 1      # DataLoader workers decoding and resizing frames while the network runs (0: in turn); null: data.num_workers
-min_valid_depth: 0.1  # frames with a valid depth in fewer of their pixels: the dual-stream network's colour stream gives the pose (flagged depth_fallback); a depth PoseNet refuses them
-backend: auto       # auto (ONNX Runtime on a CPU, else eager PyTorch; sampling: eager) | eager | torchscript | onnx (reloc.inference.backends)
-bayesian:
-  samples: 0        # 0/1: deterministic (centre crop, dropout off); N > 1: N random crops, dropout on (paper: 30)
-  dropout: true     # keep dropout active while sampling (false: random crops only)
-  max_rows: 512     # at most this many rows (frames x samples) per network pass; a frame's samples stay together
 
 hydra:
   run:

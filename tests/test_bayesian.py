@@ -25,7 +25,7 @@ def cfg(tmp_path_factory):
 
 def build(cfg, stage, **model):
     torch.manual_seed(0)
-    model_cfg = {**dict(cfg.model), **model} if stage != "single" else {"name": "posenet", "backbone": "tiny", "input": "rgb"}
+    model_cfg = {**dict(cfg.model), **model} if stage != "single" else {"_target_": "reloc.models.PoseNet", "name": "posenet", "backbone": "tiny", "input": "rgb"}
     return STAGES[stage](model=model_cfg, encoding=cfg.encoding, loss=cfg.loss, crop=cfg.crop)
 
 

@@ -15,6 +15,7 @@ from reloc.models.losses import (
     L1Loss,
     LearnedWeightingLoss,
     PoseLoss,
+    build_dual_loss,
     build_loss,
     pose_distances,
 )
@@ -171,35 +172,38 @@ def test_dual_stream_loss_missing_active_output():
     assert total.item() == pytest.approx(67.5)
 
 
-def test_build_loss(caplog):
-    loss = build_loss({"kind": "euclidean", "beta": 300, "pos_weight": 1.2, "aux_weights": [0.3, 0.3, 1.0]})
+EUCLIDEAN = "reloc.models.losses.EuclideanLoss"
+
+
+def test_build_loss():
+    cfg = {"_target_": EUCLIDEAN, "aux_weights": [0.3, 0.3, 1.0], "color": {"beta": 250}, "depth": {"beta": 300, "pos_weight": 1.2}}
+    loss = build_loss(cfg, "depth")  # the shared keys and the stream's own
     assert isinstance(loss, EuclideanLoss) and loss(PRED, GT)[0].item() == pytest.approx(81.0)
-    assert isinstance(build_loss(OmegaConf.create({"kind": "l1", "beta": 250})), L1Loss)
-    learned = build_loss({"kind": "learned", "distance": "l1", "s_q_init": -2.0})
+    assert (build_loss(cfg, "color").beta, build_loss(cfg, "color").pos_weight) == (250.0, 1.0)
+    assert build_loss(cfg, "fused").beta == 250.0  # a stream without an entry: the loss's own defaults
+    assert isinstance(build_loss(OmegaConf.create({"_target_": "reloc.models.losses.L1Loss", "beta": 250})), L1Loss)
+    learned = build_loss({"_target_": "reloc.models.losses.LearnedWeightingLoss", "distance": "l1", "s_q_init": -2.0})
     assert isinstance(learned, LearnedWeightingLoss) and learned.s_q.item() == -2.0
-    with caplog.at_level(logging.WARNING, logger="reloc.models.losses"):
-        build_loss({"kind": "learned", "beta": 10})
-    assert "no effect" in caplog.text
-    with pytest.raises(ValueError, match="unknown keys"):
-        build_loss({"kind": "euclidean", "betta": 1})
-    with pytest.raises(ValueError, match="only apply"):
-        build_loss({"kind": "euclidean", "s_x_init": 1})
-    with pytest.raises(ValueError, match="unknown loss kind"):
-        build_loss({"kind": "huber"})
+    with pytest.raises(ValueError, match="unexpected keyword argument 'betta'"):
+        build_loss({"_target_": EUCLIDEAN, "color": {"betta": 1}}, "color")
+    with pytest.raises(ValueError, match="unexpected keyword argument 's_x_init'"):
+        build_loss({"_target_": EUCLIDEAN, "s_x_init": 1})
+    with pytest.raises(ValueError, match="no _target_"):
+        build_loss({"beta": 1})
 
 
 def test_build_dual_stream_loss():
-    cfg = OmegaConf.create({"kind": "dual_stream", "stage": 1, "depth": {"beta": 600}, "fused": {"kind": "learned"}})
-    loss = build_loss(cfg)
+    cfg = OmegaConf.create({"_target_": EUCLIDEAN, "color": {"beta": 250}, "depth": {"beta": 600, "pos_weight": 1.2}})
+    loss = build_dual_loss(cfg, ["color", "depth"])
     assert isinstance(loss, DualStreamLoss) and loss.terms == ("color", "depth")
     assert (loss.color.beta, loss.color.pos_weight) == (250.0, 1.0)
-    assert (loss.depth.beta, loss.depth.pos_weight) == (600.0, 1.2)  # default pos_weight kept
-    assert loss.fused.weighting == "learned"
-    assert {n for n, _ in loss.named_parameters()} == {"fused.s_x", "fused.s_q"}
-    loss = build_loss({"kind": "dual_stream", "terms": ["fused"]})
-    assert loss.terms == ("fused",)
-    with pytest.raises(ValueError, match="stage"):
-        build_loss({"kind": "dual_stream", "stage": 4})
+    assert (loss.depth.beta, loss.depth.pos_weight) == (600.0, 1.2)
+    learned = build_dual_loss({"_target_": "reloc.models.losses.LearnedWeightingLoss"}, ["fused"])
+    assert learned.terms == ("fused",) and learned.fused.weighting == "learned"
+    assert {n for n, _ in learned.named_parameters()} == {"color.s_x", "color.s_q", "depth.s_x", "depth.s_q",
+                                                         "fused.s_x", "fused.s_q"}
+    with pytest.raises(ValueError, match="terms"):
+        build_dual_loss(cfg, ["huber"])
 
 
 def test_loss_on_real_models():

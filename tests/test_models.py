@@ -24,6 +24,7 @@ from reloc.models import (
 )
 from reloc.models.regressors import AuxPool
 
+DUAL = "reloc.models.DualStream.build"
 SMALL = "tiny"
 B = 2
 
@@ -120,7 +121,7 @@ def test_googlenet_shapes_112():
 
 
 def test_googlenet_dual_stream_paper_sizes():
-    m = build_model({"name": "dual_stream", "backbone": "googlenet", "color_channels": 3, "depth_channels": 3}).eval()
+    m = build_model({"_target_": DUAL, "backbone": "googlenet", "color_channels": 3, "depth_channels": 3}).eval()
     with torch.no_grad():
         out = m(_x(3, 112), _x(3, 112) + 1)
     assert out["pose"].shape == (B, 7)
@@ -244,33 +245,36 @@ def test_regression_fusion_needs_aux_heads():
 
 
 def test_build_model_posenet_and_round_trip():
-    cfg = OmegaConf.create({"name": "posenet", "backbone": SMALL, "in_channels": 4, "dropout": 0.3, "encoding": "rgb+depth"})
-    m = build_model(cfg)
+    cfg = OmegaConf.create({"_target_": "reloc.models.PoseNet", "name": "posenet", "input": "rgbd",
+                            "backbone": SMALL, "dropout": 0.3})
+    m = build_model(cfg, in_channels=4)  # the stage's keys (name, input) are not the network's; it gives the channels
     assert isinstance(m, PoseNet) and m.in_channels == 4 and m.head.dropout.p == 0.3
-    assert m.hparams_dict["encoding"] == "rgb+depth" and m.hparams_dict["name"] == "posenet"
+    assert m.hparams_dict["_target_"] == "reloc.models.PoseNet" and m.hparams_dict["name"] == "posenet"
     m2 = build_model(m.hparams_dict, load_pretrained=False)
     assert {k: v.shape for k, v in m.state_dict().items()} == {k: v.shape for k, v in m2.state_dict().items()}
-    with pytest.raises(ValueError, match="unknown config keys"):
-        build_model({"name": "posenet", "backbone": SMALL, "in_chanels": 4})
+    with pytest.raises(ValueError, match="unexpected keyword argument 'in_chanels'"):
+        build_model({"_target_": "reloc.models.PoseNet", "backbone": SMALL, "in_chanels": 4})
+    with pytest.raises(ValueError, match="no _target_"):
+        build_model({"name": "posenet", "backbone": SMALL})
 
 
 def test_build_model_dual_stream_and_round_trip():
     cfg = {
-        "name": "dual_stream", "backbone": SMALL, "color_channels": 3, "depth_channels": 1,
-        "fusion": "regression1", "fusion_dim": 512, "dropout": 0.4, "depth_encoding": "single",
+        "_target_": DUAL, "name": "dual_stream", "backbone": SMALL, "color_channels": 3, "depth_channels": 1,
+        "fusion": "regression1", "fusion_dim": 512, "dropout": 0.4, "depth_encoding": "single", "fusion_init": "color",
     }  # fmt: skip
     m = build_model(cfg)
     assert isinstance(m, DualStream) and m.fusion_point == "regression1"
     assert m.depth_stream.in_channels == 1 and m.fusion.out_dim == 512 and m.fusion.dropout.p == 0.4
     assert m.color_stream.head.dropout.p == 0.4
     hp = m.hparams_dict
-    assert hp["depth"]["in_channels"] == 1 and hp["depth_encoding"] == "single"
+    assert hp["_target_"] == DUAL and hp["depth"]["in_channels"] == 1 and hp["color"]["in_channels"] == 3
     m2 = build_model(OmegaConf.create(hp), load_pretrained=False)
     assert {k: v.shape for k, v in m.state_dict().items()} == {k: v.shape for k, v in m2.state_dict().items()}
     out = m2.eval()(_x(3), _x(1))
     assert out["concat"].shape == (B, 2048) and out["fused_feat"].shape == (B, 512)
     with pytest.raises(ValueError, match="color_channels"):
-        build_model({"name": "dual_stream", "backbone": SMALL, "in_channels": 3})
+        build_model({"_target_": DUAL, "backbone": SMALL, "in_channels": 3})
 
 
 # ------------------------------------------------------------------------------------------
@@ -413,7 +417,7 @@ def test_imagenet_from_local_cache(tmp_path, monkeypatch):
 @pytest.mark.parametrize("fusion", ["final", "regression1", "regression2"])
 def test_warm_started_fusion_reproduces_the_stream_regressors(fusion):
     """fusion_init=color: the fused pose equals the colour stream's exactly; mean: the mean of both streams'."""
-    model = build_model({"name": "dual_stream", "backbone": SMALL, "fusion": fusion, "fusion_dim": 4096,
+    model = build_model({"_target_": DUAL, "backbone": SMALL, "fusion": fusion, "fusion_dim": 4096,
                          "depth_channels": 1}).eval()
     with torch.no_grad():
         for m in model.modules():  # pose layers that depend on the input, and position outputs not at the origin
@@ -434,7 +438,7 @@ def test_warm_started_fusion_reproduces_the_stream_regressors(fusion):
         mean = model(color, depth, aux=True)
         torch.testing.assert_close(mean["pose"], (stream(mean["color"]) + stream(mean["depth"])) / 2, rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="fusion_dim >= "):
-        build_model({"name": "dual_stream", "backbone": SMALL, "fusion_dim": 64}).warm_start_fusion()
+        build_model({"_target_": DUAL, "backbone": SMALL, "fusion_dim": 64}).warm_start_fusion()
 
 
 def test_pose_prior_standardises_positions_inside_the_network():

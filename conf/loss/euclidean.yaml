@@ -1,5 +1,5 @@
 # The paper's Euclidean loss E = pos_weight·Ep + beta·Eq (Caffe EuclideanLoss: 1/2N Σ||·||²), per stream
-kind: euclidean              # euclidean (paper) | l1 | learned (Kendall 2017 homoscedastic weighting)
+_target_: reloc.models.losses.EuclideanLoss  # one per stream, with the stream's keys below (reloc.models.losses.build_loss)
 aux_weights: [0.3, 0.3, 1.0] # weights of the regression-1, regression-2 and final heads in training
 color: {pos_weight: 1.0, beta: 25.0}   # colour stream and RGB / early-fusion PoseNets (paper: 1, 250; docs/results.md)
 depth: {pos_weight: 1.2, beta: 300.0}  # depth stream and depth-only PoseNets (paper: 1.2, 300)

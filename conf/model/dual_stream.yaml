@@ -1,4 +1,5 @@
 # The paper's dual-stream CNN: colour stream + depth stream (2048 features each), concat, FC 4096, pose
+_target_: reloc.models.DualStream.build  # the network Hydra instantiates (reloc.models.build_model)
 name: dual_stream
 backbone: efficientnet_lite0  # efficientnet_lite0|1|2 (ImageNet weights from pip; the CPU default) | googlenet (paper) | resnet18 | resnet34 | resnet50 | mobilenet_v3_small | tiny
 fusion: final         # final (paper) | regression1 (after Icp-3) | regression2 (after Icp-6)

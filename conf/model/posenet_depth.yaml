@@ -1,4 +1,5 @@
 # PoseNet on a depth encoding alone (encoding=single|triple|normals|jet|mnd; the paper's Table I)
+_target_: reloc.models.PoseNet  # the network Hydra instantiates (reloc.models.build_model)
 name: posenet
 input: depth           # rgb | depth | rgbd (early fusion, channels concatenated)
 depth_encoding: null  # null: the global encoding= choice

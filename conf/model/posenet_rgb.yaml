@@ -1,4 +1,5 @@
 # PoseNet on colour images (Kendall et al.)
+_target_: reloc.models.PoseNet  # the network Hydra instantiates (reloc.models.build_model)
 name: posenet
 input: rgb            # rgb | depth | rgbd (early fusion, channels concatenated)
 depth_encoding: null  # null: the global encoding= choice

@@ -1,4 +1,5 @@
 # PoseNet with early fusion: RGB + MND depth (6 input channels)
+_target_: reloc.models.PoseNet  # the network Hydra instantiates (reloc.models.build_model)
 name: posenet
 input: rgbd           # rgb | depth | rgbd (early fusion, channels concatenated)
 depth_encoding: mnd    # 3 + 3 = 6 input channels

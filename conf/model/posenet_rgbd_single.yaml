@@ -1,4 +1,5 @@
 # PoseNet with early fusion: RGB + single-channel depth (4 input channels)
+_target_: reloc.models.PoseNet  # the network Hydra instantiates (reloc.models.build_model)
 name: posenet
 input: rgbd           # rgb | depth | rgbd (early fusion, channels concatenated)
 depth_encoding: single # 3 + 1 = 4 input channels

@@ -42,7 +42,8 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from kornia.color import ColorMap, apply_colormap
@@ -55,6 +56,7 @@ __all__ = [
     "CHANNELS",
     "ENCODING_VERSION",
     "EncodingSpec",
+    "build_encoding",
     "METHODS",
     "DepthEncoder",
     "channels",
@@ -200,6 +202,9 @@ class EncodingSpec:
     method: str
     max_depth: float = 10.0
     normal_sigma: float = 0.0
+    #: whether a data module encodes each frame once into its frame cache (``encoding.precompute``); not part
+    #: of what the encoding is (not compared, not in :attr:`key`)
+    precompute: bool = field(default=True, compare=False)
 
     def __post_init__(self):
         check_method(self.method)
@@ -223,25 +228,32 @@ class EncodingSpec:
         return encode_depth(depth, K, self.method, self.max_depth, self.normal_sigma)
 
 
+def build_encoding(cfg: Any, method: str | None = None) -> EncodingSpec:
+    """The :class:`EncodingSpec` of an encoding config (``conf/encoding/*.yaml``), instantiated by Hydra from its
+    ``_target_`` (a config without one, such as an old checkpoint's, names :class:`EncodingSpec`); ``method``
+    overrides the config's (a PoseNet's own ``model.depth_encoding``)."""
+    from hydra.utils import instantiate
+    from omegaconf import DictConfig, OmegaConf
+
+    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    cfg.setdefault("_target_", f"{__name__}.EncodingSpec")
+    return instantiate(cfg, **({"method": method} if method else {}))
+
+
 class DepthEncoder(nn.Module):
     """Module form of :func:`encode_depth`, for configs: ``DepthEncoder("mnd", max_depth=10.0)(depth, K)``."""
 
     def __init__(self, method: str = "mnd", max_depth: float = 10.0, normal_sigma: float = 0.0):
         super().__init__()
-        self.method = check_method(method)
-        if not max_depth > 0:
-            raise ValueError(f"expected max_depth > 0, got {max_depth}")
-        if not normal_sigma >= 0:
-            raise ValueError(f"expected normal_sigma >= 0, got {normal_sigma}")
-        self.max_depth = float(max_depth)
-        self.normal_sigma = float(normal_sigma)
+        self.spec = EncodingSpec(method, max_depth, normal_sigma)
+        self.method, self.max_depth, self.normal_sigma = self.spec.method, self.spec.max_depth, self.spec.normal_sigma
 
     @property
     def out_channels(self) -> int:
-        return CHANNELS[self.method]
+        return self.spec.channels
 
     def forward(self, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-        return encode_depth(depth, K, self.method, self.max_depth, self.normal_sigma)
+        return self.spec.encode(depth, K)
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, max_depth={self.max_depth}, normal_sigma={self.normal_sigma}"

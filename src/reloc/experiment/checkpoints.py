@@ -182,7 +182,7 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     init = {"model": model_cfg, "encoding": meta["encoding"], "short_side": meta.get("short_side", hp.get("short_side")),
             "augment": None, "depth_augment": None}  # evaluation and prediction never augment
     if not hp.get("loss"):  # written before the loss was recorded
-        init["loss"] = to_container(cfg.loss) if cfg is not None else {"kind": "euclidean"}
+        init["loss"] = to_container(cfg.loss) if cfg is not None else {"_target_": "reloc.models.losses.EuclideanLoss"}
     if "crop" not in hp:
         init["crop"] = cfg.crop if cfg is not None else 224
     if "pytorch-lightning_version" not in ckpt:

@@ -29,6 +29,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from reloc.common.options import EvaluateOptions, ExportOptions, PredictOptions
 from reloc.common.paths import CONF_DIR
 
 __all__ = ["ConfigError", "check_added_keys", "check_config", "known_keys"]
@@ -160,7 +161,6 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("model.fusion_init", choice("color", "mean", "random")),
     ("model.same_init", boolean),
     ("model.input", choice("rgb", "depth", "rgbd")),
-    ("loss.kind", choice("euclidean", "l1", "learned")),
     ("loss.*.beta", number(0)),
     ("loss.*.pos_weight", number(0)),
     ("optimizer.lr", number(0, strict=True)),
@@ -260,9 +260,12 @@ def _flat_keys(node: Any, prefix: str = "") -> set[str]:
 
 @functools.lru_cache(maxsize=1)
 def known_keys() -> frozenset[str]:
-    """Every dotted key that a file of ``conf/`` defines: the primary configs' keys, and for each group the keys of
-    every one of its options under the group's package (``conf/model/*.yaml`` under ``model.``, ...)."""
+    """Every dotted key that a file of ``conf/`` defines: the primary configs' keys, the apps' typed options
+    (:mod:`reloc.common.options`), and for each group the keys of every one of its options under the group's
+    package (``conf/model/*.yaml`` under ``model.``, ...)."""
     keys: set[str] = set()
+    for node in (EvaluateOptions, PredictOptions, ExportOptions):
+        keys |= _flat_keys(OmegaConf.to_container(OmegaConf.structured(node)))
     for f in CONF_DIR.glob("*.yaml"):
         keys |= _flat_keys(OmegaConf.to_container(OmegaConf.load(f), resolve=False))
     for group in (p for p in CONF_DIR.iterdir() if p.is_dir()):

@@ -344,7 +344,7 @@ class Runner:
         module = self.build_module(name)
         if module.inputs.get("encoding"):
             self.dm.dataset("train").require_depth(f"model={cfg.model.name} with depth encoding {module.inputs['encoding']!r}")
-        self.dm.use_encoding(precomputed_encoding(module, cfg.encoding.get("precompute", True)))
+        self.dm.use_encoding(precomputed_encoding(module, cfg.encoding.precompute))
         if init is not None:
             meta = load_weights(module, init, from_stages=(PREVIOUS[name],))
             log.info("stage %s: starting from %s (a %s checkpoint)", name, init, meta["stage"])

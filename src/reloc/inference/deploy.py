@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from reloc.common.atomic import check_writable, write_json
 from reloc.experiment.config_check import check_added_keys, check_config
@@ -334,16 +334,13 @@ def export_from_config(cfg: DictConfig, overrides: list[str] | None) -> str:
     check_added_keys(overrides)
     check_config(cfg, "reloc.export")
     ckpt, _ = find_checkpoint(cfg, overrides)
-    onnx_cfg = cfg.get("onnx") or {}
-    frame_size = cfg.get("frame_size")
+    # the options are typed (reloc.common.options.ExportOptions)
     payload = export_checkpoint(
-        ckpt, cfg.get("out_dir"), short_side=cfg.get("short_side"), head=cfg.get("head"),
-        formats=list(cfg.get("formats") or FORMATS), batch_size=int(cfg.get("batch_size", 2)),
-        opset=int(onnx_cfg.get("opset", 18)), exporter=str(onnx_cfg.get("exporter", "auto")),
-        check=bool(cfg.get("check", True)), atol=float(cfg.get("atol", 1e-4)),
-        frame_size=None if frame_size is None else list(OmegaConf.to_container(frame_size)),
+        ckpt, cfg.out_dir, short_side=cfg.short_side, head=cfg.head, formats=list(cfg.formats or FORMATS),
+        batch_size=cfg.batch_size, opset=cfg.onnx.opset, exporter=cfg.onnx.exporter, check=cfg.check, atol=cfg.atol,
+        frame_size=None if cfg.frame_size is None else list(cfg.frame_size),
     )
-    out = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_export_dir(ckpt)
+    out = Path(cfg.out_dir).expanduser() if cfg.out_dir else default_export_dir(ckpt)
     diffs = (payload.get("check") or {}).get("network", {}).get("max_abs_diff", {})
     inputs = ", ".join(f"{s['name']} {tuple(s['shape'])}" for s in payload["inputs"])
     files = ", ".join([*payload["files"].values(), *(payload.get("pipeline") or {}).get("files", {}).values(), "export.json"])

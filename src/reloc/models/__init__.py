@@ -1,35 +1,26 @@
 """Networks: backbones, PoseNet, the dual-stream CNN, pretrained loading, and ``build_model``.
 
-``build_model(cfg)`` takes a plain dict or an OmegaConf config:
+A model config (``conf/model/*.yaml``) names its network by ``_target_``, which Hydra instantiates
+(:func:`build_model`): :class:`PoseNet` itself, or :meth:`DualStream.build` for the dual-stream CNN::
 
-PoseNet (``name: posenet``)::
+    _target_: reloc.models.PoseNet
+    name: posenet              # the stage vocabulary's model name (reloc.experiment.registry), not the network's
+    backbone: googlenet        # googlenet | resnet18 | resnet34 | resnet50 | mobilenet_v3_small | efficientnet_lite0 | tiny
+    pretrained: null           # null | imagenet | /path/to/state_dict.pt
+    dropout: 0.5               # and every other PoseNet argument (aux_dropout, feat_dim, aux_heads, ...)
 
-    name: posenet
-    backbone: googlenet        # googlenet | resnet18 | resnet34 | resnet50 | mobilenet_v3_small | mobilenet_v3_large | tiny
-    in_channels: 3             # 3 RGB, 4 RGB+single depth, 6 RGB+MND, 1 or 3 a depth encoding alone
-    pretrained: null           # null | imagenet (local torch hub cache only) | /path/to/state_dict.pt
-    dropout: 0.5               # final head
-    aux_dropout: 0.7           # auxiliary heads
-    feat_dim: 2048             # place feature vector
-    aux_fc_dim: 1024
-    aux_conv_dim: 128
-    aux_heads: true
-    first_conv_mode: mean      # mean | scaled (pretrained first-conv channel adaptation)
-
-Dual stream (``name: dual_stream``): the keys above apply to both streams, with per-stream
-overrides ``color_backbone``/``depth_backbone``, ``color_pretrained``/``depth_pretrained``,
-``color_channels`` (default 3) / ``depth_channels`` (default 3), or whole nested ``color: {...}``
-/ ``depth: {...}`` PoseNet configs (what ``DualStream.hparams_dict`` holds); plus::
-
+    _target_: reloc.models.DualStream.build
+    name: dual_stream
+    backbone: googlenet        # the PoseNet arguments both streams share; color: {...} / depth: {...} override per stream
     fusion: final              # final | regression1 | regression2
     fusion_dim: 4096
-    fusion_dropout: 0.5        # default: the value of `dropout`
-    concat_dropout: 0.0
 
-Metadata keys ``encoding``, ``color_encoding``, ``depth_encoding`` and ``meta`` are not used by
-the networks but kept in ``model.hparams_dict`` so checkpoints record what they hold. Unknown
-keys are an error (typos). ``build_model(model.hparams_dict, load_pretrained=False)`` rebuilds
-the same architecture without touching pretrained files (the weights come from a checkpoint).
+The keys of :data:`STAGE_KEYS` configure the stage that trains the network (its input, the depth
+encoding, how the streams and the fusion layers start), not the network, and the stage gives the input
+channels (``in_channels``; ``color_channels`` / ``depth_channels``). A key the target does not take is an
+error naming it. ``model.hparams_dict`` is a config of the same form: ``build_model(model.hparams_dict,
+load_pretrained=False)`` rebuilds the same architecture without touching pretrained files (the weights
+come from a checkpoint).
 """
 
 from __future__ import annotations
@@ -85,26 +76,8 @@ __all__ = [
     "to_plain_dict",
 ]
 
-#: PoseNet constructor keys (and their defaults)
-POSENET_DEFAULTS: dict[str, Any] = {
-    "backbone": "googlenet",
-    "in_channels": 3,
-    "pretrained": None,
-    "dropout": 0.5,
-    "aux_dropout": 0.7,
-    "feat_dim": 2048,
-    "aux_fc_dim": 1024,
-    "aux_conv_dim": 128,
-    "aux_heads": True,
-    "first_conv_mode": "mean",
-}
-#: dual-stream keys besides the shared PoseNet keys
-DUAL_DEFAULTS: dict[str, Any] = {"fusion": "final", "fusion_dim": 4096, "fusion_dropout": None, "concat_dropout": 0.0}
-_DUAL_STREAM_KEYS = {
-    "color_backbone", "depth_backbone", "color_pretrained", "depth_pretrained",
-    "color_channels", "depth_channels", "color", "depth",
-}  # fmt: skip
-META_KEYS = ("encoding", "color_encoding", "depth_encoding", "meta")
+#: model config keys that configure the stage training the network, not the network (reloc.experiment.stages)
+STAGE_KEYS = ("name", "input", "depth_encoding", "same_init", "fusion_init")
 
 
 def to_plain_dict(cfg: Any) -> dict[str, Any]:
@@ -132,58 +105,22 @@ def _is_mapping(v: Any) -> bool:
         return False
 
 
-def _check_keys(cfg: Mapping[str, Any], allowed: set[str], what: str) -> None:
-    unknown = sorted(set(cfg) - allowed)
-    if unknown:
-        raise ValueError(f"{what}: unknown config keys {unknown}; allowed: {sorted(allowed)}")
+def build_model(cfg: Any, *, load_pretrained: bool = True, **kwargs: Any) -> PoseNet | DualStream:
+    """The network of a model config: Hydra instantiates its ``_target_`` with its keys other than
+    :data:`STAGE_KEYS` and ``kwargs`` (the input channels a stage chose). ``load_pretrained=False`` sets every
+    ``pretrained`` (the streams' too) to None. A bad key or value is a ``ValueError`` naming the target."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
 
-
-def _posenet_kwargs(cfg: Mapping[str, Any], load_pretrained: bool) -> dict[str, Any]:
-    kw = {k: cfg.get(k, v) for k, v in POSENET_DEFAULTS.items()}
+    cfg = {k: v for k, v in to_plain_dict(cfg).items() if k not in STAGE_KEYS}
+    if "_target_" not in cfg:
+        raise ValueError(f"model config {sorted(cfg)}: no _target_ (reloc.models.PoseNet or reloc.models.DualStream.build)")
     if not load_pretrained:
-        kw["pretrained"] = None
-    return kw
-
-
-def build_model(cfg: Any, *, load_pretrained: bool = True) -> PoseNet | DualStream:
-    """Build a ``PoseNet`` or ``DualStream`` from a config (see the module docstring for the keys)."""
-    cfg = to_plain_dict(cfg)
-    name = str(cfg.get("name", "posenet")).lower()
-    meta = {k: cfg[k] for k in META_KEYS if k in cfg}
-    if name == "posenet":
-        _check_keys(cfg, {"name", *POSENET_DEFAULTS, *META_KEYS}, "posenet")
-        model: PoseNet | DualStream = PoseNet(**_posenet_kwargs(cfg, load_pretrained))
-    elif name in ("dual_stream", "dualstream", "dual"):
-        _check_keys(cfg, {"name", *POSENET_DEFAULTS, *DUAL_DEFAULTS, *_DUAL_STREAM_KEYS, *META_KEYS}, "dual_stream")
-        if "in_channels" in cfg:
-            raise ValueError("dual_stream: use color_channels / depth_channels, not in_channels")
-        shared = {k: cfg[k] for k in POSENET_DEFAULTS if k in cfg}
-        streams = {}
-        for s in ("color", "depth"):
-            scfg = dict(shared)
-            scfg["in_channels"] = cfg.get(f"{s}_channels", 3)
-            for key in ("backbone", "pretrained"):
-                if f"{s}_{key}" in cfg:
-                    scfg[key] = cfg[f"{s}_{key}"]
-            nested = cfg.get(s)
-            if nested is not None:
-                nested = dict(nested)
-                nested.pop("name", None)
-                _check_keys(nested, set(POSENET_DEFAULTS), f"dual_stream.{s}")
-                scfg.update(nested)
-            streams[s] = PoseNet(**_posenet_kwargs(scfg, load_pretrained))
-        fusion_dropout = cfg.get("fusion_dropout")
-        if fusion_dropout is None:
-            fusion_dropout = cfg.get("dropout", 0.5)
-        model = DualStream(
-            streams["color"],
-            streams["depth"],
-            fusion=cfg.get("fusion", DUAL_DEFAULTS["fusion"]),
-            fusion_dim=int(cfg.get("fusion_dim", DUAL_DEFAULTS["fusion_dim"])),
-            dropout=float(fusion_dropout),
-            concat_dropout=float(cfg.get("concat_dropout", DUAL_DEFAULTS["concat_dropout"])),
-        )
-    else:
-        raise ValueError(f"unknown model name {name!r}; expected 'posenet' or 'dual_stream'")
-    model.hparams_dict.update(meta)
-    return model
+        cfg["pretrained"] = None
+        for stream in ("color", "depth"):
+            if isinstance(cfg.get(stream), dict):
+                cfg[stream] = {**cfg[stream], "pretrained": None}
+    try:
+        return instantiate(cfg, **kwargs, _convert_="all")
+    except InstantiationException as e:
+        raise ValueError(f"model config: {e.__cause__ or e}") from e

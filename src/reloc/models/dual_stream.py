@@ -82,14 +82,32 @@ class DualStream(nn.Module):
         self._streams_frozen = False
         #: ``reloc.models.build_model(model.hparams_dict)`` rebuilds the model
         self.hparams_dict: dict[str, Any] = {
+            "_target_": "reloc.models.DualStream.build",
             "name": "dual_stream",
-            "color": dict(color.hparams_dict),
-            "depth": dict(depth.hparams_dict),
+            **{s: {k: v for k, v in net.hparams_dict.items() if k not in ("_target_", "name")}
+               for s, net in (("color", color), ("depth", depth))},
             "fusion": fusion,
             "fusion_dim": self.fusion_dim,
             "fusion_dropout": float(dropout),
             "concat_dropout": float(concat_dropout),
         }
+
+    @classmethod
+    def build(cls, *, color_channels: int = 3, depth_channels: int = 3, color: dict | None = None,
+              depth: dict | None = None, fusion: str = "final", fusion_dim: int = 4096,
+              fusion_dropout: float | None = None, concat_dropout: float = 0.0, **stream: Any) -> DualStream:
+        """The dual-stream CNN of a model config (``conf/model/dual_stream.yaml``'s ``_target_``): two
+        :class:`PoseNet` streams built, colour first, from the keyword arguments ``stream`` they share
+        (``backbone``, ``pretrained``, ``dropout``, ...), their input channels, and ``color`` / ``depth``
+        (PoseNet arguments of one stream, over the shared ones: what :attr:`hparams_dict` holds).
+        ``fusion_dropout`` defaults to ``dropout``."""
+        if "in_channels" in stream:
+            raise ValueError("dual_stream: use color_channels / depth_channels, not in_channels")
+        streams = [PoseNet(**{**stream, "in_channels": channels, **(own or {})})
+                   for channels, own in ((color_channels, color), (depth_channels, depth))]
+        dropout = stream.get("dropout", 0.5) if fusion_dropout is None else fusion_dropout
+        return cls(*streams, fusion=fusion, fusion_dim=int(fusion_dim), dropout=float(dropout),
+                   concat_dropout=float(concat_dropout))
 
     # -- the two halves ------------------------------------------------------------------------
 

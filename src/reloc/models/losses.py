@@ -57,6 +57,7 @@ __all__ = [
     "COLOR_DEFAULTS",
     "DEPTH_DEFAULTS",
     "FUSED_DEFAULTS",
+    "build_dual_loss",
     "build_loss",
 ]
 
@@ -206,10 +207,11 @@ class LearnedWeightingLoss(PoseLoss):
 STAGE_TERMS: dict[int, tuple[str, ...]] = {1: ("color", "depth"), 2: ("fused",), 3: ("fused",)}
 TERMS = ("color", "depth", "fused")
 
-#: per-term loss configs (Second Floor values of Sec. V-A; the fused pose uses the colour weights)
-COLOR_DEFAULTS: dict[str, Any] = {"kind": "euclidean", "beta": 250.0, "pos_weight": 1.0}
-DEPTH_DEFAULTS: dict[str, Any] = {"kind": "euclidean", "beta": 300.0, "pos_weight": 1.2}
-FUSED_DEFAULTS: dict[str, Any] = {"kind": "euclidean", "beta": 250.0, "pos_weight": 1.0}
+#: the per-term Euclidean loss weights of :class:`DualStreamLoss`'s defaults (Second Floor values of Sec. V-A;
+#: the fused pose uses the colour weights)
+COLOR_DEFAULTS: dict[str, Any] = {"beta": 250.0, "pos_weight": 1.0}
+DEPTH_DEFAULTS: dict[str, Any] = {"beta": 300.0, "pos_weight": 1.2}
+FUSED_DEFAULTS: dict[str, Any] = {"beta": 250.0, "pos_weight": 1.0}
 
 
 def _resolve_terms(terms: Iterable[str] | int | str | None, stage: int | str | None) -> tuple[str, ...]:
@@ -262,9 +264,9 @@ class DualStreamLoss(nn.Module):
         log_inactive: bool = True,
     ) -> None:
         super().__init__()
-        self.color = color if color is not None else build_loss(COLOR_DEFAULTS)
-        self.depth = depth if depth is not None else build_loss(DEPTH_DEFAULTS)
-        self.fused = fused if fused is not None else build_loss(FUSED_DEFAULTS)
+        self.color = color if color is not None else EuclideanLoss(**COLOR_DEFAULTS)
+        self.depth = depth if depth is not None else EuclideanLoss(**DEPTH_DEFAULTS)
+        self.fused = fused if fused is not None else EuclideanLoss(**FUSED_DEFAULTS)
         self.terms = _resolve_terms(terms, stage)
         tw = dict(term_weights or {})
         bad = [k for k in tw if k not in TERMS]
@@ -313,103 +315,32 @@ class DualStreamLoss(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# factory
-
-_SINGLE_KEYS = {"kind", "beta", "pos_weight", "aux_weights", "distance", "s_x_init", "s_q_init", "normalize_pred_quat"}
-_DUAL_KEYS = {"kind", "color", "depth", "fused", "terms", "stage", "term_weights", "log_inactive"}
+# from a config
 
 
-def _plain(cfg: Any) -> dict[str, Any]:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
+def build_loss(cfg: Any, stream: str | None = None) -> PoseLoss:
+    """The loss of a loss config (``conf/loss/*.yaml``) for ``stream`` (``color``, ``depth``, ``fused`` or None).
 
-        if isinstance(cfg, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover
-        pass
-    if cfg is None:
-        return {}
-    if not isinstance(cfg, Mapping):
-        raise TypeError(f"expected a mapping or an OmegaConf config, got {type(cfg).__name__}")
-    return dict(cfg)
-
-
-def build_loss(cfg: Any) -> PoseLoss | DualStreamLoss:
-    """Build a loss from a dict / OmegaConf config.
-
-    Single-stream keys: ``kind`` (``euclidean`` default | ``l1`` | ``learned``), ``beta`` (λ,
-    default 250), ``pos_weight`` (1), ``aux_weights`` ([0.3, 0.3, 1]), ``normalize_pred_quat``
-    (false); for ``learned``: ``distance`` (``l1`` default | ``l2`` | ``euclidean``), ``s_x_init``
-    (0), ``s_q_init`` (−3) — ``beta``/``pos_weight`` have no effect there (a warning is logged).
-
-    ``kind: dual_stream``: ``color``, ``depth``, ``fused`` (single-stream configs, each merged
-    over the paper defaults :data:`COLOR_DEFAULTS`, :data:`DEPTH_DEFAULTS`, :data:`FUSED_DEFAULTS`;
-    the default ``beta``/``pos_weight`` only apply to fixed-weight kinds), ``stage`` (1 | 2 | 3)
-    or ``terms`` (list), ``term_weights`` (dict), ``log_inactive`` (true).
+    Hydra instantiates the config's ``_target_`` (:class:`EuclideanLoss`, :class:`L1Loss`,
+    :class:`LearnedWeightingLoss`) with its shared keys (``aux_weights``, ...) and the keys of the stream's own
+    entry (``color: {pos_weight: 1.0, beta: 25.0}``: λ of eq. (3) is ``beta``). A key the loss does not take
+    is a ``ValueError`` naming it.
     """
-    cfg = _plain(cfg)
-    kind = str(cfg.get("kind", "euclidean")).lower()
-    if kind in ("dual_stream", "dual"):
-        unknown = sorted(set(cfg) - _DUAL_KEYS)
-        if unknown:
-            raise ValueError(f"dual_stream loss: unknown keys {unknown}; allowed: {sorted(_DUAL_KEYS)}")
-        subs = {}
-        for term, defaults in (("color", COLOR_DEFAULTS), ("depth", DEPTH_DEFAULTS), ("fused", FUSED_DEFAULTS)):
-            user = _plain(cfg.get(term))
-            sub_kind = str(user.get("kind", defaults["kind"])).lower()
-            merged = dict(defaults) if sub_kind in ("euclidean", "l1") else {}
-            merged.update(user)
-            merged["kind"] = sub_kind
-            subs[term] = build_loss(merged)
-        terms = cfg.get("terms")
-        if terms is not None and not isinstance(terms, str):
-            terms = list(_plain_list(terms))
-        return DualStreamLoss(
-            subs["color"],
-            subs["depth"],
-            subs["fused"],
-            terms=terms,
-            stage=cfg.get("stage"),
-            term_weights=_plain(cfg.get("term_weights")),
-            log_inactive=bool(cfg.get("log_inactive", True)),
-        )
-    unknown = sorted(set(cfg) - _SINGLE_KEYS)
-    if unknown:
-        raise ValueError(f"{kind} loss: unknown keys {unknown}; allowed: {sorted(_SINGLE_KEYS)}")
-    aux_weights = tuple(_plain_list(cfg.get("aux_weights", DEFAULT_AUX_WEIGHTS)))
-    npq = bool(cfg.get("normalize_pred_quat", False))
-    if kind in ("euclidean", "l1"):
-        extra = sorted({"distance", "s_x_init", "s_q_init"} & set(cfg))
-        if extra:
-            raise ValueError(f"{kind} loss: {extra} only apply to kind=learned")
-        cls = EuclideanLoss if kind == "euclidean" else L1Loss
-        return cls(
-            beta=float(cfg.get("beta", 250.0)),
-            pos_weight=float(cfg.get("pos_weight", 1.0)),
-            aux_weights=aux_weights,
-            normalize_pred_quat=npq,
-        )
-    if kind == "learned":
-        ignored = sorted({"beta", "pos_weight"} & set(cfg))
-        if ignored:
-            log.warning("learned loss weighting: %s have no effect and are ignored", ignored)
-        return LearnedWeightingLoss(
-            distance=str(cfg.get("distance", "l1")).lower(),
-            s_x_init=float(cfg.get("s_x_init", 0.0)),
-            s_q_init=float(cfg.get("s_q_init", -3.0)),
-            aux_weights=aux_weights,
-            normalize_pred_quat=npq,
-        )
-    raise ValueError(f"unknown loss kind {kind!r}; expected euclidean, l1, learned or dual_stream")
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+    from omegaconf import DictConfig, OmegaConf
 
-
-def _plain_list(v: Any) -> list[Any]:
+    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    own = (cfg.get(stream) if stream else None) or {}
+    shared = {k: v for k, v in cfg.items() if k not in TERMS}
+    if "_target_" not in shared:
+        raise ValueError(f"loss config {sorted(cfg)}: no _target_ (e.g. reloc.models.losses.EuclideanLoss)")
     try:
-        from omegaconf import ListConfig, OmegaConf
+        return instantiate({**shared, **own}, _convert_="all")
+    except InstantiationException as e:
+        raise ValueError(f"loss config{f' ({stream} stream)' if stream else ''}: {e.__cause__ or e}") from e
 
-        if isinstance(v, ListConfig):
-            return OmegaConf.to_container(v, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover
-        pass
-    return list(v)
 
+def build_dual_loss(cfg: Any, terms: Iterable[str]) -> DualStreamLoss:
+    """The :class:`DualStreamLoss` of a loss config: each term's loss by :func:`build_loss`, ``terms`` active."""
+    return DualStreamLoss(*(build_loss(cfg, t) for t in TERMS), terms=list(terms))

@@ -95,6 +95,7 @@ class PoseNet(nn.Module):
         self.has_aux_heads = bool(aux_heads)
         #: the constructor arguments; ``reloc.models.build_model(model.hparams_dict)`` rebuilds the model
         self.hparams_dict: dict[str, Any] = {
+            "_target_": "reloc.models.PoseNet",
             "name": "posenet",
             "backbone": self.backbone.name,
             "in_channels": self.in_channels,

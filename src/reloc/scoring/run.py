@@ -61,20 +61,18 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     check_added_keys(overrides)
     check_config(cfg, "reloc.evaluate")
     torch.set_float32_matmul_precision("high")  # as reloc.train does (same arithmetic on GPUs)
-    split = str(cfg.get("split", "test"))
+    split, samples = cfg.split, cfg.bayesian.samples  # typed: reloc.common.options.EvaluateOptions
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: expected one of {', '.join(SPLITS)}")
-    bcfg = cfg.get("bayesian") or {}
-    samples = int(bcfg.get("samples", 0) or 0)
     if samples < 0:
         raise ValueError(f"bayesian.samples={samples}: expected 0 (deterministic) or a number of samples")
     ckpt, _ = find_checkpoint(cfg, overrides)
     module = load_module(ckpt, cfg)
-    out_dir = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_out_dir(ckpt, split, samples)
+    out_dir = Path(cfg.out_dir).expanduser() if cfg.out_dir else default_out_dir(ckpt, split, samples)
     out_dir = check_writable(out_dir.resolve(), "set out_dir=... to a writable folder")
 
     dm = instantiate(cfg.data, _recursive_=False)
-    dm.use_encoding(precomputed_encoding(module, cfg.encoding.get("precompute", True)))
+    dm.use_encoding(precomputed_encoding(module, cfg.encoding.precompute))
     ds = dm.dataset(split)
     if module.inputs.get("encoding"):
         ds.require_depth(f"the {module.stage_name!r} checkpoint {ckpt} (depth encoding {module.inputs['encoding']!r})")
@@ -82,14 +80,14 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     if frames:
         check_ground_truth(np.stack([np.asarray(f.pose, dtype=np.float64) for f in frames]),
                            [str(f.color_path) for f in frames], where=f"split {split!r} of {dm.scene_root}")
-    L.seed_everything(int(cfg.get("seed", 0)), verbose=False)  # the random crops of Bayesian sampling
+    L.seed_everything(cfg.seed, verbose=False)  # the random crops of Bayesian sampling
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
     log.info("evaluating %s (stage %s) on %d %s frames on %s%s", ckpt, module.stage_name, len(ds), split, device,
              f" with {samples} samples per frame" if samples > 1 else "")
     metrics = evaluate_module(
         module, dm, out_dir, checkpoint=ckpt, device=device, precision=cfg.trainer.get("precision"), split=split,
-        report=bool(cfg.get("report", True)), samples=samples, dropout=bool(bcfg.get("dropout", True)),
-        max_rows=bcfg.get("max_rows"), meta={"name": cfg.name, "data": str(dm.scene_root), "device": str(device)},
+        report=cfg.report, samples=samples, dropout=cfg.bayesian.dropout,
+        max_rows=cfg.bayesian.max_rows, meta={"name": cfg.name, "data": str(dm.scene_root), "device": str(device)},
         title=f"{cfg.name} · {module.stage_name}",
     )
     print(f"\nEvaluation of {ckpt} on the {split} split ({cfg.data.source} data) -> {out_dir}\n"

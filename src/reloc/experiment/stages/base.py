@@ -22,7 +22,7 @@ from lightning.pytorch.utilities.warnings import PossibleUserWarning
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.data.transforms import BatchPreprocessor
-from reloc.data.encodings import CHANNELS
+from reloc.data.encodings import CHANNELS, build_encoding
 from reloc.common.geometry import normalize_pose, pose_errors
 from reloc.common.errors import error_summary
 from reloc.experiment.registry import STAGE_INFO, StageInfo
@@ -59,17 +59,6 @@ def model_inputs(model_cfg: dict, encoding: dict) -> dict:
             return {"encoding": method, "in_channels": 3 + CHANNELS[method]}
         raise ValueError(f"model.input: expected rgb, depth or rgbd, got {inp!r}")
     raise ValueError(f"model.name: expected posenet or dual_stream, got {kind!r}")
-
-
-def stream_loss_config(loss: dict, stream: str) -> dict:
-    """The single-stream loss config of ``stream`` (``color``, ``depth`` or ``fused``) from ``conf/loss``."""
-    kind = loss.get("kind", "euclidean")
-    out = {"kind": kind, "aux_weights": loss.get("aux_weights", [0.3, 0.3, 1.0])}
-    if kind == "learned":
-        out.update({k: loss[k] for k in ("distance", "s_x_init", "s_q_init") if k in loss})
-    else:
-        out.update(loss.get(stream) or {})
-    return out
 
 
 def depth_input(depth_enc: torch.Tensor) -> torch.Tensor:
@@ -136,11 +125,12 @@ class PoseStage(L.LightningModule):
                                    "short_side": None if short_side is None else int(short_side),
                                    "augment": augment, "depth_augment": depth_augment})
         self.inputs = model_inputs(model, encoding)
+        spec = build_encoding(encoding, self.inputs["encoding"])
         self.preprocess = BatchPreprocessor(
             crop_size=crop,
             encoding=self.inputs["encoding"],
-            max_depth=encoding.get("max_depth", 10.0),
-            normal_sigma=encoding.get("normal_sigma", 0.0),
+            max_depth=spec.max_depth,
+            normal_sigma=spec.normal_sigma,
             color_aug=augment,
             depth_aug=depth_augment,
         )

@@ -18,9 +18,9 @@ import logging
 import torch
 from torch import nn
 
-from reloc.models.losses import build_loss
+from reloc.models.losses import build_dual_loss, build_loss
 from reloc.models import build_model
-from reloc.experiment.stages.base import PoseStage, stream_loss_config
+from reloc.experiment.stages.base import PoseStage
 
 log = logging.getLogger(__name__)
 
@@ -29,14 +29,6 @@ log = logging.getLogger(__name__)
 DUAL_ONLY_KEYS = ("fusion", "fusion_dim", "fusion_dropout", "concat_dropout", "same_init", "fusion_init")
 #: model.fusion_init → the blend of the (colour, depth) stream regressors the fusion layers start from
 FUSION_INITS = {"random": None, "color": (1.0, 0.0), "mean": (0.5, 0.5)}
-
-
-def _dual_model_cfg(model: dict, inputs: dict) -> dict:
-    cfg = dict(model)
-    for k in ("depth_encoding", "input", "same_init", "fusion_init"):
-        cfg.pop(k, None)
-    cfg.update(color_channels=inputs["color_channels"], depth_channels=inputs["depth_channels"])
-    return cfg
 
 
 class _DualStage(PoseStage):
@@ -50,11 +42,10 @@ class _DualStage(PoseStage):
         if self.hparams.model["name"] != "dual_stream":
             raise ValueError(f"stage {self.stage_name} trains the dual-stream model; got model.name={self.hparams.model['name']!r} "
                              "(PoseNet baselines use +stage=single)")
-        self.model = build_model(_dual_model_cfg(self.hparams.model, self.inputs))
+        self.model = build_model(self.hparams.model, color_channels=self.inputs["color_channels"],
+                                 depth_channels=self.inputs["depth_channels"])
         self.match_input_norm()
-        loss = self.hparams.loss
-        self.criterion = build_loss({"kind": "dual_stream", "terms": list(self.loss_terms),
-                                     **{s: stream_loss_config(loss, s) for s in ("color", "depth", "fused")}})
+        self.criterion = build_dual_loss(self.hparams.loss, self.loss_terms)
 
     def head_poses(self, out: dict) -> dict[str, torch.Tensor]:
         heads = {"color": out["color"]["pose"], "depth": out["depth"]["pose"]}
@@ -154,16 +145,13 @@ class SingleStage(PoseStage, stage="single"):
         super().__init__(*args, **kwargs)
         if self.hparams.model["name"] != "posenet":
             raise ValueError(f"+stage=single trains a PoseNet model; got model.name={self.hparams.model['name']!r}")
-        cfg = dict(self.hparams.model)
-        # input selection is the stage's business; dual-stream-only keys (an experiment such as smoke
-        # may set them for both kinds of model) do not apply to a single network
-        for k in ("depth_encoding", "input", *DUAL_ONLY_KEYS):
-            cfg.pop(k, None)
-        cfg["in_channels"] = self.inputs["in_channels"]
-        self.model = build_model(cfg)
+        # dual-stream-only keys (an experiment such as smoke may set them for both kinds of model) do not
+        # apply to a single network
+        cfg = {k: v for k, v in self.hparams.model.items() if k not in DUAL_ONLY_KEYS}
+        self.model = build_model(cfg, in_channels=self.inputs["in_channels"])
         self.match_input_norm()
         stream = "depth" if self.hparams.model.get("input") == "depth" else "color"
-        self.criterion = build_loss(stream_loss_config(self.hparams.loss, stream))
+        self.criterion = build_loss(self.hparams.loss, stream)
 
 
 def copy_matching(src: nn.Module, dst: nn.Module) -> int:
