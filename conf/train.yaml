@@ -78,6 +78,9 @@ stages:
     lr_scale: 0.1           # the paper's 0.8x is for SGD; with Adam 0.1x (docs/results.md; experiment=paper: 0.8)
     val_every: 60
     freeze_bn: false        # true: batch-norm statistics stay stage two's (layers in eval mode; weights still train)
+    # true: when stage three ends worse on validation (the objective below) than stage two did, final.ckpt keeps
+    # stage two's weights (metrics.json: kept_start); on 400 frames training the streams again costs orientation
+    keep_better_start: true
   single:
     max_steps: 200          # PoseNet baselines (one network, one stage)
     lr_scale: 1.0

@@ -43,7 +43,7 @@ def test_stages_chain_across_invocations(scene, tmp_path):
     fusion = [k for k in s2 if k.startswith("model.fusion.") and k.endswith("weight")]
     assert fusion and any(not torch.equal(s1[k], s2[k]) for k in fusion), "stage two did not train the fusion layers"
 
-    train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
+    train(cfg_for(scene, tmp_path, "+stage=finetune_all", "stages.finetune_all.keep_better_start=false"))
     ckpt = torch.load(exp / "finetune_all" / "final.ckpt", map_location="cpu", weights_only=False)
     cfg = cfg_for(scene, tmp_path)
     base_lr, scale = cfg.optimizer.lr, cfg.stages.finetune_all.lr_scale
@@ -70,6 +70,33 @@ def test_stage_three_starts_from_stage_two_weights(scene, tmp_path):
     opt = opt["optimizer"] if isinstance(opt, dict) else opt
     cfg = runner.cfg
     assert opt.param_groups[0]["initial_lr"] == pytest.approx(cfg.stages.finetune_all.lr_scale * cfg.optimizer.lr)
+
+
+def test_stage_three_keeps_stage_two_weights_when_it_ends_worse_on_validation(scene, tmp_path, capsys):
+    """keep_better_start: stage three's last validation against stage two's (its metrics.json, here rewritten to
+    a start no training can beat, then to one any training beats) decides which weights final.ckpt holds."""
+    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+    exp = tmp_path / "smoke"
+    m2_path = exp / "finetune_fc" / "metrics.json"
+    m2 = json.loads(m2_path.read_text())
+    s2 = model_state(exp / "finetune_fc" / "final.ckpt")
+    weights = [k for k in s2 if k.startswith("model.")]
+    for start, kept in ((0.0, True), (1e6, False)):
+        m2["val"].update({"val/median_position_m": start, "val/median_orientation_deg": start})
+        m2_path.write_text(json.dumps(m2))
+        capsys.readouterr()
+        train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
+        m3 = json.loads((exp / "finetune_all" / "metrics.json").read_text())
+        s3 = model_state(exp / "finetune_all" / "final.ckpt")
+        assert m3["kept_start"]["kept"] is kept and m3["kept_start"]["previous"] == "finetune_fc"
+        assert m3["kept_start"]["start_objective"] == pytest.approx(start * 1.02)  # 1 x metres + 0.02 x degrees
+        assert all(torch.equal(s2[k], s3[k]) for k in weights) is kept
+        out = capsys.readouterr().out
+        if kept:  # stage two's weights, evaluated again by stage three: stage two's test medians exactly
+            assert m3["val"] == m2["val"] and m3["test"]["fused"] == m2["test"]["fused"]
+            assert "stage 3: ended worse on validation than it started" in out and "keeps the stage 2 weights" in out
+        else:
+            assert m3["val"] == m3["kept_start"]["trained_val"] and "ended worse" not in out
 
 
 def test_missing_previous_stage_is_trained_first(scene, tmp_path, caplog):

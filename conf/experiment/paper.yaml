@@ -34,5 +34,5 @@ scheduler:
 stages:
   separate: {max_steps: 30000, val_every: 2000}
   finetune_fc: {max_steps: 15000, val_every: 2500, feature_crops: 16, feature_batch_size: 256}
-  finetune_all: {max_steps: 20000, val_every: 2000, lr_scale: 0.8}
+  finetune_all: {max_steps: 20000, val_every: 2000, lr_scale: 0.8, keep_better_start: false}  # the paper keeps stage three
   single: {max_steps: 30000, val_every: 2000}

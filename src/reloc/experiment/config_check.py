@@ -172,6 +172,7 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("stages.finetune_fc.feature_crops", integer(1)),
     ("stages.finetune_fc.feature_batch_size", integer(1)),
     ("stages.finetune_all.freeze_bn", boolean),
+    ("stages.finetune_all.keep_better_start", boolean),
     ("trainer.precision", choice("32-true", "32", 32, "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true")),
     ("trainer.log_every_n_steps", integer(1)),
     ("bayesian.samples", integer(0, null=True)),

@@ -59,7 +59,7 @@ from reloc.experiment.layout import (
     ExperimentLayout,
     stage_dir_of,
 )
-from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_NAMES, STAGE_TABLE
+from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_INFO, STAGE_NAMES, STAGE_TABLE
 from reloc.experiment.stages.modules import STAGES, FinetuneFCStage
 
 log = logging.getLogger("reloc.train")
@@ -272,6 +272,45 @@ class Runner:
             if trainer.is_global_zero:  # final.ckpt holds all of last.ckpt's state (and is newer): no resume needs it
                 (stage_dir_of(self.path) / LAST).unlink(missing_ok=True)
 
+    class KeepBetterStart(L.Callback):
+        """``stages.<name>.keep_better_start``: when ``fit`` ends (before :class:`FinalCheckpoint` writes), compare the
+        stage's last validation with the previous stage's (its ``metrics.json`` ``val``, the same weights the stage
+        started from) on the sweep objective (``objective.metrics``), and where the stage ended worse put the
+        previous stage's weights back, so ``final.ckpt`` holds the better of the two. ``decision`` says what happened
+        (``metrics.json`` ``kept_start``)."""
+
+        def __init__(self, init: Path, previous: str, previous_val: dict, objective):
+            self.init, self.previous, self.previous_val, self.objective = init, previous, previous_val, objective
+            self.decision: dict | None = None
+
+        def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+            trained_val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+            where = f"stage {pl_module.stage_name}"
+            start, end = self.objective.value(self.previous_val, where), self.objective.value(trained_val, where)
+            self.decision = {"kept": end > start, "previous": self.previous, "start_objective": start,
+                             "trained_objective": end, "trained_val": trained_val}
+            if end > start:
+                load_weights(pl_module, self.init, from_stages=(self.previous,))
+                log.warning("%s ended worse on validation than it started (objective %.4f against %.4f, %s): "
+                            "final.ckpt keeps the %s weights it started from", where, end, start,
+                            self.objective.describe(), self.previous)
+
+    def keep_better_start(self, name: str, init: Path | None) -> KeepBetterStart | None:
+        """The :class:`KeepBetterStart` callback of stage ``name``, or None where it is off or there is nothing to
+        compare (no previous stage, or its ``metrics.json`` has no validation metrics)."""
+        from reloc.experiment.objective import Objective
+
+        if init is None or not self.cfg.stages[name].get("keep_better_start", False):
+            return None
+        prev = PREVIOUS[name]
+        path = self.layout.metrics_json(prev)
+        val = json.loads(path.read_text()).get("val") if path.is_file() else None
+        if not val or init.resolve() != self.layout.final(prev).resolve():
+            log.warning("stage %s: keep_better_start is on, but %s has no validation metrics of the weights it starts "
+                        "from (%s): the trained weights are kept", name, path, init)
+            return None
+        return self.KeepBetterStart(init, prev, val, Objective.from_config(self.cfg))
+
     @staticmethod
     def spawned(trainer: L.Trainer) -> bool:
         """Whether ``fit`` ran in spawned worker processes (``ddp_spawn``) and this is the main process."""
@@ -376,6 +415,9 @@ class Runner:
             log.info("stage %s: computed %d frozen stream features (%d crops/frame) in %.1fs",
                      name, len(feats), scfg.feature_crops, time.perf_counter() - tf)
             data = FeatureDataModule(feats, poses, scfg.feature_batch_size, self.dm)
+        guard = self.keep_better_start(name, init)
+        if guard is not None:  # before final.ckpt is written
+            trainer.callbacks.append(guard)
         trainer.callbacks.append(self.FinalCheckpoint(final))  # final.ckpt: written by rank zero when fit ends
         if resume is not None and trainer.world_size > 1:
             log.warning("stage %s: resuming under DDP (%d processes): weights, optimiser and RNG states are restored, but "
@@ -392,6 +434,10 @@ class Runner:
         result: dict[str, Any] = {"stage": name, "checkpoint": str(final),
                                   "train_time_s": module.train_time_before + time.perf_counter() - t0, "steps": steps,
                                   "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
+        if guard is not None and guard.decision is not None:
+            result["kept_start"] = guard.decision
+            if guard.decision["kept"]:  # final.ckpt holds the previous stage's weights: their validation metrics
+                result["val"] = dict(guard.previous_val)
         if resumed:
             result["resumed"] = {k: resumed[k] for k in ("step", "changed")}
         if module.skipped_nonfinite:
@@ -498,6 +544,12 @@ def results_table(results: dict[str, dict]) -> str:
         lines.append(f"{label:<26}{cells}")
     n = {c: rows[0][1][c]["n"] for c in conds}
     lines.append("frames: " + ", ".join(f"{c} {n[c]}" for c in conds))
+    for info in STAGE_TABLE:
+        kept = results.get(info.name, {}).get("kept_start")
+        if kept and kept["kept"]:
+            lines.append(f"{info.label}: ended worse on validation than it started (objective {kept['trained_objective']:.3f} "
+                         f"against {kept['start_objective']:.3f}), so it keeps the {STAGE_INFO[kept['previous']].label} "
+                         "weights it started from")
     return "\n".join(lines)
 
 
