@@ -9,6 +9,8 @@ import sys
 
 import pytest
 from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 
 from reloc.experiment.config_check import ConfigError, check_added_keys, check_config
 from reloc.common.paths import CONF_DIR
@@ -66,10 +68,27 @@ def test_every_problem_at_once_and_good_configs_pass():
         check_config(cfg_of("train", *overrides))
     for app in ("evaluate", "predict", "export"):
         check_config(cfg_of(app))
-    with pytest.raises(ConfigError, match=r"min_valid_depth=2: expected a number >= 0 <= 1"):
+    with pytest.raises(ConfigError, match=r"min_valid_depth=2.0: expected a number >= 0 <= 1"):  # typed: a float
         check_config(cfg_of("predict", "min_valid_depth=2"))
     with pytest.raises(ConfigError, match=r"backend='tensorrt' \(a string\): expected one of auto, eager"):
         check_config(cfg_of("predict", "backend=tensorrt"))
+
+
+@pytest.mark.parametrize("app, override, key", [
+    ("evaluate", "bayesian.samples=abc", "bayesian.samples"),
+    ("predict", "max_dt=soon", "max_dt"),
+    ("export", "formats=onnx", "formats"),
+    ("export", "onnx.opset=1.5", "onnx.opset"),
+])  # fmt: skip
+def test_app_options_are_typed(app, override, key):
+    """The options of reloc.evaluate/predict/export are dataclasses (reloc.common.options): a value of the wrong
+    type stops at composition, naming the key; the defaults come from the dataclass."""
+    with pytest.raises(ConfigCompositionException) as e:
+        cfg_of(app, override)
+    assert key in str(e.value) + str(e.value.__cause__)
+    cfg = cfg_of(app)
+    assert cfg.ckpt_path is None and (app == "export" or cfg.bayesian.samples == 0)
+    assert OmegaConf.get_type(cfg).__name__ == f"{app.capitalize()}Options"
 
 
 def test_added_keys_must_be_known():

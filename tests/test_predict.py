@@ -26,6 +26,7 @@ from reloc.data.io import DataError
 from reloc.common.paths import CONF_DIR
 from reloc.inference.folders import predict
 from reloc.inference.relocalizer import Relocalizer
+from reloc.scoring.predictions import PREDICT_COLUMNS, load_predictions
 
 SIZE = (64, 48)
 #: TUM's freiburg1 colour camera at 640x480
@@ -122,6 +123,10 @@ def test_seven_scenes_folder_without_poses(run, tmp_path):
         np.testing.assert_allclose(v, [*p[:3], *p[4:], p[3]], atol=1e-5, rtol=0)
     assert [r["path"] for r in rows] == [str(p) for p in paths]
     assert {r["sequence"] for r in rows} == {"today"} and "position_std_m" not in rows[0]
+    cols = load_predictions(out / "predictions.csv", PREDICT_COLUMNS)  # the one reader of prediction tables
+    np.testing.assert_array_equal(np.hstack([cols["pred_xyz"], cols["pred_quat"]]), pred)
+    assert cols["timestamp"].tolist() == ["0", "1", "2", "3", "4"]
+    assert cols["depth_fallback"].tolist() == [float(r["depth_fallback"]) for r in rows]
     assert not [p for p in out.rglob("*") if ".tmp" in p.name or p.name.startswith(".")]
 
 

@@ -35,7 +35,13 @@ from reloc.data.readers import (
     TUMRGBD,
     build_dataset,
     concat_datasets,
+    detect_kind,
+    list_seven_scenes_frames,
+    list_tum_frames,
     scale_intrinsics,
+    seven_scenes_intrinsics,
+    seven_scenes_sequences,
+    tum_intrinsics,
 )
 from reloc.data.schema import SAMPLE_KEYS
 from reloc.common.geometry import matrix_to_pose, pose_errors, pose_to_matrix
@@ -484,6 +490,49 @@ def test_tum_split_and_concat(tmp_path, no_warnings):
     assert len(both) == 5 and both.has_depth
     assert [f.sequence for f in both.frames] == [a.name] * 3 + [b.name] * 2
     assert set(both[4]) == set(SAMPLE_KEYS)
+
+
+# ------------------------------------------------------------------- without ground truth (reloc.predict)
+
+
+def test_folders_without_ground_truth_list_their_frames(tmp_path, no_warnings):
+    """A 7-Scenes scene without pose files and a TUM folder without groundtruth.txt, through the readers' listing."""
+    K_scene = np.array([[50.0, 0, 31.5], [0, 51, 23.5], [0, 0, 1]])
+    scene = write_seven_scenes(tmp_path, sequences={"seq-01": 3, "seq-02": 2}, intrinsics=K_scene)
+    for p in scene.rglob("*.pose.txt"):
+        p.unlink()
+    seq1, seq2 = scene / "seq-01", scene / "seq-02"
+    assert detect_kind(scene) == detect_kind(seq1) == "7scenes" and seven_scenes_sequences(scene) == {1: seq1, 2: seq2}
+    assert seven_scenes_sequences(seq1) == {}
+    listed = list_seven_scenes_frames(seq1, poses=False)
+    assert listed == [(i, seq1 / f"frame-{i:06d}.color.png", seq1 / f"frame-{i:06d}.depth.png", None) for i in range(3)]
+    with pytest.raises(DataError, match=r"frame-000000\.color\.png has no pose file: expected .*frame-000000\.pose\.txt"):
+        list_seven_scenes_frames(seq1)
+    (seq2 / "frame-000001.depth.png").unlink()
+    with pytest.raises(DataError, match=r"frame-000001\.color\.png has no depth file: .*16-bit PNG.*\); the hint$"):
+        list_seven_scenes_frames(seq2, poses=False, depth_hint="; the hint")
+    assert [d for _, _, d, _ in list_seven_scenes_frames(seq2, depth=False, poses=False)] == [None, None]
+    # K: the sequence's camera-intrinsics.txt, else the scene's, else the 7-Scenes default at the image size
+    np.testing.assert_allclose(seven_scenes_intrinsics(seq1, (64, 48), scene), K_scene)
+    np.testing.assert_allclose(seven_scenes_intrinsics(seq1, (64, 48)), seven_scenes_K((64, 48)))
+    with pytest.raises(DataError, match="has no pose file"):
+        SevenScenes(scene, "all")
+
+    tum = write_tum(tmp_path, n=4)
+    (tum / "groundtruth.txt").unlink()
+    assert detect_kind(tum) == "tum" and detect_kind(tmp_path) is None
+    rgb = [ln.split() for ln in (tum / "rgb.txt").read_text().splitlines() if not ln.startswith("#")]
+    dep = [ln.split() for ln in (tum / "depth.txt").read_text().splitlines() if not ln.startswith("#")]
+    frames, skipped = list_tum_frames(tum, groundtruth=False)
+    assert skipped == {"no_depth": 0, "no_groundtruth": 0}
+    assert [f.color for f in frames] == [tum / r[1] for r in rgb] and [f.depth for f in frames] == [tum / r[1] for r in dep]
+    np.testing.assert_allclose([f.timestamp for f in frames], [float(r[0]) for r in rgb], rtol=0, atol=1e-6)
+    assert all(f.pose is None and f.pose_timestamp is None for f in frames)
+    with pytest.raises(DataError, match=r"groundtruth\.txt does not exist"):
+        TUMRGBD(tum)
+    (tum / "depth.txt").unlink()  # an RGB-only model reads neither
+    assert [f.depth for f in list_tum_frames(tum, depth=False, groundtruth=False)[0]] == [None] * 4
+    np.testing.assert_allclose(tum_intrinsics("auto", tum, (640, 480))[0, 0], 517.3)
 
 
 

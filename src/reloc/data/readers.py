@@ -9,6 +9,11 @@ silently: frames with INF/NaN poses (7-Scenes) and TUM colour frames without a d
 ground-truth match are dropped and reported in one :class:`~reloc.data.io.DataWarning`, and
 counted in ``self.skipped``.
 
+The readers find their frames with public functions that also run without ground truth, which is how
+``reloc.predict`` lists a folder to relocalize: :func:`detect_kind`, :func:`seven_scenes_sequences` and
+:func:`list_seven_scenes_frames` (``poses=False``) with :func:`seven_scenes_intrinsics`, and
+:func:`list_tum_frames` (``groundtruth=False``) with :func:`tum_intrinsics`.
+
 Intrinsics: a ``K`` given explicitly (``intrinsics=`` as a 3x3 matrix) or read from a file is
 taken to be at the resolution of the stored images, as is. Built-in defaults (7-Scenes depth
 camera, TUM presets, the Cambridge default) are defined at a reference resolution and scaled to
@@ -22,6 +27,7 @@ import re
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -48,9 +54,15 @@ __all__ = [
     "CAMBRIDGE_FOCAL",
     "CAMBRIDGE_SIZE",
     "scale_intrinsics",
-    "scan_frame_files",
+    "detect_kind",
     "SizeCheck",
+    "seven_scenes_sequences",
+    "list_seven_scenes_frames",
+    "seven_scenes_intrinsics",
     "SevenScenes",
+    "TUMFrame",
+    "list_tum_frames",
+    "tum_intrinsics",
     "TUMRGBD",
     "TUM_TIME_BLOCKS",
     "resolve_time_blocks",
@@ -93,6 +105,15 @@ def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[i
     convention of :func:`reloc.data.transforms.scale_intrinsics` (pixel centres on the half-pixel grid)."""
     sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
     return _scale_K(torch.as_tensor(np.asarray(K, dtype=np.float64)), sx, sy).numpy()
+
+
+def detect_kind(root: Path) -> str | None:
+    """``"tum"`` for a TUM RGB-D sequence folder (it has an ``rgb.txt``), ``"7scenes"`` for a 7-Scenes sequence or
+    scene folder (``frame-XXXXXX.*`` files or ``seq-XX`` folders), else ``None``."""
+    names = [e.name for e in os.scandir(root)]
+    if "rgb.txt" in names:
+        return "tum"
+    return "7scenes" if any(_FRAME_FILE.match(n) or _SEQ_DIR.match(n) for n in names) else None
 
 
 def _check_root(root: str | os.PathLike, what: str) -> Path:
@@ -153,16 +174,42 @@ class SizeCheck:
                 "have the same size"
             )
 
+    def files(self, color: Path, depth: Path | None = None) -> None:
+        """Check a colour image (and its depth image, a 16-bit PNG) from their headers."""
+        self(color, image_info(color)[0], "colour")
+        if depth is not None:
+            self(depth, check_depth_header(depth), "depth")
+
 
 # ---------------------------------------------------------------------------------- 7-Scenes
 
 
-def scan_frame_files(folder: Path) -> dict[str, dict[int, Path]]:
-    """The ``frame-XXXXXX.{color.png|color.jpg, depth.png, pose.txt}`` files of a 7-Scenes sequence folder.
+def seven_scenes_sequences(root: Path) -> dict[int, Path]:
+    """The ``seq-XX`` folders of a 7-Scenes scene folder by sequence number (empty for a sequence folder)."""
+    dirs: dict[int, Path] = {}
+    for e in os.scandir(root):
+        m = _SEQ_DIR.match(e.name)
+        if m and e.is_dir():
+            n = int(m.group(1))
+            if n in dirs:
+                raise DataError(f"7-Scenes {root}: folders {dirs[n].name} and {e.name} are both sequence {n}")
+            dirs[n] = Path(e.path)
+    return dirs
 
-    Returns ``{"color": {frame number: path}, "depth": {...}, "pose": {...}}``; raises :class:`DataError`
-    for a folder without colour frames or a frame with two colour files. Shared by :class:`SevenScenes`
-    and ``reloc.predict`` (which needs no pose files).
+
+#: the files of a frame besides its colour image: kind -> (name suffix, what it must hold)
+_FRAME_PARTS = {"depth": ("depth.png", "a 16-bit PNG in millimetres"), "pose": ("pose.txt", "a 4x4 camera-to-world matrix")}
+
+
+def list_seven_scenes_frames(folder: Path, depth: bool = True, poses: bool = True,
+                             depth_hint: str = "") -> list[tuple[int, Path, Path | None, Path | None]]:
+    """``(frame number, colour, depth, pose)`` of every frame of a 7-Scenes sequence folder, by frame number.
+
+    The files are ``frame-XXXXXX.color.png`` (or ``.color.jpg``), ``.depth.png`` and ``.pose.txt``. With
+    ``depth=False`` / ``poses=False`` those files are neither required nor returned (``None``): ``reloc.predict``
+    reads no poses, and an RGB-only model no depth. Raises :class:`DataError` for a folder without colour
+    frames, a frame with two colour files, a frame without a required depth or pose file (``depth_hint`` is
+    added to the error for a depth file) and a required depth or pose file without a colour image.
     """
     files: dict[str, dict[int, Path]] = {"color": {}, "depth": {}, "pose": {}}
     for e in os.scandir(folder):
@@ -177,9 +224,35 @@ def scan_frame_files(folder: Path) -> dict[str, dict[int, Path]]:
             files["color"][num] = p
         elif (kind, ext) in (("depth", "png"), ("pose", "txt")):
             files[kind][num] = p
-    if not files["color"]:
+    color = files["color"]
+    if not color:
         raise DataError(f"7-Scenes sequence folder {folder} contains no frame-XXXXXX.color.png (or .color.jpg) files")
-    return files
+    for kind in [k for k, wanted in (("depth", depth), ("pose", poses)) if wanted]:
+        suffix, what = _FRAME_PARTS[kind]
+        missing = sorted(set(color) - set(files[kind]))
+        if missing:
+            c = color[missing[0]]
+            raise DataError(f"frame {c} has no {kind} file: expected {folder / (c.name.split('.')[0] + '.' + suffix)} "
+                            f"({what})" + (depth_hint if kind == "depth" else ""))
+        orphans = sorted(set(files[kind]) - set(color))
+        if orphans:
+            p = files[kind][orphans[0]]
+            raise DataError(
+                f"{kind} file {p} has no colour image (expected {folder / (p.name.split('.')[0] + '.color.png')} or "
+                f".color.jpg)" + (f"; {len(orphans) - 1} more such file(s) in {folder.name}" if len(orphans) > 1 else "")
+            )
+    return [(n, color[n], files["depth"].get(n) if depth else None, files["pose"].get(n) if poses else None)
+            for n in sorted(color)]
+
+
+def seven_scenes_intrinsics(folder: Path, size: tuple[int, int], scene: Path | None = None) -> np.ndarray:
+    """``K`` of the 7-Scenes sequence ``folder`` whose images are ``size = (W, H)``: its ``camera-intrinsics.txt``, else
+    the scene folder's (``scene``), both as is, else the depth camera's f = 585, c = (320, 240) at 640x480 scaled to
+    ``size``."""
+    for where in (folder, scene):
+        if where is not None and (where / "camera-intrinsics.txt").is_file():
+            return load_intrinsics_txt(where / "camera-intrinsics.txt")
+    return scale_intrinsics(SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE, size)
 
 
 class SevenScenes(FrameDataset):
@@ -228,7 +301,7 @@ class SevenScenes(FrameDataset):
         self.root, self.split = root, split
         K_user = _as_K(intrinsics, "SevenScenes") if intrinsics is not None else None
 
-        seq_dirs = self._sequence_dirs(root)
+        seq_dirs = seven_scenes_sequences(root)
         if seq_dirs:
             self.layout = "scene"
             if split == "all":
@@ -251,32 +324,22 @@ class SevenScenes(FrameDataset):
                 "files; expected a 7-Scenes scene folder (e.g. chess/) or a flat tsdf-fusion frame folder"
             )
 
-        scene_K = load_intrinsics_txt(root / "camera-intrinsics.txt") if (root / "camera-intrinsics.txt").is_file() else None
         frames_meta: list[tuple] = []
         matrices: list[np.ndarray] = []
         self.skipped: dict[str, int] = {}
         for seq, folder in folders:
             condition = _read_condition(folder)
-            seq_K_file = folder / "camera-intrinsics.txt"
-            seq_K = load_intrinsics_txt(seq_K_file) if folder != root and seq_K_file.is_file() else scene_K
             check = SizeCheck(f"sequence {seq!r}")
             seq_meta = []
-            for num, color, depth, pose in self._index_folder(folder, seq):
-                csize, _ = image_info(color)
-                check(color, csize, "colour")
-                check(depth, check_depth_header(depth), "depth")
+            for num, color, depth, pose in list_seven_scenes_frames(folder):
+                check.files(color, depth)
                 T = load_pose_txt(pose)
                 if not np.isfinite(T).all():
                     self.skipped[seq] = self.skipped.get(seq, 0) + 1
                     continue
                 matrices.append(T)
                 seq_meta.append((color, depth, seq, condition, num))
-            if K_user is not None:
-                K = K_user
-            elif seq_K is not None:
-                K = seq_K
-            else:
-                K = scale_intrinsics(SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE, check.size)
+            K = K_user if K_user is not None else seven_scenes_intrinsics(folder, check.size, root)
             frames_meta += [(*m, K) for m in seq_meta]  # one K per sequence, shared by its frames
 
         if self.skipped:
@@ -303,18 +366,6 @@ class SevenScenes(FrameDataset):
             for (color, depth, seq, cond, num, K), p in zip(frames_meta, poses)
         ]
         super().__init__(frames, name=root.name)
-
-    @staticmethod
-    def _sequence_dirs(root: Path) -> dict[int, Path]:
-        dirs: dict[int, Path] = {}
-        for e in os.scandir(root):
-            m = _SEQ_DIR.match(e.name)
-            if m and e.is_dir():
-                n = int(m.group(1))
-                if n in dirs:
-                    raise DataError(f"7-Scenes {root}: folders {dirs[n].name} and {e.name} are both sequence {n}")
-                dirs[n] = Path(e.path)
-        return dirs
 
     def _read_split(self, root: Path, split: str, seq_dirs: dict[int, Path]) -> list[int]:
         path = root / self.SPLIT_FILES[split]
@@ -343,35 +394,6 @@ class SevenScenes(FrameDataset):
         if not nums:
             raise DataError(f"split file {path} names no sequence (expected lines like 'sequence1')")
         return sorted(nums)
-
-    @staticmethod
-    def _index_folder(folder: Path, seq: str) -> list[tuple[int, Path, Path, Path]]:
-        """``(frame number, colour, depth, pose)`` of every frame in ``folder``, by frame number."""
-        files = scan_frame_files(folder)
-        color, depth, pose = files["color"], files["depth"], files["pose"]
-        entries = []
-        for num in sorted(color):
-            stem = color[num].name.split(".")[0]
-            if num not in depth:
-                raise DataError(
-                    f"frame {color[num]} has no depth file: expected {folder / (stem + '.depth.png')} "
-                    "(a 16-bit PNG in millimetres)"
-                )
-            if num not in pose:
-                raise DataError(
-                    f"frame {color[num]} has no pose file: expected {folder / (stem + '.pose.txt')} "
-                    "(a 4x4 camera-to-world matrix)"
-                )
-            entries.append((num, color[num], depth[num], pose[num]))
-        for kind, files in (("depth", depth), ("pose", pose)):
-            orphans = sorted(set(files) - set(color))
-            if orphans:
-                raise DataError(
-                    f"{kind} file {files[orphans[0]]} has no colour image (expected "
-                    f"{folder / (files[orphans[0]].name.split('.')[0] + '.color.png')} or .color.jpg)"
-                    + (f"; {len(orphans) - 1} more such file(s) in {seq}" if len(orphans) > 1 else "")
-                )
-        return entries
 
 
 # ------------------------------------------------------------------------------------- TUM
@@ -449,6 +471,91 @@ def associate_nearest(a: np.ndarray, b: np.ndarray, max_dt: float) -> np.ndarray
     best = np.where(dr < dl, right, left)
     dist = np.minimum(dl, dr)
     return np.where(dist <= max_dt, order[best], -1)
+
+
+class TUMFrame(NamedTuple):
+    """A colour frame of a TUM RGB-D sequence with its matches (``None`` for a file that was not read)."""
+
+    timestamp: float
+    color: Path
+    depth_timestamp: float | None = None
+    depth: Path | None = None
+    pose_timestamp: float | None = None
+    pose: np.ndarray | None = None  # (7,) float64: groundtruth.txt's tx ty tz qx qy qz qw
+
+
+def list_tum_frames(root: Path, max_dt: float = 0.02, depth: bool = True,
+                    groundtruth: bool = True) -> tuple[list[TUMFrame], dict[str, int]]:
+    """The colour frames (``rgb.txt``) of the TUM RGB-D sequence folder ``root`` in time order, with their matches.
+
+    Each colour frame is matched to a depth image of ``depth.txt`` one-to-one (:func:`associate_one_to_one`)
+    and to the nearest line of ``groundtruth.txt`` (:func:`associate_nearest`), both within ``max_dt``
+    seconds; ``depth=False`` / ``groundtruth=False`` do not read that file (``reloc.predict`` needs no ground
+    truth, an RGB-only model no depth). Colour frames without a match are dropped and reported in one
+    :class:`DataWarning`; returns the frames and ``{"no_depth": n, "no_groundtruth": m}`` (the dropped
+    counts). Raises :class:`DataError` for a bad list file and when no frame is left.
+    """
+    if not max_dt > 0:
+        raise ValueError(f"max_dt must be positive, got {max_dt}")
+    t_rgb, rgb_rows = _read_tum_list(root / "rgb.txt", 2, "rgb")
+    if depth:
+        t_depth, depth_rows = _read_tum_list(root / "depth.txt", 2, "depth")
+        depth_of = associate_one_to_one(t_rgb, t_depth, max_dt)
+    if groundtruth:
+        gt_path = root / "groundtruth.txt"
+        t_gt, gt_rows = _read_tum_list(gt_path, 8, "groundtruth")
+        try:
+            gt = np.array([[parse_number(v) for v in r] for r in gt_rows], dtype=np.float64)
+        except ValueError as e:
+            raise DataError(f"TUM groundtruth file {gt_path}: not a number ({e})") from e
+        gt_of = associate_nearest(t_rgb, t_gt, max_dt)
+    frames: list[TUMFrame] = []
+    skipped = {"no_depth": 0, "no_groundtruth": 0}
+    for i in map(int, np.argsort(t_rgb, kind="stable")):
+        f = TUMFrame(float(t_rgb[i]), root / rgb_rows[i][0])
+        if depth and i not in depth_of:
+            skipped["no_depth"] += 1
+        elif groundtruth and gt_of[i] < 0:
+            skipped["no_groundtruth"] += 1
+        else:
+            if depth:
+                f = f._replace(depth_timestamp=float(t_depth[depth_of[i]]), depth=root / depth_rows[depth_of[i]][0])
+            if groundtruth:
+                f = f._replace(pose_timestamp=float(t_gt[gt_of[i]]), pose=gt[gt_of[i]])
+            frames.append(f)
+    if len(frames) < len(t_rgb):
+        why = [f"{skipped['no_depth']} without a depth image"] * depth
+        why += [f"{skipped['no_groundtruth']} without ground truth"] * groundtruth
+        _warn_skipped(f"TUM RGB-D {root}: dropped {len(t_rgb) - len(frames)} of {len(t_rgb)} colour frame(s) with no "
+                      f"match within max_dt={max_dt}s ({', '.join(why)})")
+    if not frames:
+        needs = " and ".join(["a depth image"] * depth + ["a ground-truth pose"] * groundtruth)
+        raise DataError(f"TUM RGB-D {root}: no colour frame has {needs} within max_dt={max_dt}s")
+    return frames, skipped
+
+
+def tum_intrinsics(intrinsics, root: Path, size: tuple[int, int]) -> np.ndarray:
+    """``K`` of the TUM sequence folder ``root`` whose images are ``size = (W, H)``: ``intrinsics`` is ``"auto"``
+    (the freiburg camera named in the folder name), a preset of :data:`TUM_INTRINSICS` (both scaled from 640x480 to
+    ``size``) or a 3x3 matrix (as is)."""
+    if not isinstance(intrinsics, str):
+        return _as_K(intrinsics, "TUMRGBD")
+    name = intrinsics.lower()
+    if name == "auto":
+        m = re.search(r"(?:freiburg|fr)([123])", root.name.lower())
+        if not m:
+            raise DataError(
+                f"cannot tell the TUM camera (freiburg1/2/3) from the folder name {root.name!r} of {root}; "
+                "pass intrinsics='freiburg1', 'freiburg2', 'freiburg3' or a 3x3 matrix"
+            )
+        name = f"freiburg{m.group(1)}"
+    if name not in TUM_INTRINSICS:
+        raise ValueError(
+            f"unknown TUM intrinsics {intrinsics!r}: expected 'auto', {', '.join(map(repr, TUM_INTRINSICS))} "
+            "or a 3x3 matrix"
+        )
+    fx, fy, cx, cy = TUM_INTRINSICS[name]
+    return scale_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64), TUM_SIZE, size)
 
 
 #: defaults of :class:`TUMRGBD`'s ``time_blocks`` split (frames per block, held-out period, gap frames)
@@ -531,7 +638,7 @@ class TUMRGBD(FrameDataset):
     x-y-z-w order, converted here to our w-x-y-z on the ``qw >= 0`` hemisphere); ``#`` lines are
     comments. Each colour frame is matched to a depth image one-to-one (greedy by smallest time
     difference, as TUM's ``associate.py``) and to the nearest ground-truth pose, both within
-    ``max_dt`` seconds; colour frames without a match are dropped and reported in one
+    ``max_dt`` seconds (:func:`list_tum_frames`); colour frames without a match are dropped and reported in one
     :class:`DataWarning` (``self.skipped = {"no_depth": n, "no_groundtruth": m}``).
 
     ``intrinsics``: ``"auto"`` picks ``freiburg1/2/3`` from the folder name, or name the preset, or
@@ -582,85 +689,44 @@ class TUMRGBD(FrameDataset):
                 f"TUM RGB-D split must be one of {self.SPLITS} (got {split!r}); a TUM sequence folder is one "
                 "split as a whole (choose the folder per split), or is split by time with time_blocks="
             )
-        if not max_dt > 0:
-            raise ValueError(f"max_dt must be positive, got {max_dt}")
         self.time_blocks = resolve_time_blocks(time_blocks)
         self.root, self.split, self.max_dt = root, split, max_dt
         seq = root.name
 
-        t_rgb, rgb_rows = _read_tum_list(root / "rgb.txt", 2, "rgb")
-        t_depth, depth_rows = _read_tum_list(root / "depth.txt", 2, "depth")
-        gt_path = root / "groundtruth.txt"
-        t_gt, gt_rows = _read_tum_list(gt_path, 8, "groundtruth")
-        try:
-            gt = np.array([[parse_number(v) for v in r] for r in gt_rows], dtype=np.float64)
-        except ValueError as e:
-            raise DataError(f"TUM groundtruth file {gt_path}: not a number ({e})") from e
-
-        depth_of = associate_one_to_one(t_rgb, t_depth, max_dt)
-        gt_of = associate_nearest(t_rgb, t_gt, max_dt)
-        no_depth = no_gt = 0
-        keep: list[tuple[int, int, int]] = []
-        for i in np.argsort(t_rgb, kind="stable"):
-            i = int(i)
-            if i not in depth_of:
-                no_depth += 1
-            elif gt_of[i] < 0:
-                no_gt += 1
-            else:
-                keep.append((i, depth_of[i], int(gt_of[i])))
-        self.skipped = {"no_depth": no_depth, "no_groundtruth": no_gt}
-        if no_depth or no_gt:
-            _warn_skipped(
-                f"TUM RGB-D {seq}: dropped {no_depth + no_gt} of {len(t_rgb)} colour frame(s) with no match "
-                f"within max_dt={max_dt}s ({no_depth} without a depth image, {no_gt} without ground truth)"
-            )
-        if not keep:
-            raise DataError(
-                f"TUM RGB-D {root}: no colour frame has both a depth image and a ground-truth pose within "
-                f"max_dt={max_dt}s"
-            )
-
+        keep, self.skipped = list_tum_frames(root, max_dt)
         check = SizeCheck(f"sequence {seq!r}")
-        colors, depths = [], []
-        for i, j, _ in keep:
-            c = root / rgb_rows[i][0]
-            d = root / depth_rows[j][0]
-            csize, _ = image_info(c)
-            check(c, csize, "colour")
-            check(d, check_depth_header(d), "depth")
-            colors.append(c)
-            depths.append(d)
-
-        g = gt[[k for _, _, k in keep]]
+        for f in keep:
+            check.files(f.color, f.depth)
+        gt_path = root / "groundtruth.txt"
+        g = np.stack([f.pose for f in keep])
         if not np.isfinite(g).all():
-            bad = keep[int(np.where(~np.isfinite(g).all(1))[0][0])][2]
-            raise DataError(f"TUM groundtruth file {gt_path}: non-finite values at timestamp {t_gt[bad]:.6f}")
+            bad = keep[int(np.where(~np.isfinite(g).all(1))[0][0])]
+            raise DataError(f"TUM groundtruth file {gt_path}: non-finite values at timestamp {bad.pose_timestamp:.6f}")
         q_xyzw = g[:, 3:7]
         norms = np.linalg.norm(q_xyzw, axis=1)
         if np.abs(norms - 1).max() > 1e-2:
-            bad = keep[int(np.argmax(np.abs(norms - 1)))][2]
+            bad = int(np.argmax(np.abs(norms - 1)))
             raise DataError(
-                f"TUM groundtruth file {gt_path}: quaternion (qx qy qz qw) at timestamp {t_gt[bad]:.6f} has "
-                f"norm {np.linalg.norm(gt[bad, 3:7]):.4f}, expected a unit quaternion"
+                f"TUM groundtruth file {gt_path}: quaternion (qx qy qz qw) at timestamp {keep[bad].pose_timestamp:.6f} "
+                f"has norm {norms[bad]:.4f}, expected a unit quaternion"
             )
         q_wxyz = canonical_quaternion(torch.from_numpy(q_xyzw[:, [3, 0, 1, 2]])).numpy()
         poses = np.concatenate([g[:, :3], q_wxyz], axis=1)
 
-        K = self._intrinsics(intrinsics, root, check.size)
+        K = tum_intrinsics(intrinsics, root, check.size)
         condition = _read_condition(root)
         frames = [
             Frame(
-                color_path=c,
-                depth_path=d,
+                color_path=f.color,
+                depth_path=f.depth,
                 pose=p,
                 K=K,
                 sequence=seq,
                 condition=condition,
                 depth_scale=float(depth_scale),
-                extra={"timestamp": float(t_rgb[i]), "depth_timestamp": float(t_depth[j]), "pose_timestamp": float(t_gt[k])},
+                extra={"timestamp": f.timestamp, "depth_timestamp": f.depth_timestamp, "pose_timestamp": f.pose_timestamp},
             )
-            for c, d, p, (i, j, k) in zip(colors, depths, poses, keep)
+            for f, p in zip(keep, poses)
         ]
         if self.time_blocks is not None:
             frames = self._time_block_split(frames, root, split, self.time_blocks)
@@ -681,28 +747,6 @@ class TUMRGBD(FrameDataset):
                 f"{tb['period'] - 1}); use a smaller time_blocks.size or time_blocks.period, or a longer sequence"
             )
         return [frames[n] for n in chosen]
-
-    @staticmethod
-    def _intrinsics(intrinsics, root: Path, size: tuple[int, int]) -> np.ndarray:
-        if isinstance(intrinsics, str):
-            name = intrinsics.lower()
-            if name == "auto":
-                m = re.search(r"(?:freiburg|fr)([123])", root.name.lower())
-                if not m:
-                    raise DataError(
-                        f"cannot tell the TUM camera (freiburg1/2/3) from the folder name {root.name!r} of {root}; "
-                        "pass intrinsics='freiburg1', 'freiburg2', 'freiburg3' or a 3x3 matrix"
-                    )
-                name = f"freiburg{m.group(1)}"
-            if name not in TUM_INTRINSICS:
-                raise ValueError(
-                    f"unknown TUM intrinsics {intrinsics!r}: expected 'auto', {', '.join(map(repr, TUM_INTRINSICS))} "
-                    "or a 3x3 matrix"
-                )
-            fx, fy, cx, cy = TUM_INTRINSICS[name]
-            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-            return scale_intrinsics(K, TUM_SIZE, size)
-        return _as_K(intrinsics, "TUMRGBD")
 
 
 # --------------------------------------------------------------------------------- PoseNet

@@ -46,8 +46,8 @@ name unless final>]``), each written atomically:
   pred_qz`` (unit quaternion, ``qw >= 0``), with ``bayesian.samples > 1`` also ``position_std_m,
   orientation_std_deg``, and for models with a depth input ``depth_valid_fraction, depth_fallback``
   (1 where less than ``min_valid_depth`` of the frame had a valid depth and the dual-stream network's
-  colour stream gave the pose, :class:`reloc.inference.relocalizer.Relocalizer`); :func:`reloc.scoring.predictions.load_predictions`
-  reads it.
+  colour stream gave the pose, :class:`reloc.inference.relocalizer.Relocalizer`); ``load_predictions(path,
+  PREDICT_COLUMNS)`` (:mod:`reloc.scoring.predictions`) reads it.
 - ``predict.json``: provenance (checkpoint, stage, head, inputs, short side, crop, samples, device,
   backend, input, frame count, files) and ``frames_per_second`` (reading, decoding and relocalizing,
   also printed).
@@ -60,15 +60,11 @@ runs on this one) and go through the network in batches, by the ``backend`` (:mo
 
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import os
-import re
 import shutil
 import time
 import uuid
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,27 +79,17 @@ from torch.utils.data import DataLoader, Dataset
 
 from reloc.common.atomic import check_writable, write_json, write_text
 from reloc.experiment.config_check import check_added_keys, check_config
-from reloc.data.io import (
-    DataError,
-    DataWarning,
-    check_depth_header,
-    image_info,
-    intrinsics_problem,
-    load_color,
-    load_depth,
-    load_intrinsics_txt,
-)
+from reloc.data.io import DataError, intrinsics_problem, load_color, load_depth
 from reloc.data.readers import (
-    SEVEN_SCENES_DEPTH_K,
-    SEVEN_SCENES_SIZE,
-    TUMRGBD,
     SizeCheck,
-    _read_tum_list,
-    associate_one_to_one,
-    scale_intrinsics,
-    scan_frame_files,
+    detect_kind,
+    list_seven_scenes_frames,
+    list_tum_frames,
+    seven_scenes_intrinsics,
+    seven_scenes_sequences,
+    tum_intrinsics,
 )
-from reloc.scoring.predictions import POSE_FIELDS
+from reloc.scoring.predictions import OPTIONAL_PREDICTION_COLUMNS, POSE_FIELDS, write_predictions_csv
 from reloc.scoring.scorer import pick_device
 from reloc.common.geometry import pose_to_matrix
 from reloc.inference.relocalizer import Relocalizer, resize_inputs
@@ -122,8 +108,7 @@ __all__ = [
 ]
 
 FORMATS = ("auto", "7scenes", "tum")
-_FRAME_FILE = re.compile(r"^frame-(\d+)\.(color|depth)\.([A-Za-z]+)$")
-_SEQ_DIR = re.compile(r"^seq-(\d+)$")
+_DEPTH_HINT = "; this model uses depth (an RGB-only checkpoint, e.g. model=posenet_rgb, reads colour only)"
 
 
 @dataclass(frozen=True)
@@ -160,65 +145,30 @@ def _user_K(intrinsics: Any) -> np.ndarray | str | None:
     return K
 
 
-def _seven_scenes_folder(folder: Path, sequence: str, need_depth: bool, K_user, scene_K: np.ndarray | None,
-                         depth_scale: float, sizes: SizeCheck) -> list[InputFrame]:
-    files = scan_frame_files(folder)
-    color, depth = files["color"], files["depth"]
+def _seven_scenes_folder(root: Path, need_depth: bool, K_user, depth_scale: float,
+                         sizes: SizeCheck) -> list[InputFrame]:
+    """A sequence folder, or every ``seq-XX`` folder of a scene folder, through the 7-Scenes reader's functions."""
     if isinstance(K_user, str):
-        raise ValueError(f"intrinsics={K_user!r}: a named preset is for TUM folders; give a 3x3 matrix for {folder}")
-    own_K = folder / "camera-intrinsics.txt"
-    K = K_user if K_user is not None else (load_intrinsics_txt(own_K) if own_K.is_file() else scene_K)
+        raise ValueError(f"intrinsics={K_user!r}: a named preset is for TUM folders; give a 3x3 matrix for {root}")
+    sequences = [(d, root) for _, d in sorted(seven_scenes_sequences(root).items())] or [(root, root.parent)]
     frames = []
-    for num in sorted(color):
-        c = color[num]
-        sizes(c, image_info(c)[0], "colour")
-        d = None
-        if need_depth:
-            if num not in depth:
-                raise DataError(
-                    f"frame {c} has no depth file: expected {folder / (c.name.split('.')[0] + '.depth.png')} (a 16-bit "
-                    "PNG); this model uses depth (an RGB-only checkpoint, e.g. model=posenet_rgb, reads colour only)"
-                )
-            d = depth[num]
-            sizes(d, check_depth_header(d), "depth")
-        frames.append(InputFrame(c, d, np.zeros((3, 3)), depth_scale, sequence, str(num), num))
-    if K is None:
-        K = scale_intrinsics(SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE, sizes.size)
-    return [InputFrame(f.color_path, f.depth_path, np.asarray(K, np.float64), f.depth_scale, f.sequence, f.timestamp,
-                       f.number) for f in frames]
+    for folder, scene in sequences:  # a sequence folder may take its scene's (its parent's) camera-intrinsics.txt
+        listed = list_seven_scenes_frames(folder, depth=need_depth, poses=False, depth_hint=_DEPTH_HINT)
+        for _, c, d, _ in listed:
+            sizes.files(c, d)
+        K = K_user if K_user is not None else seven_scenes_intrinsics(folder, sizes.size, scene)
+        frames += [InputFrame(c, d, K, depth_scale, folder.name, str(n), n) for n, c, d, _ in listed]
+    return frames
 
 
 def _tum_folder(root: Path, need_depth: bool, K_user, depth_scale: float, max_dt: float,
                 sizes: SizeCheck) -> list[InputFrame]:
-    if not max_dt > 0:
-        raise ValueError(f"max_dt={max_dt}: expected a positive number of seconds")
-    t_rgb, rgb_rows = _read_tum_list(root / "rgb.txt", 2, "rgb")
-    order = [int(i) for i in np.argsort(t_rgb, kind="stable")]
-    depth_of: dict[int, int] = {}
-    depth_rows: list[list[str]] = []
-    if need_depth:
-        t_depth, depth_rows = _read_tum_list(root / "depth.txt", 2, "depth")
-        depth_of = associate_one_to_one(t_rgb, t_depth, max_dt)
-        missing = [i for i in order if i not in depth_of]
-        if missing:
-            warnings.warn(f"TUM RGB-D {root}: dropped {len(missing)} of {len(t_rgb)} colour frame(s) without a depth "
-                          f"image within max_dt={max_dt}s (first: {root / rgb_rows[missing[0]][0]})", DataWarning,
-                          stacklevel=3)
-            order = [i for i in order if i in depth_of]
-        if not order:
-            raise DataError(f"TUM RGB-D {root}: no colour frame has a depth image within max_dt={max_dt}s, and this "
-                            "model uses depth")
-    frames = []
-    for n, i in enumerate(order):
-        c = root / rgb_rows[i][0]
-        sizes(c, image_info(c)[0], "colour")
-        d = None
-        if need_depth:
-            d = root / depth_rows[depth_of[i]][0]
-            sizes(d, check_depth_header(d), "depth")
-        frames.append((c, d, f"{t_rgb[i]:.6f}", n))
-    K = TUMRGBD._intrinsics(K_user if K_user is not None else "auto", root, sizes.size)
-    return [InputFrame(c, d, K, depth_scale, root.name, t, n) for c, d, t, n in frames]
+    """A TUM RGB-D sequence folder through the TUM reader's functions (no ``groundtruth.txt``)."""
+    listed, _ = list_tum_frames(root, max_dt, depth=need_depth, groundtruth=False)
+    for f in listed:
+        sizes.files(f.color, f.depth)
+    K = tum_intrinsics("auto" if K_user is None else K_user, root, sizes.size)
+    return [InputFrame(f.color, f.depth, K, depth_scale, root.name, f"{f.timestamp:.6f}", n) for n, f in enumerate(listed)]
 
 
 def list_frames(
@@ -241,34 +191,19 @@ def list_frames(
     if not root.is_dir():
         raise DataError(f"input={root}: not a folder (expected a 7-Scenes or TUM RGB-D sequence folder)")
     K_user = _user_K(intrinsics)
-    names = [e.name for e in os.scandir(root)]
     if fmt == "auto":
-        if "rgb.txt" in names:
-            fmt = "tum"
-        elif any(_FRAME_FILE.match(n) for n in names) or any(_SEQ_DIR.match(n) for n in names):
-            fmt = "7scenes"
-        else:
-            what = "is empty" if not names else "has no frame-XXXXXX.color.png files, seq-XX folders or rgb.txt"
+        fmt = detect_kind(root)
+        if fmt is None:
+            what = "has no frame-XXXXXX.color.png files, seq-XX folders or rgb.txt" if any(root.iterdir()) else "is empty"
             raise DataError(f"input={root} {what}; expected a 7-Scenes sequence (or scene) folder or a TUM RGB-D "
                             "sequence folder")
-    sizes = SizeCheck("the input")  # its frames are batched
-    if fmt == "tum":
-        scale = 5000.0 if depth_scale is None else float(depth_scale)
-        return _tum_folder(root, need_depth, K_user, scale, max_dt, sizes), fmt
-    scale = 1000.0 if depth_scale is None else float(depth_scale)
+    scale = float(depth_scale) if depth_scale is not None else 5000.0 if fmt == "tum" else 1000.0
     if not scale > 0:
         raise ValueError(f"depth_scale={depth_scale}: expected a positive number of units per metre")
-    seq_dirs = sorted((int(m.group(1)), root / n) for n in names if (m := _SEQ_DIR.match(n)) and (root / n).is_dir())
-    if seq_dirs and not any(_FRAME_FILE.match(n) for n in names):  # a scene: every sequence
-        scene_file = root / "camera-intrinsics.txt"
-        scene_K = load_intrinsics_txt(scene_file) if scene_file.is_file() else None
-        frames = []
-        for _, d in seq_dirs:
-            frames += _seven_scenes_folder(d, d.name, need_depth, K_user, scene_K, scale, sizes)
-        return frames, fmt
-    parent_file = root.parent / "camera-intrinsics.txt"  # a sequence of a scene that has one
-    scene_K = load_intrinsics_txt(parent_file) if parent_file.is_file() else None
-    return _seven_scenes_folder(root, root.name, need_depth, K_user, scene_K, scale, sizes), fmt
+    sizes = SizeCheck("the input")  # its frames are batched
+    if fmt == "tum":
+        return _tum_folder(root, need_depth, K_user, scale, max_dt, sizes), fmt
+    return _seven_scenes_folder(root, need_depth, K_user, scale, sizes), fmt
 
 
 def dataset_frames(cfg: DictConfig, split: str, need_depth: bool, who: str) -> tuple[list[InputFrame], str]:
@@ -375,21 +310,12 @@ def write_predictions(out_dir: Path, frames: Sequence[InputFrame], result: dict[
     matrices = pose_to_matrix(torch.from_numpy(pose)).numpy()
     _write_pose_folder(out_dir, frames, matrices, several)
 
-    bayes = "position_std_m" in result
-    depth = "depth_fallback" in result
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["path", "sequence", "timestamp", *(f"pred_{k}" for k in POSE_FIELDS),
-                *(["position_std_m", "orientation_std_deg"] if bayes else []),
-                *(["depth_valid_fraction", "depth_fallback"] if depth else [])])
-    for i, f in enumerate(frames):
-        row = [str(f.color_path), f.sequence, f.timestamp, *(_fmt(v) for v in pose[i])]
-        if bayes:
-            row += [_fmt(result["position_std_m"][i]), _fmt(result["orientation_std_deg"][i])]
-        if depth:
-            row += [_fmt(result["depth_valid_fraction"][i]), int(bool(result["depth_fallback"][i]))]
-        w.writerow(row)
-    write_text(out_dir / "predictions.csv", buf.getvalue())
+    table = {"path": [str(f.color_path) for f in frames], "sequence": [f.sequence for f in frames],
+             "timestamp": [f.timestamp for f in frames], **{f"pred_{k}": pose[:, i] for i, k in enumerate(POSE_FIELDS)}}
+    table.update({k: result[k] for k in (*OPTIONAL_PREDICTION_COLUMNS, "depth_valid_fraction") if k in result})
+    if "depth_fallback" in result:
+        table["depth_fallback"] = np.asarray(result["depth_fallback"]).astype(bool).astype(int)
+    write_predictions_csv(out_dir / "predictions.csv", table)
 
     lines = [f"# camera-to-world poses predicted by reloc.predict ({(meta or {}).get('checkpoint', '')})",
              "# timestamp tx ty tz qx qy qz qw"]
@@ -420,38 +346,33 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     from reloc.experiment.checkpoints import default_out_dir, find_checkpoint
 
     t0 = time.perf_counter()
-    bcfg = cfg.get("bayesian") or {}
-    samples = int(bcfg.get("samples", 0) or 0)
+    samples = cfg.bayesian.samples  # the options are typed: reloc.common.options.PredictOptions
     if samples < 0:
         raise ValueError(f"bayesian.samples={samples}: expected 0 (deterministic) or a number of samples")
     ckpt, _ = find_checkpoint(cfg, overrides)
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
-    reloc = Relocalizer.from_checkpoint(ckpt, device=device, samples=samples, dropout=bool(bcfg.get("dropout", True)),
-                                        short_side=cfg.get("short_side"), head=cfg.get("head"),
-                                        max_rows=bcfg.get("max_rows"), backend=str(cfg.get("backend", "auto")),
-                                        min_valid_depth=float(cfg.get("min_valid_depth", 0.1)))
-    src = cfg.get("input")
-    if src:
-        frames, fmt = list_frames(str(src), str(cfg.get("input_format", "auto")), need_depth=reloc.needs_depth,
-                                  intrinsics=cfg.get("intrinsics"), depth_scale=cfg.get("depth_scale"),
-                                  max_dt=float(cfg.get("max_dt", 0.02)))
-        name, where = Path(str(src)).expanduser().resolve().name, str(Path(str(src)).expanduser().resolve())
+    reloc = Relocalizer.from_checkpoint(ckpt, device=device, samples=samples, dropout=cfg.bayesian.dropout,
+                                        short_side=cfg.short_side, head=cfg.head, max_rows=cfg.bayesian.max_rows,
+                                        backend=cfg.backend, min_valid_depth=cfg.min_valid_depth)
+    if cfg.input:
+        frames, fmt = list_frames(cfg.input, cfg.input_format, need_depth=reloc.needs_depth,
+                                  intrinsics=cfg.intrinsics, depth_scale=cfg.depth_scale, max_dt=cfg.max_dt)
+        where = str(Path(cfg.input).expanduser().resolve())
+        name = Path(where).name
     else:
-        split = str(cfg.get("split", "test"))
+        split = cfg.split
         if split not in ("test", "val", "train"):
             raise ValueError(f"split={split!r}: expected test, val or train")
         frames, fmt = dataset_frames(cfg, split, reloc.needs_depth,
                                      f"the {reloc.stage!r} checkpoint {ckpt} (depth encoding {reloc.encoding!r})")
         name, where = split, f"split {split!r} of data={cfg.data.source}"
-    out_dir = Path(str(cfg.out_dir)).expanduser() if cfg.get("out_dir") else default_out_dir(ckpt, name, samples, prefix="predict")
+    out_dir = Path(cfg.out_dir).expanduser() if cfg.out_dir else default_out_dir(ckpt, name, samples, prefix="predict")
     out_dir = check_writable(out_dir.resolve(), "set out_dir=... to a writable folder")
-    L.seed_everything(int(cfg.get("seed", 0)), verbose=False)  # the random crops of Bayesian sampling
+    L.seed_everything(cfg.seed, verbose=False)  # the random crops of Bayesian sampling
     log.info("predicting %d frames of %s (%s) with %s on %s", len(frames), where, fmt, reloc, device)
-    data = cfg.data
     tp = time.perf_counter()
-    result = predict_frames(reloc, frames, batch_size=int(cfg.get("batch_size") or data.get("eval_batch_size") or 32),
-                            num_workers=int(cfg.get("num_workers") if cfg.get("num_workers") is not None
-                                            else data.get("num_workers", 0)))
+    result = predict_frames(reloc, frames, batch_size=cfg.batch_size or cfg.data.get("eval_batch_size") or 32,
+                            num_workers=cfg.data.num_workers if cfg.num_workers is None else cfg.num_workers)
     fps = len(frames) / max(time.perf_counter() - tp, 1e-9)
     meta = reloc.describe()
     meta.update({"input": where, "input_format": fmt, "seconds": round(time.perf_counter() - t0, 3),

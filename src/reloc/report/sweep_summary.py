@@ -35,8 +35,6 @@ In code::
 
 from __future__ import annotations
 
-import csv
-import io
 import itertools
 import json
 import logging
@@ -50,6 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import yaml
 
 from reloc.common.atomic import write_text
@@ -420,17 +419,15 @@ def _markdown(s: Summary, metric_cols: list[str]) -> str:
 
 
 def _csv(s: Summary, metric_cols: list[str]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["rank", "job", "status", "objective", *s.swept, *metric_cols, "stage", "duration_s", "error",
-                "overrides", "folder"])
-    for rank, j in enumerate(s.jobs, 1):
-        w.writerow([rank if j.status == "ok" else "", j.name, j.status,
-                    "" if j.objective is None else repr(j.objective), *(j.params.get(k, "") for k in s.swept),
-                    *("" if j.metrics.get(c) is None else repr(j.metrics[c]) for c in metric_cols),
-                    j.stage or "", "" if j.duration_s is None else j.duration_s,
-                    _short(j.error or "; ".join(j.notes), 1000), " ".join(j.overrides), str(j.folder)])
-    return buf.getvalue()
+    """``summary.csv``: one row per job, each cell as ``str`` writes it (object columns: pandas infers no types)."""
+    rows = [[rank if j.status == "ok" else "", j.name, j.status, "" if j.objective is None else repr(j.objective),
+             *(j.params.get(k, "") for k in s.swept),
+             *("" if j.metrics.get(c) is None else repr(j.metrics[c]) for c in metric_cols),
+             j.stage or "", "" if j.duration_s is None else j.duration_s, _short(j.error or "; ".join(j.notes), 1000),
+             " ".join(j.overrides), str(j.folder)] for rank, j in enumerate(s.jobs, 1)]
+    columns = ["rank", "job", "status", "objective", *s.swept, *metric_cols, "stage", "duration_s", "error",
+               "overrides", "folder"]
+    return pd.DataFrame(rows, columns=columns, dtype=object).to_csv(index=False, lineterminator="\n")
 
 
 def _is_log_spaced(values: Sequence[float]) -> bool:

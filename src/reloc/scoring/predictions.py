@@ -1,30 +1,40 @@
-"""The files an evaluation writes, declared once: the columns of ``predictions*.csv`` and their reader.
+"""The per-frame prediction tables, declared once: the columns of ``predictions*.csv``, their writer and reader.
 
-``predictions.csv`` (one per head: ``predictions-<head>.csv``): one row per frame, :data:`PREDICTION_COLUMNS`,
-then the Bayesian model's :data:`OPTIONAL_PREDICTION_COLUMNS`, then the dual-stream activation columns
-(:data:`ACTIVATION_COLUMNS`). Written by :func:`reloc.scoring.scorer.predictions_csv`; read by
-:func:`load_predictions` (the reports, the notebook, the tests).
+``predictions.csv`` of an evaluation (one per head: ``predictions-<head>.csv``): one row per frame,
+:data:`PREDICTION_COLUMNS`, then the Bayesian model's :data:`OPTIONAL_PREDICTION_COLUMNS`, then the dual-stream
+activation columns (:data:`ACTIVATION_COLUMNS`); built by :func:`reloc.scoring.scorer.prediction_table`.
+``predictions.csv`` of ``python -m reloc.predict`` (no ground truth): :data:`PREDICT_COLUMNS`, then the
+uncertainties, then :data:`DEPTH_COLUMNS` for models with a depth input (:func:`reloc.inference.folders.write_predictions`).
+Both are written by :func:`write_predictions_csv` and read by :func:`load_predictions` (the reports, the
+notebook, the tests), with pandas.
 """
 
 from __future__ import annotations
 
-import csv
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
-__all__ = ["ACTIVATION_COLUMNS", "OPTIONAL_PREDICTION_COLUMNS", "POSE_FIELDS", "PREDICTION_COLUMNS", "TEXT_COLUMNS",
-           "load_predictions"]
+from reloc.common.atomic import write_text
+
+__all__ = ["ACTIVATION_COLUMNS", "DEPTH_COLUMNS", "OPTIONAL_PREDICTION_COLUMNS", "POSE_FIELDS", "PREDICTION_COLUMNS",
+           "PREDICT_COLUMNS", "TEXT_COLUMNS", "load_predictions", "write_predictions_csv"]
 
 #: a pose's fields, in the order of every pose array and file (position, then the quaternion w x y z)
 POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-#: the columns of a frame's label, read as text
-TEXT_COLUMNS = ("path", "sequence", "condition")
-#: the columns ``predictions.csv`` must have
-PREDICTION_COLUMNS = (*TEXT_COLUMNS, *(f"gt_{f}" for f in POSE_FIELDS), *(f"pred_{f}" for f in POSE_FIELDS),
-                      "position_error_m", "orientation_error_deg")
+#: the columns of a frame's label, read as text (``timestamp``: reloc.predict's rgb.txt time or frame number)
+TEXT_COLUMNS = ("path", "sequence", "condition", "timestamp")
+#: the columns an evaluation's ``predictions.csv`` must have
+PREDICTION_COLUMNS = ("path", "sequence", "condition", *(f"gt_{f}" for f in POSE_FIELDS),
+                      *(f"pred_{f}" for f in POSE_FIELDS), "position_error_m", "orientation_error_deg")
+#: the columns ``reloc.predict``'s ``predictions.csv`` starts with (``load_predictions(path, PREDICT_COLUMNS)``)
+PREDICT_COLUMNS = ("path", "sequence", "timestamp", *(f"pred_{f}" for f in POSE_FIELDS))
 #: columns read as numbers when present (the Bayesian model's uncertainties)
 OPTIONAL_PREDICTION_COLUMNS = ("position_std_m", "orientation_std_deg")
+#: reloc.predict's columns for models with a depth input: the valid fraction, 1 where the colour stream gave the pose
+DEPTH_COLUMNS = ("depth_valid_fraction", "depth_fallback")
 #: activation statistics: key in metrics.json / the activation figure → CSV column
 ACTIVATION_COLUMNS = {
     "colour (concat)": "activation_colour_concat",
@@ -33,65 +43,65 @@ ACTIVATION_COLUMNS = {
 }
 
 
-def load_predictions(csv_path: str | Path) -> dict[str, np.ndarray]:
-    """Read the evaluation's ``predictions.csv`` into arrays, one per column.
+def write_predictions_csv(path: str | Path, columns: Mapping[str, Sequence]) -> Path:
+    """Write a prediction table to ``path`` atomically: ``columns`` maps each column, in order, to its values.
 
-    ``path``, ``sequence`` and ``condition`` are string arrays; every other column is float64 (an empty cell
-    is NaN), except an unknown column that is not numeric, which stays a string array. Convenience keys are
-    added: ``gt_xyz`` / ``pred_xyz`` (N, 3) and ``gt_quat`` / ``pred_quat`` (N, 4, w x y z). A missing
-    required column (:data:`PREDICTION_COLUMNS`), an unparsable number or a ragged row raise ValueError
-    naming the file (and the column / line).
+    Floats are written as the shortest text that reads back as the same float64 (float32 arrays as their float64
+    value), NaN as ``nan``; integers and text as they are (text quoted where it holds a comma or a quote).
+    """
+    table = pd.DataFrame({k: np.asarray(v, np.float64) if np.asarray(v).dtype.kind == "f" else v
+                          for k, v in columns.items()})
+    return write_text(path, table.to_csv(index=False, lineterminator="\n", na_rep="nan"))
+
+
+def load_predictions(csv_path: str | Path, required: Sequence[str] = PREDICTION_COLUMNS) -> dict[str, np.ndarray]:
+    """Read a ``predictions.csv`` into arrays, one per column (``required``: :data:`PREDICT_COLUMNS` for reloc.predict's).
+
+    :data:`TEXT_COLUMNS` are string arrays; every other column is float64 (an empty cell is NaN), except an unknown
+    column that is not numeric, which stays a string array. Convenience keys are added: ``gt_xyz`` / ``pred_xyz``
+    (N, 3) and ``gt_quat`` / ``pred_quat`` (N, 4, w x y z), where those columns are there. A missing required
+    column, an unparsable number or a ragged row raise ValueError naming the file (and the column / line).
     """
     csv_path = Path(csv_path)
-    with open(csv_path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise ValueError(f"{csv_path}: empty file, expected a header with columns {', '.join(PREDICTION_COLUMNS)}")
-        header = [h.strip() for h in header]
-        missing = [c for c in PREDICTION_COLUMNS if c not in header]
-        if missing:
-            raise ValueError(f"{csv_path}: missing column(s) {', '.join(repr(c) for c in missing)}")
-        dupes = sorted({h for h in header if header.count(h) > 1})
-        if dupes:
-            raise ValueError(f"{csv_path}: duplicate column(s) {', '.join(repr(c) for c in dupes)}")
-        cols: list[list[str]] = [[] for _ in header]
-        lines: list[int] = []  # the file line of each row, for error messages
-        for row in reader:
-            if not row:
-                continue  # a blank line
-            if len(row) != len(header):
-                raise ValueError(f"{csv_path}, line {reader.line_num}: {len(row)} fields but {len(header)} columns")
-            lines.append(reader.line_num)
-            for c, value in zip(cols, row):
-                c.append(value)
+    try:  # the python engine leaves a cell of a short row (and of a blank line) NaN, an empty cell ""
+        table = pd.read_csv(csv_path, header=None, dtype=str, keep_default_na=False, skip_blank_lines=False,
+                            engine="python", encoding="utf-8-sig")
+    except pd.errors.EmptyDataError:
+        raise ValueError(f"{csv_path}: empty file, expected a header with columns {', '.join(required)}") from None
+    except pd.errors.ParserError as e:  # a row with more fields than the header
+        raise ValueError(f"{csv_path}: {e}") from None
+    header = [h.strip() for h in table.iloc[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise ValueError(f"{csv_path}: missing column(s) {', '.join(repr(c) for c in missing)}")
+    dupes = sorted({h for h in header if header.count(h) > 1})
+    if dupes:
+        raise ValueError(f"{csv_path}: duplicate column(s) {', '.join(repr(c) for c in dupes)}")
+    rows = table.iloc[1:][table.iloc[1:].notna().any(axis=1)]  # without blank lines; row i is line i + 1
+    short = rows.isna().any(axis=1)
+    if short.any():
+        line = short.idxmax()
+        raise ValueError(f"{csv_path}, line {line + 1}: {rows.loc[line].notna().sum()} fields but {len(header)} columns")
 
     out: dict[str, np.ndarray] = {}
-    for name, values in zip(header, cols):
+    for name, cells in zip(header, (rows[k] for k in rows.columns)):
         if name in TEXT_COLUMNS:
-            out[name] = np.array(values, dtype=str)
+            out[name] = np.array(cells.tolist(), dtype=str)
             continue
-        required = name in PREDICTION_COLUMNS or name in OPTIONAL_PREDICTION_COLUMNS
-        try:
-            out[name] = np.array([float(v) if v.strip() else np.nan for v in values], dtype=np.float64)
-        except ValueError:
-            if not required:
-                out[name] = np.array(values, dtype=str)
-                continue
-            bad = next(i for i, v in enumerate(values) if v.strip() and not _is_float(v))
-            raise ValueError(
-                f"{csv_path}, line {lines[bad]}: column {name!r} has a non-numeric value {values[bad]!r}"
-            ) from None
-    out["gt_xyz"] = np.stack([out["gt_x"], out["gt_y"], out["gt_z"]], axis=1).reshape(-1, 3)
-    out["pred_xyz"] = np.stack([out["pred_x"], out["pred_y"], out["pred_z"]], axis=1).reshape(-1, 3)
-    out["gt_quat"] = np.stack([out[f"gt_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
-    out["pred_quat"] = np.stack([out[f"pred_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
+        text = cells.str.strip()
+        number = pd.to_numeric(text, errors="coerce")  # exact: the float64 whose shortest text was written
+        bad = (number.isna() & ~text.str.lower().str.lstrip("+-").isin(("", "nan"))).to_numpy()
+        if not bad.any():
+            out[name] = number.to_numpy(np.float64)
+        elif name not in (*required, *OPTIONAL_PREDICTION_COLUMNS, *DEPTH_COLUMNS):
+            out[name] = np.array(cells.tolist(), dtype=str)
+        else:
+            i = int(np.argmax(bad))
+            raise ValueError(f"{csv_path}, line {rows.index[i] + 1}: column {name!r} has a non-numeric value "
+                             f"{cells.iloc[i]!r}")
+    for who in ("gt", "pred"):
+        if all(f"{who}_{f}" in out for f in POSE_FIELDS):
+            out[f"{who}_xyz"] = np.stack([out[f"{who}_{a}"] for a in "xyz"], axis=1).reshape(-1, 3)
+            out[f"{who}_quat"] = np.stack([out[f"{who}_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
     return out
 
-
-def _is_float(v: str) -> bool:
-    try:
-        float(v)
-    except ValueError:
-        return False
-    return True

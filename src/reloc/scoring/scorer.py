@@ -43,9 +43,7 @@ Files written into an output folder (each atomically: a temporary file, then ``o
 from __future__ import annotations
 
 import contextlib
-import csv
 import importlib
-import io
 import json
 import logging
 import math
@@ -61,7 +59,7 @@ import numpy as np
 import torch
 
 from reloc.common.atomic import atomic_path, write_text
-from reloc.scoring.predictions import ACTIVATION_COLUMNS, PREDICTION_COLUMNS
+from reloc.scoring.predictions import ACTIVATION_COLUMNS, POSE_FIELDS, write_predictions_csv
 from reloc.experiment.layout import METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import HEAD_ORDER, primary_of
 from reloc.common.geometry import pose_errors
@@ -295,31 +293,26 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 0..N-1 with ties given their average rank."""
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x), dtype=np.float64)
-    ranks[order] = np.arange(len(x), dtype=np.float64)
-    _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
-    return np.bincount(inv, weights=ranks)[inv] / counts[inv]
+def _correlation(test: str, a: np.ndarray, b: np.ndarray) -> float | None:
+    """``scipy.stats.<test>(a, b)``'s coefficient; ``None`` when undefined (fewer than 2 frames, a constant or
+    non-finite input)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()) or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
+    from scipy import stats
+
+    return _finite_or_none(float(getattr(stats, test)(a, b).statistic))
 
 
 def pearson(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Pearson correlation; ``None`` when undefined (fewer than 2 frames, or a constant input)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
-        return None
-    a, b = a - a.mean(), b - b.mean()
-    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    return _finite_or_none(float((a * b).sum()) / den) if den > 0 else None
+    """Pearson correlation (:func:`scipy.stats.pearsonr`); ``None`` when undefined (fewer than 2 frames, or a
+    constant input)."""
+    return _correlation("pearsonr", a, b)
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Spearman rank correlation (Pearson of the ranks, ties averaged); ``None`` when undefined."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
-        return None
-    return pearson(_ranks(a), _ranks(b))
+    """Spearman rank correlation (:func:`scipy.stats.spearmanr`, ties averaged); ``None`` when undefined."""
+    return _correlation("spearmanr", a, b)
 
 
 def uncertainty_metrics(r: HeadResult, keep: Sequence[float] = KEEP_FRACTIONS) -> dict | None:
@@ -385,34 +378,17 @@ def build_metrics(result: EvalResult, meta: dict | None = None) -> dict:
 # ------------------------------------------------------------------------------ files
 
 
-def _fmt(v: float) -> str:
-    return repr(float(v))  # the shortest text that reads back as the same float64
-
-
-def prediction_columns(result: EvalResult) -> list[str]:
-    cols = list(PREDICTION_COLUMNS)
-    if result.samples > 1:
-        cols += ["position_std_m", "orientation_std_deg"]
-    cols += [ACTIVATION_COLUMNS[k] for k in ACTIVATION_COLUMNS if k in result.activations]
-    return cols
-
-
-def predictions_csv(result: EvalResult, head: str) -> str:
-    """The CSV text of one head's predictions (see the module docstring for the columns)."""
+def prediction_table(result: EvalResult, head: str) -> dict[str, Any]:
+    """One head's predictions, column -> per-frame values (:mod:`reloc.scoring.predictions` has the columns)."""
     r = result.heads[head]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(prediction_columns(result))
-    act_keys = [k for k in ACTIVATION_COLUMNS if k in result.activations]
-    for i in range(len(result)):
-        row = [result.paths[i], result.sequences[i], result.conditions[i]]
-        row += [_fmt(v) for v in result.gt[i]] + [_fmt(v) for v in r.pose[i]]
-        row += [_fmt(r.position_error_m[i]), _fmt(r.orientation_error_deg[i])]
-        if result.samples > 1:
-            row += [_fmt(r.position_std_m[i]), _fmt(r.orientation_std_deg[i])]
-        row += [_fmt(result.activations[k][i]) for k in act_keys]
-        w.writerow(row)
-    return buf.getvalue()
+    table: dict[str, Any] = {"path": result.paths, "sequence": result.sequences, "condition": result.conditions}
+    table.update({f"gt_{k}": result.gt[:, i] for i, k in enumerate(POSE_FIELDS)})
+    table.update({f"pred_{k}": r.pose[:, i] for i, k in enumerate(POSE_FIELDS)})
+    table.update(position_error_m=r.position_error_m, orientation_error_deg=r.orientation_error_deg)
+    if result.samples > 1:
+        table.update(position_std_m=r.position_std_m, orientation_std_deg=r.orientation_std_deg)
+    table.update({c: result.activations[k] for k, c in ACTIVATION_COLUMNS.items() if k in result.activations})
+    return table
 
 
 def _json_text(obj: Any) -> str:
@@ -536,10 +512,10 @@ def write_outputs(
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = build_metrics(result, meta)
     files: dict[str, Any] = {"predictions": "predictions.csv", "per_head": {}}
-    write_text(out_dir / "predictions.csv", predictions_csv(result, result.primary))
+    write_predictions_csv(out_dir / "predictions.csv", prediction_table(result, result.primary))
     for h in result.heads:
         name = f"predictions-{h}.csv"
-        write_text(out_dir / name, predictions_csv(result, h))
+        write_predictions_csv(out_dir / name, prediction_table(result, h))
         files["per_head"][h] = name
     if report:
         written, errors = _write_report(result, metrics, out_dir, train_xyz, title)
