@@ -43,6 +43,7 @@ from torch.utils.data import TensorDataset
 
 from reloc.common.atomic import check_writable, write_json, write_text
 from reloc.experiment.checkpoints import CheckpointError, load_weights
+from reloc.experiment.objective import Objective, ObjectiveError
 from reloc.experiment.config_check import check_added_keys, check_config
 from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume_loader
 from reloc.experiment.provenance import config_differences, weight_config
@@ -286,7 +287,12 @@ class Runner:
         def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
             trained_val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
             where = f"stage {pl_module.stage_name}"
-            start, end = self.objective.value(self.previous_val, where), self.objective.value(trained_val, where)
+            try:
+                start = self.objective.value(self.previous_val, f"{where}'s start ({self.previous})")
+                end = self.objective.value(trained_val, where)
+            except ObjectiveError as e:
+                log.warning("%s: keep_better_start cannot compare (%s): the trained weights are kept", where, e)
+                return
             self.decision = {"kept": end > start, "previous": self.previous, "start_objective": start,
                              "trained_objective": end, "trained_val": trained_val}
             if end > start:
@@ -298,16 +304,14 @@ class Runner:
     def keep_better_start(self, name: str, init: Path | None) -> KeepBetterStart | None:
         """The :class:`KeepBetterStart` callback of stage ``name``, or None where it is off or there is nothing to
         compare (no previous stage, or its ``metrics.json`` has no validation metrics)."""
-        from reloc.experiment.objective import Objective
-
         if init is None or not self.cfg.stages[name].get("keep_better_start", False):
             return None
         prev = PREVIOUS[name]
-        path = self.layout.metrics_json(prev)
+        path = ExperimentLayout(init.resolve().parent.parent).metrics_json(prev)  # beside <exp>/<prev>/final.ckpt
         val = json.loads(path.read_text()).get("val") if path.is_file() else None
-        if not val or init.resolve() != self.layout.final(prev).resolve():
-            log.warning("stage %s: keep_better_start is on, but %s has no validation metrics of the weights it starts "
-                        "from (%s): the trained weights are kept", name, path, init)
+        if not val:
+            log.warning("stage %s: keep_better_start is on, but %s holds no validation metrics of the weights it "
+                        "starts from (%s): the trained weights are kept", name, path, init)
             return None
         return self.KeepBetterStart(init, prev, val, Objective.from_config(self.cfg))
 
@@ -560,7 +564,7 @@ def train(cfg: DictConfig) -> float:
     metrics: by default ``val/median_position_m + 0.02 * val/median_orientation_deg``. A metric the final stage
     does not log is an :class:`reloc.experiment.sweep.ObjectiveError` before anything trains; so is a NaN/Inf objective.
     """
-    from reloc.experiment.sweep import Objective, final_stage
+    from reloc.experiment.objective import final_stage
 
     check_config(cfg, "reloc.train")  # every value's type and range, before anything is built
     torch.set_float32_matmul_precision("high")
@@ -584,7 +588,8 @@ EXPECTED_ERRORS = (CheckpointError, FileNotFoundError, PermissionError, Floating
 def train_job(cfg: DictConfig, overrides: list[str] | None) -> float:
     """``python -m reloc.train``: :func:`train` recorded as a sweep job (in a multirun each job trains in its own
     folder and writes ``status.json``, :mod:`reloc.experiment.sweep`); returns the objective."""
-    from reloc.experiment.sweep import Objective, SweepJob, final_stage
+    from reloc.experiment.objective import final_stage
+    from reloc.experiment.sweep import SweepJob
 
     job = SweepJob.start(cfg)
     try:
