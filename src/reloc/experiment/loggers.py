@@ -90,9 +90,7 @@ def wandb_has_credentials() -> bool:
         return False
 
 
-# ------------------------------------------------------------------------------- helpers
-
-
+# -- helpers ---------------------------------------------------------------------------------------
 def plain(value: Any) -> Any:
     """``value`` as JSON-friendly Python: configs as containers, ``functools.partial`` (an optimiser
     config) as ``{"_target_": ..., **keywords}``, other callables by name, anything else unknown as text."""
@@ -144,15 +142,12 @@ def hydra_job(output_root: str | Path | None = None) -> dict[str, Any] | None:
         # can differ when it interpolates a swept key)
         job_dir = Path(str(hc.runtime.output_dir))
         sweep_dir = job_dir.parents[len(Path(str(hc.sweep.subdir)).parts) - 1]
-        info.update(sweep_dir=str(sweep_dir), sweep=_sweep_name(sweep_dir, output_root), job_num=int(hc.job.num))
+        sweep = sweep_dir.name
+        if output_root is not None:
+            with contextlib.suppress(ValueError):
+                sweep = sweep_dir.resolve().relative_to((Path(output_root).expanduser() / "sweeps").resolve()).as_posix()
+        info.update(sweep_dir=str(sweep_dir), sweep=sweep, job_num=int(hc.job.num))
     return info
-
-
-def _sweep_name(sweep_dir: Path, output_root: str | Path | None) -> str:
-    if output_root is not None:
-        with contextlib.suppress(ValueError):
-            return sweep_dir.resolve().relative_to((Path(output_root).expanduser() / "sweeps").resolve()).as_posix()
-    return sweep_dir.name
 
 
 def _has_events(folder: Path) -> bool:
@@ -163,14 +158,13 @@ def tensorboard_version(root: str | Path, base: str, resume: bool = False) -> st
     """The run folder (relative to ``root``) of a stage: ``base``, or ``base-1``, ``base-2``... when
     ``base`` already holds an earlier training of the stage. ``resume`` continues the newest one."""
     root = Path(root)
-    used = [base] if _has_events(root / base) else []
-    n = 1
+    n = 1  # the first free number
     while _has_events(root / f"{base}-{n}"):
-        used.append(f"{base}-{n}")
         n += 1
-    if resume:
-        return used[-1] if used else base
-    return f"{base}-{n}" if used else base
+    if n == 1 and not _has_events(root / base):
+        return base
+    newest = f"{base}-{n - 1}" if n > 1 else base
+    return newest if resume else f"{base}-{n}"
 
 
 def _artifact_name(name: str, stage: str) -> str:
@@ -191,9 +185,7 @@ def _metric_values(result: Mapping | None) -> dict[str, float]:
     return out
 
 
-# ------------------------------------------------------------------------------- loggers
-
-
+# -- loggers ---------------------------------------------------------------------------------------
 class StageWandbLogger(WandbLogger):
     """Lightning's :class:`~lightning.pytorch.loggers.WandbLogger` for one stage of :mod:`reloc.train`.
 
@@ -307,17 +299,14 @@ class StageTensorBoardLogger(TensorBoardLogger):
             self._log_config_text()
             flat = {k: v if isinstance(v, (bool, int, float, str)) else str(v)
                     for k, v in flatten(self.run_config).items()}
-            # the values shown are the metrics' last scalars in this run; the dict only names them
-            exp, ssi, sei = hparams(flat, metrics)
             writer = self.experiment._get_file_writer()  # as Lightning does: reopens the writer finalize() closed
-            for summary in (exp, ssi, sei):
+            # the values shown are the metrics' last scalars in this run; the dict only names them
+            for summary in hparams(flat, metrics):  # the experiment, session start and session end summaries
                 writer.add_summary(summary)
         self.finalize(status)
 
 
-# -------------------------------------------------------------------------------- building
-
-
+# -- building --------------------------------------------------------------------------------------
 def _finish_stale_wandb_run() -> None:
     """Finish (as failed) a W&B run still active from an earlier stage or job of this process, so the
     next stage does not log into it (Lightning's WandbLogger reuses an active run)."""
@@ -332,13 +321,12 @@ def _finish_stale_wandb_run() -> None:
 def _wandb_mode(offline: bool | None, save_dir: str) -> str | None:
     """``wandb.init``'s ``mode``: ``logger.wandb.offline`` when set; else ``WANDB_MODE`` when set (None: wandb
     reads it), online with credentials, offline without."""
+    env = os.environ.get("WANDB_MODE")
     if offline is not None:
         mode = "offline" if offline else "online"
-    elif os.environ.get("WANDB_MODE") or wandb_has_credentials():
-        mode = None
     else:
-        mode = "offline"
-    if mode == "offline" or (mode is None and os.environ.get("WANDB_MODE") in ("offline", "dryrun")):
+        mode = None if env or wandb_has_credentials() else "offline"
+    if mode == "offline" or (mode is None and env in ("offline", "dryrun")):
         log.info("wandb: logging offline (upload later with `wandb sync %s`)",
                  Path(save_dir) / "wandb" / "offline-run-*")
     return mode
@@ -420,9 +408,7 @@ def build_loggers(cfg: DictConfig, stage: str, stage_dir: Path) -> list[Logger]:
     return loggers
 
 
-# -------------------------------------------------------------------------------- using
-
-
+# -- using -----------------------------------------------------------------------------------------
 def image_loggers(loggers: Iterable[Logger]) -> list[Logger]:
     """The loggers that show images (TensorBoard, W&B)."""
     return [lg for lg in loggers or () if isinstance(lg, (TensorBoardLogger, WandbLogger))]

@@ -38,6 +38,7 @@ The weights expect RGB in ``[0, 1]`` scaled as ``(x - 0.5) / 0.5`` (TF-Lite's ``
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from torch import Tensor, nn
@@ -96,11 +97,7 @@ class LiteSpec:
 
 def lite_stage_ends(variant: str) -> list[int]:
     """Index of the last block of each of the seven stages of ``variant``."""
-    ends, n = [], 0
-    for repeats, *_ in LiteSpec(variant).stages():
-        n += repeats
-        ends.append(n - 1)
-    return ends
+    return [n - 1 for n in itertools.accumulate(repeats for repeats, *_ in LiteSpec(variant).stages())]
 
 
 class SameConv2d(nn.Conv2d):
@@ -160,12 +157,10 @@ class EfficientNetLite(nn.Module):
         self.spec = LiteSpec(variant)
         self._conv_stem = SameConv2d(in_channels, STEM_CHANNELS, 3, 2)
         self._bn0 = _bn(STEM_CHANNELS)
-        blocks = []
-        for repeats, k, s, e, cin, cout in self.spec.stages():
-            for j in range(repeats):
-                blocks.append(MBConv(cin if j == 0 else cout, cout, k, s if j == 0 else 1, e))
-        self._blocks = nn.ModuleList(blocks)
-        self._conv_head = SameConv2d(self.spec.stages()[-1][-1], HEAD_CHANNELS, 1)
+        stages = self.spec.stages()
+        self._blocks = nn.ModuleList(MBConv(cin if j == 0 else cout, cout, k, s if j == 0 else 1, e)
+                                     for repeats, k, s, e, cin, cout in stages for j in range(repeats))
+        self._conv_head = SameConv2d(stages[-1][-1], HEAD_CHANNELS, 1)
         self._bn1 = _bn(HEAD_CHANNELS)
         self._fc = nn.Linear(HEAD_CHANNELS, 1000) if classifier else None
         for m in self.modules():  # the reference's init (used when no weights are loaded)

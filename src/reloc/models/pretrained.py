@@ -65,7 +65,6 @@ __all__ = [
     "adapt_first_conv_weight",
     "imagenet_cache_path",
     "imagenet_weights_url",
-    "load_imagenet_state_dict",
     "read_state_dict_file",
     "resolve_pretrained",
     "load_state_dict_into",
@@ -78,15 +77,8 @@ FIRST_CONV_MODES = ("mean", "scaled")
 #: key prefixes of classification layers that backbones drop on purpose
 CLASSIFIER_PREFIXES = ("fc.", "aux1.", "aux2.", "classifier.", "net._fc.")
 
-#: the torchvision weight enum to use for each architecture with ImageNet weights
-_IMAGENET_WEIGHTS = {
-    "googlenet": ("GoogLeNet_Weights", "IMAGENET1K_V1"),
-    "resnet18": ("ResNet18_Weights", "IMAGENET1K_V1"),
-    "resnet34": ("ResNet34_Weights", "IMAGENET1K_V1"),
-    "resnet50": ("ResNet50_Weights", "IMAGENET1K_V1"),
-    "mobilenet_v3_small": ("MobileNet_V3_Small_Weights", "IMAGENET1K_V1"),
-    "mobilenet_v3_large": ("MobileNet_V3_Large_Weights", "IMAGENET1K_V1"),
-}
+#: the torchvision architectures whose ImageNet weights (``IMAGENET1K_V1``) are read from the torch hub cache
+_IMAGENET_WEIGHTS = ("googlenet", "resnet18", "resnet34", "resnet50", "mobilenet_v3_small", "mobilenet_v3_large")
 
 
 #: ImageNet weights shipped in pip packages: arch → (module, class with get_model_file_path(), pip name)
@@ -145,10 +137,7 @@ def _short(items: list[str], n: int = 8) -> str:
     return ", ".join(items[:n]) + (f", ... (+{len(items) - n})" if len(items) > n else "")
 
 
-# --------------------------------------------------------------------------------------------
-# first-conv adaptation
-
-
+# -- first-conv adaptation -------------------------------------------------------------------------
 def adapt_first_conv_weight(weight: torch.Tensor, in_channels: int, mode: str = "mean") -> torch.Tensor:
     """Adapt RGB filters ``(O, 3, k, k)`` to ``(O, in_channels, k, k)``; see the module docstring."""
     if mode not in FIRST_CONV_MODES:
@@ -168,10 +157,7 @@ def adapt_first_conv_weight(weight: torch.Tensor, in_channels: int, mode: str = 
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# sources
-
-
+# -- sources ---------------------------------------------------------------------------------------
 def imagenet_weights_url(arch: str) -> str:
     """The download URL torchvision uses for ``arch``'s ImageNet weights (never fetched here)."""
     if arch not in _IMAGENET_WEIGHTS:
@@ -182,8 +168,7 @@ def imagenet_weights_url(arch: str) -> str:
         )
     import torchvision.models as tvm
 
-    enum_name, member = _IMAGENET_WEIGHTS[arch]
-    return getattr(getattr(tvm, enum_name), member).url
+    return tvm.get_model_weights(arch).IMAGENET1K_V1.url
 
 
 def imagenet_cache_path(arch: str) -> Path:
@@ -210,10 +195,10 @@ def packaged_weights_path(arch: str) -> Path:
     return path
 
 
-def load_imagenet_state_dict(arch: str) -> dict[str, torch.Tensor]:
-    """Read ``arch``'s ImageNet state dict (a pip package's file, or torchvision's from the hub cache), never downloading."""
+def _imagenet_file(arch: str) -> Path:
+    """The local file of ``arch``'s ImageNet weights (a pip package's, or torchvision's in the hub cache), never downloaded."""
     if arch in PACKAGED_WEIGHTS:
-        return read_state_dict_file(packaged_weights_path(arch))
+        return packaged_weights_path(arch)
     path = imagenet_cache_path(arch)
     if not path.is_file():
         raise PretrainedWeightsNotFound(
@@ -221,7 +206,7 @@ def load_imagenet_state_dict(arch: str) -> dict[str, torch.Tensor]:
             f"Put the file {path.name} (from {imagenet_weights_url(arch)}) at {path} "
             f"(the cache folder is $TORCH_HOME/hub/checkpoints), or pass pretrained=/path/to/state_dict.pt."
         )
-    return read_state_dict_file(path)
+    return path
 
 
 def read_state_dict_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
@@ -270,16 +255,13 @@ def resolve_pretrained(pretrained: Any, arch: str) -> tuple[dict[str, torch.Tens
         if s.strip().lower() in ("", "none", "null", "false"):
             return None
         if s.strip().lower() == "imagenet":
-            where = packaged_weights_path(arch) if arch in PACKAGED_WEIGHTS else imagenet_cache_path(arch)
-            return load_imagenet_state_dict(arch), f"imagenet ({where})"
+            path = _imagenet_file(arch)
+            return read_state_dict_file(path), f"imagenet ({path})"
         return read_state_dict_file(s), s
     raise TypeError(f"pretrained must be None, 'imagenet', a path or a state dict, got {type(pretrained).__name__}")
 
 
-# --------------------------------------------------------------------------------------------
-# lenient loading
-
-
+# -- lenient loading -------------------------------------------------------------------------------
 def load_state_dict_into(
     module: nn.Module,
     state_dict: Mapping[str, torch.Tensor],
@@ -318,13 +300,8 @@ def load_state_dict_into(
         if tuple(value.shape) == tuple(want.shape):
             to_load[name] = value.to(dtype=want.dtype)
             report.loaded.append(name)
-        elif (
-            name in adapt
-            and value.ndim == 4
-            and want.ndim == 4
-            and value.shape[1] == 3
-            and value.shape[0] == want.shape[0]
-            and value.shape[2:] == want.shape[2:]
+        elif name in adapt and value.ndim == want.ndim == 4 and value.shape[1] == 3 and (
+            (value.shape[0], *value.shape[2:]) == (want.shape[0], *want.shape[2:])
         ):
             to_load[name] = adapt_first_conv_weight(value, want.shape[1], first_conv_mode).to(dtype=want.dtype)
             report.loaded.append(name)

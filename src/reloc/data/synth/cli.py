@@ -32,17 +32,17 @@ def main(cfg: DictConfig) -> None:
     from reloc.data.synth.generate import default_root, ensure_benchmark, format_summary, generate
 
     start = time.perf_counter()
+    force = cfg.get("force", False)
     try:
         synth = SynthConfig.coerce(cfg.synth)
         root = Path(str(cfg.out)).expanduser() if cfg.get("out") else default_root()
-        existed = (root / synth.folder_name() / "benchmark.json").is_file()
-        folder = generate(synth, root) if cfg.get("force", False) else ensure_benchmark(synth, root)
+        reused = not force and (root / synth.folder_name() / "benchmark.json").is_file()
+        folder = generate(synth, root) if force else ensure_benchmark(synth, root)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
-    seconds = time.perf_counter() - start
-    print(format_summary(folder, None if existed and not cfg.get("force", False) else seconds))
-    if existed and not cfg.get("force", False):
+    print(format_summary(folder, None if reused else time.perf_counter() - start))
+    if reused:
         print("  (already rendered for this config: reused; pass force=true to render again)")
 
 

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from omegaconf import DictConfig, OmegaConf
+
 __all__ = [
     "CONDITIONS",
     "GENERATOR_VERSION",
@@ -172,7 +174,7 @@ class SynthConfig:
         elif cfg is None:
             out = cls()
         else:
-            data = _to_plain(cfg)
+            data = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False) if isinstance(cfg, DictConfig) else cfg
             if not isinstance(data, dict):
                 raise TypeError(f"synth config: expected a mapping, got {type(cfg).__name__}")
             out = _build(cls, data, "synth")
@@ -206,96 +208,70 @@ class SynthConfig:
     # -- validation -------------------------------------------------------------------------
     def validate(self) -> None:
         """Raise ``ValueError`` naming the offending key when the config cannot work."""
-        if self.scene not in ("room", "mesh"):
-            raise ValueError(f"synth.scene must be 'room' or 'mesh', got {self.scene!r}")
-        if not self.name or any(c in self.name for c in "/\\") or self.name.startswith("."):
-            raise ValueError(f"synth.name must be a plain folder name, got {self.name!r}")
+        _fail_if(self.scene not in ("room", "mesh"), f"synth.scene must be 'room' or 'mesh', got {self.scene!r}")
+        _fail_if(not self.name or any(c in self.name for c in "/\\") or self.name.startswith("."),
+                 f"synth.name must be a plain folder name, got {self.name!r}")
         _positive(self, "width", "height", "fx", "fy", "fps")
         if self.scene == "room":
             _positive(self, "frames_per_sequence", "train_sequences")
-        _non_negative(self, "val_sequences", "test_sequences")
+        for key in ("val_sequences", "test_sequences"):
+            _fail_if(getattr(self, key) < 0, f"synth.{key} must be >= 0, got {getattr(self, key)!r}")
         if self.val_sequences:
             _positive(self, "val_frames")
         if self.test_sequences and self.conditions:
             _positive(self, "test_frames")
         bad = [c for c in self.conditions if c not in CONDITIONS]
-        if bad:
-            raise ValueError(f"synth.conditions: unknown condition(s) {bad}; known: {list(CONDITIONS)}")
-        if len(set(self.conditions)) != len(self.conditions):
-            raise ValueError(f"synth.conditions lists a condition twice: {self.conditions}")
-        if self.scene == "mesh":
-            for key in ("mesh", "trajectory"):
-                if getattr(self, key) in (None, "", _MISSING):
-                    raise ValueError(
-                        f"synth.{key} is required for scene=mesh (e.g. python -m reloc.data.synth synth=replica "
-                        "synth.mesh=/path/office0_mesh.ply synth.trajectory=/path/traj.txt)"
-                    )
-        else:
-            self.mesh = None if self.mesh == _MISSING else self.mesh
-            self.trajectory = None if self.trajectory == _MISSING else self.trajectory
-        if self.mesh_gamma <= 0:
-            raise ValueError(f"synth.mesh_gamma must be > 0, got {self.mesh_gamma}")
+        _fail_if(bad, f"synth.conditions: unknown condition(s) {bad}; known: {list(CONDITIONS)}")
+        _fail_if(len(set(self.conditions)) != len(self.conditions),
+                 f"synth.conditions lists a condition twice: {self.conditions}")
+        for key in ("mesh", "trajectory"):  # required by mesh scenes; a room drops OmegaConf's unset marker
+            _fail_if(self.scene == "mesh" and getattr(self, key) in (None, "", _MISSING),
+                     f"synth.{key} is required for scene=mesh (e.g. python -m reloc.data.synth synth=replica "
+                     "synth.mesh=/path/office0_mesh.ply synth.trajectory=/path/traj.txt)")
+            if getattr(self, key) == _MISSING:
+                setattr(self, key, None)
+        _fail_if(self.mesh_gamma <= 0, f"synth.mesh_gamma must be > 0, got {self.mesh_gamma}")
         r = self.room
         for key in ("size_min", "size_max"):
             v = getattr(r, key)
-            if len(v) != 3 or min(v) <= 0:
-                raise ValueError(f"synth.room.{key} must be 3 positive lengths (x, y, height) in metres, got {v}")
-        if any(a > b for a, b in zip(r.size_min, r.size_max)):
-            raise ValueError(f"synth.room.size_min {r.size_min} exceeds size_max {r.size_max}")
+            _fail_if(len(v) != 3 or min(v) <= 0,
+                     f"synth.room.{key} must be 3 positive lengths (x, y, height) in metres, got {v}")
+        _fail_if(any(a > b for a, b in zip(r.size_min, r.size_max)),
+                 f"synth.room.size_min {r.size_min} exceeds size_max {r.size_max}")
         _pair(r.posters_per_wall, "room.posters_per_wall", lo=0)
-        if r.texels_per_metre < 8:
-            raise ValueError(f"synth.room.texels_per_metre must be >= 8, got {r.texels_per_metre}")
+        _fail_if(r.texels_per_metre < 8, f"synth.room.texels_per_metre must be >= 8, got {r.texels_per_metre}")
         m = self.motion
-        if self.scene == "room" and 2 * m.wall_margin >= min(r.size_min[:2]):
-            raise ValueError(
-                f"synth.motion.wall_margin={m.wall_margin} leaves no free space in a room as small as {r.size_min[:2]} m"
-            )
-        if len(m.region) != 2 or min(m.region) <= 0:
-            raise ValueError(f"synth.motion.region must be two positive lengths (x, y) in metres, got {m.region}")
+        _fail_if(self.scene == "room" and 2 * m.wall_margin >= min(r.size_min[:2]),
+                 f"synth.motion.wall_margin={m.wall_margin} leaves no free space in a room as small as {r.size_min[:2]} m")
+        _fail_if(len(m.region) != 2 or min(m.region) <= 0,
+                 f"synth.motion.region must be two positive lengths (x, y) in metres, got {m.region}")
         _pair(m.height, "motion.height", lo=0.0)
-        if self.scene == "room" and m.height[1] >= r.size_min[2]:
-            raise ValueError(f"synth.motion.height {m.height} reaches the ceiling (room height >= {r.size_min[2]})")
+        _fail_if(self.scene == "room" and m.height[1] >= r.size_min[2],
+                 f"synth.motion.height {m.height} reaches the ceiling (room height >= {r.size_min[2]})")
         _pair(m.shake_frequency, "motion.shake_frequency", lo=0.0)
         _pair(m.radius, "motion.radius", lo=0.0)
-        if m.waypoint_interval <= 0 or m.turn_rate_deg < 0 or m.yaw_jitter_deg < 0:
-            raise ValueError("synth.motion needs waypoint_interval > 0, turn_rate_deg >= 0 and yaw_jitter_deg >= 0")
+        _fail_if(m.waypoint_interval <= 0 or m.turn_rate_deg < 0 or m.yaw_jitter_deg < 0,
+                 "synth.motion needs waypoint_interval > 0, turn_rate_deg >= 0 and yaw_jitter_deg >= 0")
         s = self.sensor
-        if not 0 < s.min_depth < s.max_depth <= 65.0:
-            raise ValueError(
-                f"synth.sensor needs 0 < min_depth < max_depth <= 65 m (uint16 millimetres), got {s.min_depth}, {s.max_depth}"
-            )
-        if not 0 < s.grazing_deg <= 90:
-            raise ValueError(f"synth.sensor.grazing_deg must be in (0, 90], got {s.grazing_deg}")
-        if not 0 <= s.dropout < 1:
-            raise ValueError(f"synth.sensor.dropout must be in [0, 1), got {s.dropout}")
-        if s.full_well <= 0 or s.read_noise < 0 or not 1 <= s.adc_bits <= 16 or s.exposure <= 0:
-            raise ValueError("synth.sensor needs full_well > 0, read_noise >= 0, 1 <= adc_bits <= 16, exposure > 0")
-        if self.night.light <= 0 or self.night.gain <= 0:
-            raise ValueError("synth.night.light and synth.night.gain must be > 0")
+        _fail_if(not 0 < s.min_depth < s.max_depth <= 65.0,
+                 f"synth.sensor needs 0 < min_depth < max_depth <= 65 m (uint16 millimetres), got {s.min_depth}, {s.max_depth}")
+        _fail_if(not 0 < s.grazing_deg <= 90, f"synth.sensor.grazing_deg must be in (0, 90], got {s.grazing_deg}")
+        _fail_if(not 0 <= s.dropout < 1, f"synth.sensor.dropout must be in [0, 1), got {s.dropout}")
+        _fail_if(s.full_well <= 0 or s.read_noise < 0 or not 1 <= s.adc_bits <= 16 or s.exposure <= 0,
+                 "synth.sensor needs full_well > 0, read_noise >= 0, 1 <= adc_bits <= 16, exposure > 0")
+        _fail_if(self.night.light <= 0 or self.night.gain <= 0, "synth.night.light and synth.night.gain must be > 0")
         f = self.fast
-        if f.speed <= 0 or not 0 <= f.exposure <= 1 or f.subframes < 1:
-            raise ValueError("synth.fast needs speed > 0, 0 <= exposure <= 1 and subframes >= 1")
-        d = self.dynamic
-        if d.people < 0:
-            raise ValueError(f"synth.dynamic.people must be >= 0, got {d.people}")
+        _fail_if(f.speed <= 0 or not 0 <= f.exposure <= 1 or f.subframes < 1,
+                 "synth.fast needs speed > 0, 0 <= exposure <= 1 and subframes >= 1")
+        _fail_if(self.dynamic.people < 0, f"synth.dynamic.people must be >= 0, got {self.dynamic.people}")
         for key in ("speed", "distance", "height"):
-            _pair(getattr(d, key), f"dynamic.{key}", lo=0.0)
+            _pair(getattr(self.dynamic, key), f"dynamic.{key}", lo=0.0)
         b = self.blocks
-        if b.size < 1 or b.holdout_every < 2 or b.stride < 1 or not 0 <= 2 * b.gap < b.size:
-            raise ValueError("synth.blocks needs size >= 1, holdout_every >= 2, stride >= 1 and 0 <= gap < size/2")
+        _fail_if(b.size < 1 or b.holdout_every < 2 or b.stride < 1 or not 0 <= 2 * b.gap < b.size,
+                 "synth.blocks needs size >= 1, holdout_every >= 2, stride >= 1 and 0 <= gap < size/2")
 
 
 # -- helpers ------------------------------------------------------------------------------------
-def _to_plain(cfg: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        return cfg
-    if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False)
-    return cfg
-
-
 def _build(cls: type, data: dict, where: str):
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -322,26 +298,20 @@ def _cast(value: Any, hint: Any, where: str) -> Any:
     if value == _MISSING:
         return value
     text = str(hint)
+    is_list = text.startswith(("list[", "typing.List["))
+    wrong_type = (
+        (hint is bool and not isinstance(value, bool))
+        or (hint in (int, float) and isinstance(value, bool))
+        or (hint is int and isinstance(value, float) and not value.is_integer())
+        or (is_list and not isinstance(value, (list, tuple)))
+    )
     try:
-        if hint is bool:
-            if not isinstance(value, bool):
-                raise TypeError
-            return value
-        if hint is int:
-            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-                raise TypeError
-            return int(value)
-        if hint is float:
-            if isinstance(value, bool):
-                raise TypeError
-            return float(value)
-        if hint is str:
-            return str(value)
-        if text.startswith("list[") or text.startswith("typing.List["):
-            if not isinstance(value, (list, tuple)):
-                raise TypeError
-            inner = hint.__args__[0]
-            return [_cast(v, inner, where) for v in value]
+        if wrong_type:
+            raise TypeError
+        if hint in (bool, int, float, str):
+            return hint(value)
+        if is_list:
+            return [_cast(v, hint.__args__[0], where) for v in value]
         if "None" in text:  # str | None
             return None if value is None else str(value)
     except (TypeError, ValueError):
@@ -349,22 +319,19 @@ def _cast(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
+def _fail_if(bad: Any, message: str) -> None:
+    if bad:
+        raise ValueError(message)
+
+
 def _positive(cfg: Any, *keys: str) -> None:
     for k in keys:
         v = getattr(cfg, k)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"synth.{k} must be > 0, got {v!r}")
-
-
-def _non_negative(cfg: Any, *keys: str) -> None:
-    for k in keys:
-        if getattr(cfg, k) < 0:
-            raise ValueError(f"synth.{k} must be >= 0, got {getattr(cfg, k)!r}")
+        _fail_if(not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0), f"synth.{k} must be > 0, got {v!r}")
 
 
 def _pair(v: list, where: str, lo: float) -> None:
-    if len(v) != 2 or v[0] > v[1] or v[0] < lo:
-        raise ValueError(f"synth.{where} must be a range [min, max] with {lo} <= min <= max, got {v}")
+    _fail_if(len(v) != 2 or v[0] > v[1] or v[0] < lo, f"synth.{where} must be a range [min, max] with {lo} <= min <= max, got {v}")
 
 
 def _file_digest(path: Path, key: str) -> str:

@@ -26,6 +26,7 @@ import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import groupby
 from pathlib import Path
 from typing import Any
 
@@ -156,14 +157,7 @@ def _plan_mesh(cfg: SynthConfig, poses: np.ndarray) -> list[SequencePlan]:
             f"at least synth.blocks.holdout_every={b.holdout_every} blocks are needed (lower blocks.size)"
         )
     held = [k for k in range(n_blocks) if k % b.holdout_every == b.holdout_every - 1]
-    train_runs: list[list[int]] = []
-    for k in range(n_blocks):
-        if k in held:
-            continue
-        if train_runs and train_runs[-1][-1] == k - 1:
-            train_runs[-1].append(k)
-        else:
-            train_runs.append([k])
+    train_runs = [list(run) for is_held, run in groupby(range(n_blocks), key=lambda k: k in held) if not is_held]
     tests = _conditions_in_order(cfg)
     if len(held) < cfg.val_sequences + (1 if tests else 0):
         raise ValueError(
@@ -223,29 +217,25 @@ def render_frame(renderer: Renderer, cfg: SynthConfig, plan: SequencePlan, k: in
     n = cfg.fast.subframes
     offsets = (np.arange(n) + 0.5) / n - 0.5  # centres of n equal slices of the exposure
     sub_poses = plan.curve.poses(t + offsets * cfg.fast.exposure * plan.step)
-    radiance = None
-    depths, cosines = [], []
-    for j, T in enumerate(sub_poses):
-        out = renderer.render(T, crowd.geometry(real_t + offsets[j] * cfg.fast.exposure / cfg.fps) if crowd else None)
-        radiance = out.radiance.astype(np.float64) if radiance is None else radiance + out.radiance
-        depths.append(out.depth)
-        cosines.append(out.cos_incidence)
-    z, invalid = combine_subframes(depths, cfg.fast.depth_disagreement)
-    return FrameData(pose, (radiance / n).astype(np.float32), z, np.min(cosines, axis=0), invalid)
+    outs = [renderer.render(T, crowd.geometry(real_t + offsets[j] * cfg.fast.exposure / cfg.fps) if crowd else None)
+            for j, T in enumerate(sub_poses)]
+    radiance = sum((o.radiance for o in outs[1:]), outs[0].radiance.astype(np.float64))
+    z, invalid = combine_subframes([o.depth for o in outs], cfg.fast.depth_disagreement)
+    return FrameData(pose, (radiance / n).astype(np.float32), z, np.min([o.cos_incidence for o in outs], axis=0), invalid)
 
 
-def _sense(cfg: SynthConfig, condition: str, frame: FrameData, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    s = cfg.sensor
+def _post(cfg: SynthConfig, condition: str, frame: FrameData, rng: np.random.Generator, seq_dir: Path, k: int) -> float:
+    """The sensor models of ``condition`` applied to a rendered frame, written as frame ``k`` (on a worker thread)."""
     light, gain = (cfg.night.light, cfg.night.gain) if condition == "night" else (1.0, 1.0)
-    color = simulate_color(frame.radiance, s, rng, light=light, gain=gain)
+    color = simulate_color(frame.radiance, cfg.sensor, rng, light=light, gain=gain)
     noise_scale = cfg.fast.depth_noise_scale if condition == "fast" else 1.0
-    depth = simulate_depth(frame.depth, frame.cos_incidence, s, rng, noise_scale=noise_scale, invalid=frame.motion_invalid)
-    return color, depth
+    depth = simulate_depth(frame.depth, frame.cos_incidence, cfg.sensor, rng, noise_scale=noise_scale, invalid=frame.motion_invalid)
+    return _write_frame(seq_dir, k, color, depth, frame.pose)
 
 
-def format_pose(T: np.ndarray) -> str:
-    """A 4x4 matrix as 7-Scenes writes poses: scientific notation, tab separated."""
-    return "".join("\t".join(f"{v:15.7e}" for v in row) + "\t\n" for row in np.asarray(T, np.float64))
+def _matrix_text(M, spec: str) -> str:
+    """A matrix as 7-Scenes writes poses and intrinsics: each number formatted with ``spec``, tab separated."""
+    return "".join("\t".join(format(v, spec) for v in row) + "\t\n" for row in np.asarray(M, np.float64))
 
 
 def _write_frame(folder: Path, k: int, color: np.ndarray, depth: np.ndarray, pose: np.ndarray) -> float:
@@ -253,7 +243,7 @@ def _write_frame(folder: Path, k: int, color: np.ndarray, depth: np.ndarray, pos
     Image.fromarray(color, "RGB").save(f"{stem}.color.png", **_PNG)
     Image.fromarray(depth).save(f"{stem}.depth.png", **_PNG)
     with open(f"{stem}.pose.txt", "w", encoding="ascii", newline="\n") as fh:
-        fh.write(format_pose(pose))
+        fh.write(_matrix_text(pose, "15.7e"))
     return float((depth > 0).mean())
 
 
@@ -261,10 +251,6 @@ def _write_frame(folder: Path, k: int, color: np.ndarray, depth: np.ndarray, pos
 def _split_file(numbers: list[int], what: str) -> str:
     lines = [f"# {what}, rendered by reloc.data.synth"] + [f"sequence{n}" for n in numbers]
     return "\n".join(lines) + "\n"
-
-
-def _intrinsics_txt(K: list[list[float]]) -> str:
-    return "".join("\t".join(f"{v: .8e}" for v in row) + "\t\n" for row in K)
 
 
 def _clean_stale(out: Path, folder: str) -> None:
@@ -297,22 +283,18 @@ def generate(cfg: Any, out: str | os.PathLike) -> Path:
     folder = cfg.folder_name()
     dest = out / folder
     _clean_stale(out, folder)
-    tmp = out / f".{folder}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = out / f".{folder}.partial-{os.getpid()}"  # a leftover of this pid was just cleaned up as stale
     tmp.mkdir()
     start = time.perf_counter()
     try:
         meta = _render_benchmark(cfg, tmp)
         meta["scene_folder"] = folder
         (tmp / "benchmark.json").write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+        old = out / f".{folder}.old-{os.getpid()}"
         if dest.exists():
-            old = out / f".{folder}.old-{os.getpid()}"
             os.replace(dest, old)
-            os.replace(tmp, dest)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, dest)
+        os.replace(tmp, dest)
+        shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -347,8 +329,7 @@ def _render_benchmark(cfg: SynthConfig, folder: Path) -> dict:
                 pending.append(pool.submit(_post, cfg, plan.condition, frame, rng, seq_dir, k))
                 while len(pending) > 6:
                     valid.append(pending.popleft().result())
-            while pending:
-                valid.append(pending.popleft().result())
+            valid += [f.result() for f in pending]
             seq_meta.append({
                 "name": plan.name,
                 "split": plan.split,
@@ -365,26 +346,19 @@ def _render_benchmark(cfg: SynthConfig, folder: Path) -> dict:
     if by_split["val"]:  # the reader falls back to the test split when there is no ValSplit.txt
         (folder / "ValSplit.txt").write_text(_split_file(by_split["val"], "validation sequences (normal)"), encoding="ascii")
     (folder / "TestSplit.txt").write_text(_split_file(by_split["test"], "test sequences, one condition each (see seq-XX/condition.txt)"), encoding="ascii")
-    (folder / "camera-intrinsics.txt").write_text(_intrinsics_txt(cfg.K), encoding="ascii")
-    info = {k: v for k, v in scene.info.items()}
+    (folder / "camera-intrinsics.txt").write_text(_matrix_text(cfg.K, " .8e"), encoding="ascii")
     return {
         "generator": "reloc.data.synth",
         "version": GENERATOR_VERSION,
         "config_hash": cfg.config_hash(),
         "config": cfg.to_dict(),
         "renderer": renderer_info,
-        "scene": info,
+        "scene": dict(scene.info),
         "camera": {"width": cfg.width, "height": cfg.height, "K": cfg.K, "registered": True, "axes": "opencv"},
         "depth": {"units": "millimetres", "scale": 1000.0, "invalid": 0, "range_m": [cfg.sensor.min_depth, cfg.sensor.max_depth]},
         "splits": {s: [f"seq-{n:02d}" for n in v] for s, v in by_split.items()},
         "sequences": seq_meta,
     }
-
-
-def _post(cfg: SynthConfig, condition: str, frame: FrameData, rng: np.random.Generator, seq_dir: Path, k: int) -> float:
-    color, depth = _sense(cfg, condition, frame, rng)
-    return _write_frame(seq_dir, k, color, depth, frame.pose)
-
 
 def ensure_benchmark(cfg: Any, root: Path | None = None) -> Path:
     """The scene folder of ``cfg`` under ``root`` (default :func:`default_root`), rendering it if absent.
@@ -419,14 +393,9 @@ def format_summary(scene_folder: str | os.PathLike, seconds: float | None = None
              f"{meta['camera']['width']}x{meta['camera']['height']}, renderer {meta['renderer'].get('GL_RENDERER')}"]
     for split in ("train", "val", "test"):
         seqs = [s for s in meta["sequences"] if s["split"] == split]
-        if not seqs:
-            continue
-        lines.append(f"  {split}:")
-        for s in seqs:
-            lines.append(f"    {s['name']}  {s['condition']:<8} {s['frames']:5d} frames  depth valid {100 * s['depth_valid_fraction']:5.1f}%")
+        if seqs:
+            lines += [f"  {split}:"] + [f"    {s['name']}  {s['condition']:<8} {s['frames']:5d} frames  "
+                                        f"depth valid {100 * s['depth_valid_fraction']:5.1f}%" for s in seqs]
     total = sum(s["frames"] for s in meta["sequences"])
-    tail = f"  total: {total} frames"
-    if seconds is not None:
-        tail += f" in {seconds:.1f} s"
-    lines.append(tail)
+    lines.append(f"  total: {total} frames" + (f" in {seconds:.1f} s" if seconds is not None else ""))
     return "\n".join(lines)

@@ -26,6 +26,13 @@ __all__ = ["Person", "Crowd"]
 _SKIN = ((0.95, 0.8, 0.68), (0.84, 0.64, 0.5), (0.62, 0.43, 0.3), (0.4, 0.27, 0.18))
 
 
+def _reflect(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Fold ``x`` back into ``[lo, hi]`` (mirror at the bounds)."""
+    span = np.maximum(hi - lo, 1e-9)
+    y = np.mod(x - lo, 2 * span)
+    return lo + np.where(y > span, 2 * span - y, y)
+
+
 @dataclass
 class Person:
     """One walker: passes ``crossing`` (on the floor) at time ``t_cross`` (s), heading ``direction``."""
@@ -88,9 +95,8 @@ class Crowd:
             if depth_probe is not None and K is not None:
                 depth = depth_probe(T)
                 margins = [cls._free_margin(p + up * 0.6 * height, T, depth, K) for p in points]
-                best = int(np.argmax(margins))
                 free = [j for j, m in enumerate(margins) if m > 0.25]
-                p = points[free[0] if free else best]
+                p = points[free[0] if free else int(np.argmax(margins))]  # else the least hidden
             else:
                 p = points[0]
             side = np.cross(up, fh)
@@ -111,10 +117,7 @@ class Crowd:
     def _on_floor(p: np.ndarray, scene: Scene) -> np.ndarray:
         up = scene.up / np.linalg.norm(scene.up)
         p = p - (np.dot(p, up) - scene.floor_height) * up
-        if scene.walk_bounds is not None:
-            lo, hi = scene.walk_bounds
-            p = np.clip(p, lo, hi)
-        return p
+        return p if scene.walk_bounds is None else np.clip(p, *scene.walk_bounds)
 
     @staticmethod
     def _free_margin(x: np.ndarray, T: np.ndarray, depth: np.ndarray, K: np.ndarray) -> float:
@@ -133,10 +136,7 @@ class Crowd:
         def at(tt: float) -> np.ndarray:
             x = p.crossing + p.direction * p.speed * (tt - p.t_cross)
             if self.bounds is not None:
-                lo, hi = self.bounds
-                span = np.maximum(hi - lo, 1e-9)
-                y = np.mod(x - lo, 2 * span)
-                x = lo + np.where(y > span, 2 * span - y, y)
+                x = _reflect(x, *self.bounds)
                 x -= (np.dot(x, self.up) - self.floor) * self.up
             return x
 

@@ -122,18 +122,13 @@ def projection_from_K(K: np.ndarray, width: int, height: int, near: float, far: 
     ``(u + 0.5, height - v - 0.5)``; solving ``u = fx·X/Z + cx``, ``v = fy·Y/Z + cy`` (OpenCV
     camera, ``X = x_e, Y = -y_e, Z = -z_e``) for clip coordinates gives this matrix.
     """
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    s = K[0, 1]
-    P = np.zeros((4, 4))
-    P[0, 0] = 2 * fx / width
-    P[0, 1] = -2 * s / width
-    P[0, 2] = 1 - 2 * (cx + 0.5) / width
-    P[1, 1] = 2 * fy / height
-    P[1, 2] = 2 * (cy + 0.5) / height - 1
-    P[2, 2] = -(far + near) / (far - near)
-    P[2, 3] = -2 * far * near / (far - near)
-    P[3, 2] = -1.0
-    return P
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    return np.array([
+        [2 * fx / width, -2 * s / width, 1 - 2 * (cx + 0.5) / width, 0.0],
+        [0.0, 2 * fy / height, 2 * (cy + 0.5) / height - 1, 0.0],
+        [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+        [0.0, 0.0, -1.0, 0.0],
+    ])
 
 
 def view_from_pose(T_wc: np.ndarray) -> np.ndarray:
@@ -189,8 +184,7 @@ class Renderer:
         self.anisotropy = float(anisotropy)
         self.K = np.asarray(K, np.float64)
         self.near, self.far = float(near), float(far)
-        self.ctx = create_egl_context()
-        ctx = self.ctx
+        ctx = self.ctx = create_egl_context()
         try:
             self.prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
             size = (self.width, self.height)
@@ -207,13 +201,8 @@ class Renderer:
         self._static: list[_Drawable] = []
         self._dynamic: _Drawable | None = None
         self.scene: Scene | None = None
-        self.info = {
-            "backend": "moderngl-egl",
-            "moderngl": moderngl.__version__,
-            "GL_RENDERER": ctx.info.get("GL_RENDERER"),
-            "GL_VERSION": ctx.info.get("GL_VERSION"),
-            "GL_VENDOR": ctx.info.get("GL_VENDOR"),
-        }
+        self.info = {"backend": "moderngl-egl", "moderngl": moderngl.__version__,
+                     **{key: ctx.info.get(key) for key in ("GL_RENDERER", "GL_VERSION", "GL_VENDOR")}}
         log.debug("renderer: %s (%s), %dx%d", self.info["GL_RENDERER"], self.info["GL_VERSION"], self.width, self.height)
 
     # -- resources --------------------------------------------------------------------------
@@ -286,14 +275,9 @@ class Renderer:
             self._set("u_lit", bool(d.material.lit))
             d.texture.use(location=0)
             d.vao.render()
-        H, W = self.height, self.width
-        rad = np.frombuffer(self.fbo.read(attachment=0, components=4, dtype="f4"), np.float32).reshape(H, W, 4)[::-1]
-        geo = np.frombuffer(self.fbo.read(attachment=1, components=2, dtype="f4"), np.float32).reshape(H, W, 2)[::-1]
-        return RenderOutput(
-            radiance=np.ascontiguousarray(rad[..., :3]),
-            depth=np.ascontiguousarray(geo[..., 0]),
-            cos_incidence=np.ascontiguousarray(geo[..., 1]),
-        )
+        rad, geo = (np.frombuffer(self.fbo.read(attachment=i, components=n, dtype="f4"), np.float32)
+                    .reshape(self.height, self.width, n)[::-1] for i, n in ((0, 4), (1, 2)))  # rows top-down
+        return RenderOutput(*(np.ascontiguousarray(a) for a in (rad[..., :3], geo[..., 0], geo[..., 1])))
 
     # -- lifetime ---------------------------------------------------------------------------
     def close(self) -> None:

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from itertools import product
 
 import numpy as np
 
 from reloc.data.synth import textures as tx
 from reloc.data.synth.config import SynthConfig
+from reloc.data.synth.sensor import srgb_decode
 
 __all__ = ["Material", "Geometry", "Box", "Light", "Lighting", "Scene", "GeometryBuilder", "build_room", "plane_scene"]
 
@@ -112,6 +114,7 @@ class Scene:
 _FACES = (  # (normal axis, sign): the six faces of a box
     (0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)
 )
+_UNIT_UV = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)  # a quad's corners, as texture coordinates
 
 
 class GeometryBuilder:
@@ -121,13 +124,13 @@ class GeometryBuilder:
         self._parts: dict[int, tuple[Material, list]] = {}
         self.boxes: list[Box] = []
 
-    def _add(self, mat: Material, pos: np.ndarray, uv: np.ndarray, tint: np.ndarray, faces: np.ndarray) -> None:
+    def _add(self, mat: Material, pos: np.ndarray, uv: np.ndarray, tint, faces: np.ndarray) -> None:
+        tint = np.broadcast_to(np.asarray(tint, np.float32), (len(pos), 3))
         self._parts.setdefault(id(mat), (mat, []))[1].append((pos, uv, tint, faces))
 
     def add_quad(self, mat: Material, corners: np.ndarray, tint=(1.0, 1.0, 1.0), uv: np.ndarray | None = None) -> None:
         """A quad: corners bottom-left, bottom-right, top-right, top-left (as seen), uv 0..1."""
-        uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32) if uv is None else uv
-        tint = np.broadcast_to(np.asarray(tint, np.float32), (4, 3))
+        uv = _UNIT_UV if uv is None else uv
         self._add(mat, np.asarray(corners, np.float32), uv, tint, np.array([[0, 1, 2], [0, 2, 3]], np.uint32))
 
     def add_box(
@@ -166,38 +169,23 @@ class GeometryBuilder:
             quad[:, axis] = sign * half[axis]
             for i, (sa, sb) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
                 quad[i, a], quad[i, b] = sa * half[a], sb * half[b]
-            if tile is None:
-                uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
-            else:
-                uv = np.stack([quad[:, a] + half[a], quad[:, b] + half[b]], 1) / tile + np.asarray(uv_offset)
             pos.append(quad @ R.T + c)
-            uvs.append(uv)
+            if tile is None:
+                uvs.append(_UNIT_UV)
+            else:
+                uvs.append(np.stack([quad[:, a] + half[a], quad[:, b] + half[b]], 1) / tile + np.asarray(uv_offset))
         faces = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * i for i in range(6)]).astype(np.uint32)
-        tint = np.broadcast_to(np.asarray(tint, np.float32), (24, 3))
         self._add(mat, np.concatenate(pos).astype(np.float32), np.concatenate(uvs).astype(np.float32), tint, faces)
 
     def build(self) -> list[Geometry]:
+        """One geometry per material: its parts' vertices concatenated, their faces re-indexed to match."""
         out = []
         for mat, parts in self._parts.values():
-            offset, faces = 0, []
-            for p in parts:
-                faces.append(p[3] + offset)
-                offset += len(p[0])
-            out.append(
-                Geometry(
-                    mat,
-                    np.concatenate([p[0] for p in parts]).astype(np.float32),
-                    np.concatenate([p[1] for p in parts]).astype(np.float32),
-                    np.concatenate([p[2] for p in parts]).astype(np.float32),
-                    np.concatenate(faces).astype(np.uint32),
-                )
-            )
+            pos, uv, tint, faces = zip(*parts)
+            starts = np.cumsum([0] + [len(p) for p in pos[:-1]])
+            faces = np.concatenate([f + start for f, start in zip(faces, starts)]).astype(np.uint32)
+            out.append(Geometry(mat, *(np.concatenate(a).astype(np.float32) for a in (pos, uv, tint)), faces))
         return out
-
-
-def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = np.asarray(c, np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 # -- the procedural room --------------------------------------------------------------------------
@@ -242,11 +230,14 @@ class _Furnisher:
         self.metal = Material("metal", tx.metal(rng))
         self.screens = [Material(f"screen{i}", tx.poster(rng, 0.5, 0.3, 256), repeat=False) for i in range(2)]
 
-    # footprint bookkeeping
-    def free(self, x0: float, y0: float, x1: float, y1: float, gap: float = 0.05) -> bool:
+    def claim(self, x0: float, y0: float, x1: float, y1: float, gap: float = 0.05) -> bool:
+        """Reserve a footprint if it lies in the room, ``gap`` away from every other; False if it cannot."""
         if x0 < 0 or y0 < 0 or x1 > self.L[0] or y1 > self.L[1]:
             return False
-        return all(x1 + gap <= a0 or a1 + gap <= x0 or y1 + gap <= b0 or b1 + gap <= y0 for a0, b0, a1, b1 in self.footprints)
+        if not all(x1 + gap <= a0 or a1 + gap <= x0 or y1 + gap <= b0 or b1 + gap <= y0 for a0, b0, a1, b1 in self.footprints):
+            return False
+        self.footprints.append((x0, y0, x1, y1))
+        return True
 
     def wood(self) -> Material:
         return self.woods[self.rng.integers(len(self.woods))]
@@ -255,7 +246,7 @@ class _Furnisher:
         return (self.rng.uniform(lo, hi) * (1 + self.rng.normal(0, 0.06, 3))).clip(0.2, 1.4)
 
     def color(self, s=(0.3, 0.8), v=(0.3, 0.9)) -> np.ndarray:
-        return _srgb_to_linear(tx.random_color(self.rng, s, v))
+        return srgb_decode(tx.random_color(self.rng, s, v))
 
     # a local frame for wall pieces: x along the wall, y into the room, z up
     def placer(self, wall: _Wall, s: float, width: float):
@@ -288,9 +279,8 @@ class _Furnisher:
             p0, p1 = wall.point(s, 0, 0), wall.point(s + w, d, 0)
             x0, x1 = sorted((p0[0], p1[0]))
             y0, y1 = sorted((p0[1], p1[1]))
-            if not self.free(x0, y0, x1, y1):
+            if not self.claim(x0, y0, x1, y1):
                 continue
-            self.footprints.append((x0, y0, x1, y1))
             getattr(self, f"_{kind}")(self.placer(wall, s, w), w, d, h)
             return True
         return False
@@ -327,12 +317,11 @@ class _Furnisher:
         rows = int(rng.integers(2, 5))
         cols = 1 if w < 0.9 else 2
         dh, dw = (h - 0.08) / rows, (w - 0.04) / cols
-        for i in range(rows):
-            for j in range(cols):
-                cx = -w / 2 + 0.02 + dw * (j + 0.5)
-                cz = 0.06 + dh * (i + 0.5)
-                put(mat, cx, d + 0.01, cz, dw - 0.02, 0.02, dh - 0.02, front)
-                put(self.metal, cx, d + 0.03, cz + dh * 0.25, 0.1, 0.02, 0.02, (1, 1, 1))
+        for i, j in product(range(rows), range(cols)):
+            cx = -w / 2 + 0.02 + dw * (j + 0.5)
+            cz = 0.06 + dh * (i + 0.5)
+            put(mat, cx, d + 0.01, cz, dw - 0.02, 0.02, dh - 0.02, front)
+            put(self.metal, cx, d + 0.03, cz + dh * 0.25, 0.1, 0.02, 0.02, (1, 1, 1))
 
     def _wardrobe(self, put, w, d, h):
         mat = self.wood()
@@ -353,16 +342,14 @@ class _Furnisher:
         for i in range(n):
             put(self.fabric, -w / 2 + 0.2 + cw * (i + 0.5), d / 2 + 0.08, 0.43, cw - 0.02, d - 0.3, 0.12, c * 1.1, 0.4)
         put(self.fabric, -w / 2 + 0.4, 0.3, 0.62, 0.4, 0.14, 0.35, self.color((0.5, 0.9), (0.5, 0.9)), 0.4)
-        for x in (-w / 2 + 0.05, w / 2 - 0.05):
-            for y in (0.05, d - 0.05):
-                put(self.metal, x, y, 0.035, 0.05, 0.05, 0.07, (0.3, 0.3, 0.3))
+        for x, y in product((-w / 2 + 0.05, w / 2 - 0.05), (0.05, d - 0.05)):
+            put(self.metal, x, y, 0.035, 0.05, 0.05, 0.07, (0.3, 0.3, 0.3))
 
     def _desk(self, put, w, d, h):
         rng, mat, t = self.rng, self.wood(), self.tint()
         put(mat, 0, d / 2, h - 0.015, w, d, 0.03, t)
-        for x in (-w / 2 + 0.03, w / 2 - 0.03):
-            for y in (0.03, d - 0.03):
-                put(self.metal, x, y, (h - 0.03) / 2, 0.04, 0.04, h - 0.03, (0.5, 0.5, 0.5))
+        for x, y in product((-w / 2 + 0.03, w / 2 - 0.03), (0.03, d - 0.03)):
+            put(self.metal, x, y, (h - 0.03) / 2, 0.04, 0.04, h - 0.03, (0.5, 0.5, 0.5))
         screen = self.screens[rng.integers(len(self.screens))]
         put(self.metal, 0, 0.15, h + 0.06, 0.2, 0.15, 0.12, (0.2, 0.2, 0.2))
         put(screen, 0, 0.12, h + 0.32, 0.55, 0.03, 0.34, (1, 1, 1), None)
@@ -374,7 +361,7 @@ class _Furnisher:
         rng = self.rng
         pot = min(w, d) * 0.6
         put(self.fabric, 0, d / 2, 0.18, pot, pot, 0.36, self.color((0.1, 0.6), (0.3, 0.8)), 0.3)
-        green = _srgb_to_linear(np.array([0.25, 0.5, 0.2]))
+        green = srgb_decode(np.array([0.25, 0.5, 0.2]))
         for i in range(int(rng.integers(3, 6))):
             s = rng.uniform(0.2, 0.4) * min(w, d) * 2
             put(self.fabric, rng.uniform(-0.1, 0.1), d / 2 + rng.uniform(-0.1, 0.1), 0.36 + (h - 0.36) * (i + 0.7) / 5,
@@ -388,9 +375,8 @@ class _Furnisher:
             h = min(rng.uniform(0.72, 0.78), max_height)
             cx, cy = rng.uniform(region[0][0], region[1][0]), rng.uniform(region[0][1], region[1][1])
             ext = 0.5 * (abs(math.cos(yaw)) * w + abs(math.sin(yaw)) * d) + 0.5, 0.5 * (abs(math.sin(yaw)) * w + abs(math.cos(yaw)) * d) + 0.5
-            if not self.free(cx - ext[0], cy - ext[1], cx + ext[0], cy + ext[1], gap=0.1):
+            if not self.claim(cx - ext[0], cy - ext[1], cx + ext[0], cy + ext[1], gap=0.1):
                 continue
-            self.footprints.append((cx - ext[0], cy - ext[1], cx + ext[0], cy + ext[1]))
             c, s = math.cos(yaw), math.sin(yaw)
 
             def at(lx, ly):
@@ -398,9 +384,8 @@ class _Furnisher:
 
             mat, t = self.wood(), self.tint()
             self.b.add_box(mat, (*at(0, 0), h - 0.02), (w, d, 0.04), yaw, t, 1.0, rng.uniform(0, 1, 2))
-            for lx in (-w / 2 + 0.05, w / 2 - 0.05):
-                for ly in (-d / 2 + 0.05, d / 2 - 0.05):
-                    self.b.add_box(mat, (*at(lx, ly), (h - 0.04) / 2), (0.05, 0.05, h - 0.04), yaw, t * 0.9)
+            for lx, ly in product((-w / 2 + 0.05, w / 2 - 0.05), (-d / 2 + 0.05, d / 2 - 0.05)):
+                self.b.add_box(mat, (*at(lx, ly), (h - 0.04) / 2), (0.05, 0.05, h - 0.04), yaw, t * 0.9)
             chair_c = self.color((0.2, 0.8), (0.3, 0.8))
             for side in (-1, 1):
                 if rng.random() < 0.3:
@@ -412,10 +397,9 @@ class _Furnisher:
                 back_h = min(0.45, max_height - seat)
                 self.b.add_box(self.fabric, (sx, sy, seat), (0.42, 0.42, 0.04), yaw, chair_c, 0.3)
                 self.b.add_box(self.fabric, (bx, by, seat + back_h / 2), (0.4, 0.04, back_h), yaw, chair_c * 0.9, 0.3)
-                for lx in (-0.18, 0.18):
-                    for ly in (-0.18, 0.18):
-                        px, py = sx + c * lx - s * ly, sy + s * lx + c * ly
-                        self.b.add_box(self.metal, (px, py, (seat - 0.02) / 2), (0.03, 0.03, seat - 0.02), yaw, (0.4, 0.4, 0.4))
+                for lx, ly in product((-0.18, 0.18), (-0.18, 0.18)):
+                    px, py = sx + c * lx - s * ly, sy + s * lx + c * ly
+                    self.b.add_box(self.metal, (px, py, (seat - 0.02) / 2), (0.03, 0.03, seat - 0.02), yaw, (0.4, 0.4, 0.4))
             return True
         return False
 
@@ -479,11 +463,9 @@ def build_room(cfg: SynthConfig, rng: np.random.Generator) -> Scene:
                     tx.paste(img, tx.poster(rng, pw, ph, tpm), H - int(round((zc + ph / 2) * tpm)), int(round(s0 * tpm)))
                     taken.append((s0, s0 + pw))
                     break
-        mat = Material(f"wall{i}", img, repeat=False)
-        p0 = wall.origin
-        p1 = wall.origin + wall.right * wall.length
+        p0, p1 = wall.origin, wall.origin + wall.right * wall.length
         up = np.array([0, 0, Lz])
-        b.add_quad(mat, [p0, p1, p1 + up, p0 + up])
+        b.add_quad(Material(f"wall{i}", img, repeat=False), [p0, p1, p1 + up, p0 + up])
 
     # furniture: a few tables in the middle (below camera height), the rest along the walls
     f = _Furnisher(rng, b, L, tpm)

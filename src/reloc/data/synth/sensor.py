@@ -16,12 +16,12 @@ and the sRGB curve.
 
 from __future__ import annotations
 
-import math
-
 import functools
+import math
 
 import kornia
 import numpy as np
+from scipy import ndimage
 
 from reloc.data.synth.config import SensorConfig
 
@@ -69,16 +69,10 @@ def depth_sigma(z: np.ndarray, theta: np.ndarray | float, s: SensorConfig) -> np
 
 
 def _dilate(mask: np.ndarray, width: int) -> np.ndarray:
-    """Square dilation of a boolean mask by ``width`` pixels (separable shifted ORs)."""
-    out = mask.copy()
-    for _ in range(max(0, width)):
-        rows = out.copy()
-        rows[1:] |= out[:-1]
-        rows[:-1] |= out[1:]
-        out = rows.copy()
-        out[:, 1:] |= rows[:, :-1]
-        out[:, :-1] |= rows[:, 1:]
-    return out
+    """Square dilation of a boolean mask by ``width`` pixels (nothing outside the image)."""
+    if width <= 0:
+        return mask.copy()
+    return ndimage.maximum_filter(mask, size=2 * width + 1, mode="constant", cval=False)
 
 
 def discontinuities(z: np.ndarray, relative: float, width: int) -> np.ndarray:

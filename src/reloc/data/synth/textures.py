@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from matplotlib.colors import hsv_to_rgb
 
 __all__ = [
     "fbm",
-    "hsv_to_rgb",
     "random_color",
     "to_uint8",
     "wood_planks",
@@ -43,22 +43,9 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
 
 
-def hsv_to_rgb(h: np.ndarray | float, s: np.ndarray | float, v: np.ndarray | float) -> np.ndarray:
-    """HSV in ``[0, 1]`` to RGB in ``[0, 1]`` (broadcasting; last axis of the result is RGB)."""
-    h, s, v = np.broadcast_arrays(np.asarray(h, np.float64), np.asarray(s, np.float64), np.asarray(v, np.float64))
-    i = np.floor(h * 6.0) % 6
-    f = h * 6.0 - np.floor(h * 6.0)
-    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
-    table = np.stack(
-        [np.stack(c, -1) for c in ((v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q))], 0
-    )
-    idx = i.astype(np.int64)
-    return np.take_along_axis(table, idx[None, ..., None].repeat(3, -1), 0)[0]
-
-
 def random_color(rng: np.random.Generator, s: tuple[float, float] = (0.3, 0.8), v: tuple[float, float] = (0.4, 0.9)) -> np.ndarray:
-    """A random RGB colour with saturation and value drawn from the given ranges."""
-    return hsv_to_rgb(rng.random(), rng.uniform(*s), rng.uniform(*v))
+    """A random RGB colour ``(3,)`` in ``[0, 1]``: any hue, saturation and value drawn from the given ranges."""
+    return hsv_to_rgb([rng.random(), rng.uniform(*s), rng.uniform(*v)])
 
 
 def fbm(rng: np.random.Generator, h: int, w: int, cells: float = 8.0, octaves: int = 4) -> np.ndarray:
@@ -76,14 +63,16 @@ def fbm(rng: np.random.Generator, h: int, w: int, cells: float = 8.0, octaves: i
     return np.clip(out / total, 0.0, 1.0)
 
 
-def _grid(h: int, w: int, tpm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Texel-centre coordinates in metres: ``x`` along the width, ``y`` down from the top."""
-    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
-    return (x + 0.5) / tpm, (y + 0.5) / tpm
-
-
 def _px(metres: float, tpm: float) -> int:
     return max(1, int(round(metres * tpm)))
+
+
+def _canvas(width_m: float, height_m: float, tpm: float) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """Texel counts ``h, w`` of an image of the given size and its texel-centre coordinates ``x, y`` in
+    metres (``x`` along the width, ``y`` down from the top)."""
+    h, w = _px(height_m, tpm), _px(width_m, tpm)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    return h, w, (x + 0.5) / tpm, (y + 0.5) / tpm
 
 
 def paste(dst: np.ndarray, src: np.ndarray, top: int, left: int) -> None:
@@ -114,8 +103,7 @@ def _grain(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, warp: np.ndar
 
 def wood_planks(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """A floor of wooden planks running along the width, staggered joints, per-plank tone."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     base = np.array(_WOODS[rng.integers(len(_WOODS))])
     plank_w = rng.uniform(0.12, 0.2)
     row = np.floor(y / plank_w).astype(np.int64)
@@ -144,8 +132,7 @@ def wood_planks(rng: np.random.Generator, width_m: float, height_m: float, tpm: 
 
 def wood_board(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """One wooden surface (table top, shelf board, cabinet front) with grain."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     base = np.array(_WOODS[rng.integers(len(_WOODS))]) * rng.uniform(0.85, 1.1)
     warp = fbm(rng, h, w, cells=max(2.0, width_m * 2), octaves=3)
     g = _grain(rng, x, y, warp, freq=rng.uniform(10, 30))
@@ -156,8 +143,7 @@ def wood_board(rng: np.random.Generator, width_m: float, height_m: float, tpm: f
 # -- floors -------------------------------------------------------------------------------------
 def tiles(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """Square tiles with grout, per-tile shade and a few patterned tiles."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     size = rng.choice([0.3, 0.4, 0.5, 0.6])
     ix, iy = np.floor(x / size).astype(np.int64), np.floor(y / size).astype(np.int64)
     fx, fy = x / size - ix, y / size - iy
@@ -189,8 +175,7 @@ def carpet(rng: np.random.Generator, width_m: float, height_m: float, tpm: float
 
 def rug(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """A patterned rug: field colour, bordered, with a central medallion and repeating motifs."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     u, v = x / width_m, y / height_m
     field_c, border_c, motif_c = (random_color(rng, (0.4, 0.9), (0.3, 0.8)) for _ in range(3))
     img = np.broadcast_to(field_c, (h, w, 3)).copy()
@@ -210,8 +195,7 @@ def rug(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -
 # -- walls --------------------------------------------------------------------------------------
 def wallpaper(rng: np.random.Generator, style: str, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """A wall covering of one of :data:`WALLPAPER_STYLES`, with a baseboard along the bottom."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     c1 = random_color(rng, (0.05, 0.4), (0.6, 0.95))
     c2 = random_color(rng, (0.3, 0.7), (0.35, 0.8))
     if style == "stripes":
@@ -271,8 +255,7 @@ def wallpaper(rng: np.random.Generator, style: str, width_m: float, height_m: fl
 
 def poster(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """A framed poster: coloured background with random shapes, a 'landscape' or text blocks."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     u, v = x / width_m, y / height_m
     kind = rng.integers(3)
     bg = random_color(rng, (0.2, 0.9), (0.4, 1.0))
@@ -315,8 +298,7 @@ def poster(rng: np.random.Generator, width_m: float, height_m: float, tpm: float
 def door(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """A panelled door with a handle."""
     img = wood_board(rng, width_m, height_m, tpm).astype(np.float32) / 255.0
-    h, w = img.shape[:2]
-    x, y = _grid(h, w, tpm)
+    _, _, x, y = _canvas(width_m, height_m, tpm)
     if rng.random() < 0.5:
         img[:] = random_color(rng, (0.0, 0.5), (0.5, 0.95)) * (0.95 + 0.05 * img.mean(-1, keepdims=True))
     for (y0, y1) in ((0.15, height_m * 0.45), (height_m * 0.52, height_m - 0.15)):
@@ -332,8 +314,7 @@ def door(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) 
 
 def window(rng: np.random.Generator, width_m: float, height_m: float, tpm: float) -> np.ndarray:
     """A window: white frame, panes showing a bright sky with clouds and a tree line."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     v = y / height_m
     sky = np.array([0.55, 0.72, 0.95]) * (1 - 0.3 * v[..., None]) + 0.15
     clouds = fbm(rng, h, w, cells=3, octaves=4)
@@ -348,8 +329,7 @@ def window(rng: np.random.Generator, width_m: float, height_m: float, tpm: float
 
 def ceiling(rng: np.random.Generator, width_m: float, height_m: float, tpm: float, lamps: list[tuple[float, float]]) -> np.ndarray:
     """An off-white ceiling with round lamp fittings at ``lamps`` (metres from the top-left)."""
-    h, w = _px(height_m, tpm), _px(width_m, tpm)
-    x, y = _grid(h, w, tpm)
+    h, w, x, y = _canvas(width_m, height_m, tpm)
     img = np.array([0.9, 0.89, 0.86]) * (0.93 + 0.1 * fbm(rng, h, w, cells=width_m * 2, octaves=3))[..., None]
     for lx, ly in lamps:
         r = np.hypot(x - lx, y - ly)

@@ -135,13 +135,6 @@ class SplineTrajectory:
         return T
 
 
-def _reflect(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Fold ``x`` back into ``[lo, hi]`` (mirror at the bounds)."""
-    span = np.maximum(hi - lo, 1e-9)
-    y = np.mod(x - lo, 2 * span)
-    return lo + np.where(y > span, 2 * span - y, y)
-
-
 def random_room_trajectory(
     rng: np.random.Generator,
     region: tuple[np.ndarray, np.ndarray],
@@ -198,16 +191,13 @@ class PoseListTrajectory:
                 q[i] = -q[i]
         self.q = q
 
-    def __len__(self) -> int:
-        return len(self.T)
-
     def poses(self, t: np.ndarray) -> np.ndarray:
         x = np.clip(np.asarray(t, np.float64).reshape(-1) * self.fps, 0, len(self.T) - 1)
-        x = np.where(np.abs(x - np.rint(x)) < 1e-9, np.rint(x), x)  # on a sample up to rounding
-        i = np.minimum(np.floor(x).astype(np.int64), len(self.T) - 2) if len(self.T) > 1 else np.zeros(len(x), np.int64)
-        a = (x - i)[:, None]
         if len(self.T) == 1:
             return np.repeat(self.T, len(x), 0)
+        x = np.where(np.abs(x - np.rint(x)) < 1e-9, np.rint(x), x)  # on a sample up to rounding
+        i = np.minimum(np.floor(x).astype(np.int64), len(self.T) - 2)
+        a = (x - i)[:, None]
         p = (1 - a) * self.T[i, :3, 3] + a * self.T[i + 1, :3, 3]
         q0, q1 = self.q[i], self.q[i + 1]
         dot = np.clip((q0 * q1).sum(1, keepdims=True), -1.0, 1.0)
