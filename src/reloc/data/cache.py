@@ -129,9 +129,6 @@ class CachedFrames(Dataset):
         self.enc: np.memmap | None = None
 
     # -- encode once ----------------------------------------------------------------------
-    def encoding_path(self, spec: EncodingSpec) -> Path:
-        return self.dir / f"enc-v{ENCODING_VERSION}-{spec.key}.u16"
-
     def use_encoding(self, spec: EncodingSpec | None, chunk: int = 32) -> None:
         """From now on samples carry ``depth_enc`` (uint16 ``(C, h, w)``, the encoding of the whole frame
         scaled by :data:`~reloc.data.transforms.ENC_LEVELS`) and ``depth_enc_spec`` (``spec.key``), built
@@ -142,7 +139,7 @@ class CachedFrames(Dataset):
         if not self.has_depth:
             self.ds.require_depth(f"the {spec.method!r} depth encoding")
         n, _, h, w = self.depth.shape
-        path = self.encoding_path(spec)
+        path = self.dir / f"enc-v{ENCODING_VERSION}-{spec.key}.u16"
         if not path.is_file():
             t0 = time.perf_counter()
             tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
@@ -167,7 +164,7 @@ class CachedFrames(Dataset):
     def _build(self, num_workers: int) -> None:
         t0 = time.perf_counter()
         ds = self.ds
-        H0, W0 = _first_size(ds)
+        W0, H0 = image_size(ds.frames[0].color_path)  # from the header (the build decodes every frame anyway)
         h, w = resized_shape(H0, W0, self.short_side)
         n = len(ds)
         self.dir.parent.mkdir(parents=True, exist_ok=True)
@@ -194,18 +191,9 @@ class CachedFrames(Dataset):
             cmap.flush()
             dmap.flush()
             del cmap, dmap
-            meta = {
-                "version": CACHE_VERSION,
-                "n": n,
-                "h": h,
-                "w": w,
-                "short_side": self.short_side,
-                "source_size": [H0, W0],
-                "dataset": ds.name,
-                "reader": type(ds).__name__,
-                "K": Ks.tolist(),
-                "frames": [str(f.color_path) for f in ds.frames],
-            }
+            meta = {"version": CACHE_VERSION, "n": n, "h": h, "w": w, "short_side": self.short_side,
+                    "source_size": [H0, W0], "dataset": ds.name, "reader": type(ds).__name__, "K": Ks.tolist(),
+                    "frames": [str(f.color_path) for f in ds.frames]}
             (tmp / "meta.json").write_text(json.dumps(meta))
             try:
                 os.replace(tmp, self.dir)
@@ -242,9 +230,3 @@ class CachedFrames(Dataset):
 
     def require_depth(self, who: str) -> None:
         self.ds.require_depth(who)
-
-
-def _first_size(ds: FrameDataset) -> tuple[int, int]:
-    """``(H, W)`` of the first frame, from its header (the build decodes every frame once anyway)."""
-    W, H = image_size(ds.frames[0].color_path)
-    return H, W

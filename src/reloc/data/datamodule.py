@@ -203,8 +203,7 @@ class RelocDataModule(L.LightningDataModule):
             )
         root = {"train": self.scene_root, "val": self.val_root or self.test_root, "test": self.test_root}[stage]
         root = Path(root) if root else self.scene_root
-        split = "all" if self.reader_kind == "tum" else self._split_name(stage)
-        return root, split
+        return root, "all" if self.reader_kind == "tum" else self._split_name(stage)
 
     def dataset(self, stage: str):
         """The (cached) dataset of ``stage`` in ``train``, ``val``, ``test``."""
@@ -264,5 +263,4 @@ class RelocDataModule(L.LightningDataModule):
     def test_dataloader(self) -> DataLoader:
         return self._loader("test", False, self.eval_batch_size)
 
-    def predict_dataloader(self) -> DataLoader:
-        return self.test_dataloader()
+    predict_dataloader = test_dataloader

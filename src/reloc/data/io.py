@@ -92,20 +92,18 @@ def _depth_mode_error(path: Path | str, mode: str) -> DataError:
     )
 
 
+def _check_16bit(im: Image.Image, path: Path | str) -> None:
+    # mode "I" is 32-bit in general; it only means 16-bit when it comes from a PNG (PNG has no
+    # 32-bit greyscale), which is how older Pillow versions open 16-bit PNGs.
+    if not (im.mode.startswith("I;16") or (im.mode == "I" and im.format == "PNG")):
+        raise _depth_mode_error(path, im.mode)
+
+
 def check_depth_header(path: Path | str) -> tuple[int, int]:
     """Check from the header that ``path`` is a single-channel 16-bit image; return ``(W, H)``."""
     with _open(path, "depth") as im:
-        if not _is_16bit(im):
-            raise _depth_mode_error(path, im.mode)
+        _check_16bit(im, path)
         return int(im.size[0]), int(im.size[1])
-
-
-def _is_16bit(im: Image.Image) -> bool:
-    if im.mode.startswith("I;16"):
-        return True
-    # mode "I" is 32-bit in general; it only means 16-bit when it comes from a PNG (PNG has no
-    # 32-bit greyscale), which is how older Pillow versions open 16-bit PNGs.
-    return im.mode == "I" and im.format == "PNG"
 
 
 def load_color(path: Path | str) -> np.ndarray:
@@ -130,13 +128,11 @@ def load_depth(path: Path | str, scale: float) -> np.ndarray:
     if not scale > 0:
         raise ValueError(f"depth scale must be positive, got {scale}")
     with _open(path, "depth") as im:
-        if not _is_16bit(im):
-            raise _depth_mode_error(path, im.mode)
+        _check_16bit(im, path)
         _decode(im, path, "depth")
         raw = np.asarray(im)
     if raw.ndim != 2:
         raise _depth_mode_error(path, f"{im.mode} with shape {raw.shape}")
-    raw = raw.astype(np.int64)
     invalid = (raw <= 0) | (raw >= 65535)
     depth = raw.astype(np.float32) / np.float32(scale)
     depth[invalid] = 0.0
@@ -164,26 +160,19 @@ def parse_number(token: str) -> float:
         raise
 
 
-def _read_text(path: Path | str, what: str) -> str:
+def _read_matrix(path: Path | str, rows: int, cols: int, what: str) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{what} file {path} does not exist")
     try:
-        return path.read_text(encoding="utf-8-sig", errors="replace")
+        text = path.read_text(encoding="utf-8-sig", errors="replace")
     except OSError as e:
         raise DataError(f"{what} file {path} is unreadable ({e})") from e
-
-
-def _read_matrix(path: Path | str, rows: int, cols: int, what: str) -> np.ndarray:
-    text = _read_text(path, what)
-    lines = [ln.split() for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln]  # tolerate blank (e.g. trailing) lines
-    shape_ok = len(lines) == rows and all(len(ln) == cols for ln in lines)
-    n = sum(len(ln) for ln in lines)
-    if not shape_ok:
+    lines = [ln.split() for ln in text.splitlines() if ln.split()]  # tolerate blank (e.g. trailing) lines
+    if len(lines) != rows or any(len(ln) != cols for ln in lines):
         raise DataError(
             f"{what} file {path}: expected {rows} lines of {cols} numbers ({rows * cols} in all), "
-            f"got {len(lines)} non-blank line(s) with {n} value(s)"
+            f"got {len(lines)} non-blank line(s) with {sum(map(len, lines))} value(s)"
         )
     try:
         values = [[parse_number(t) for t in ln] for ln in lines]

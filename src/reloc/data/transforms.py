@@ -277,11 +277,10 @@ class BatchPreprocessor(nn.Module):
             raise ValueError(f"expected resize_short_side >= 1 or None, got {resize_short_side}")
         self.max_plausible_depth = max_plausible_depth
 
-        jitter = _jitter_args(color_jitter)
-        self.color_jitter = jitter
+        self.color_jitter = _jitter_args(color_jitter)
         train_ops: list[nn.Module] = [KA.RandomCrop(self.crop_size)]
-        if jitter is not None:
-            train_ops.append(KA.ColorJitter(*jitter, p=color_jitter_p))
+        if self.color_jitter is not None:
+            train_ops.append(KA.ColorJitter(*self.color_jitter, p=color_jitter_p))
         self.train_aug = KA.AugmentationSequential(*train_ops, data_keys=["input", "mask"])
         self.sample_aug = KA.AugmentationSequential(KA.RandomCrop(self.crop_size), data_keys=["input", "mask"])
         self.eval_aug = KA.AugmentationSequential(KA.CenterCrop(self.crop_size), data_keys=["input", "mask"])
@@ -350,10 +349,8 @@ class BatchPreprocessor(nn.Module):
                 "raw sensor units must be divided by the depth scale (e.g. 1000 for millimetres) first"
             )
         if self.max_plausible_depth is not None:
-            finite = torch.isfinite(depth)
-            lo = torch.where(finite, depth, torch.zeros_like(depth)).amin()
-            hi = torch.where(finite, depth, torch.zeros_like(depth)).amax()
-            lo, hi = torch.stack([lo, hi]).tolist()  # one sync
+            # non-finite values count as 0 (invalid); one sync
+            lo, hi = torch.stack(torch.aminmax(depth.nan_to_num(0.0, posinf=0.0, neginf=0.0))).tolist()
             if lo < 0:
                 raise ValueError(f"expected depth >= 0 (metres, 0 = invalid), got a minimum of {lo:g}")
             if hi > self.max_plausible_depth:
@@ -423,35 +420,22 @@ class BatchPreprocessor(nn.Module):
                 parts.append(self.encoding_spec.encode(depth, K) if cached is None else cached)
             masks = torch.cat(parts, dim=1)
 
-        frame_index = torch.arange(B, device=color.device)
-        if n_crops > 1:
-            frame_index = frame_index.repeat_interleave(n_crops)
-            color = color.repeat_interleave(n_crops, dim=0)
-            K = K.repeat_interleave(n_crops, dim=0)
-            if masks is not None:
-                masks = masks.repeat_interleave(n_crops, dim=0)
+        frame_index, color, K, masks = (_repeat_rows(t, B, n_crops)
+                                        for t in (torch.arange(B, device=color.device), color, K, masks))
 
-        if train:
-            aug = self.train_aug
-        elif n_crops > 1:
-            aug = self.sample_aug
-        else:
-            aug = self.eval_aug
+        aug = self.train_aug if train else self.sample_aug if n_crops > 1 else self.eval_aug
         params = aug.forward_parameters(color.shape)
         if masks is not None:
             color, masks = aug(color, masks, params=params, data_keys=["input", "mask"])
         else:
             color = aug(color, params=params, data_keys=["input"])
         src = next(p.data["src"] for p in params if p.name.startswith(("RandomCrop", "CenterCrop")))
-        x0 = src[:, 0, 0].round().long().to(color.device)
-        y0 = src[:, 0, 1].round().long().to(color.device)
-        crop_box = torch.stack([x0, y0, x0 + cw, y0 + ch], dim=1)
+        x0, y0 = src[:, 0].round().long().to(color.device).unbind(1)
 
         out: dict = {}
         for key, value in batch.items():  # pass-through keys first; the processed ones overwrite them
-            if key in ("color", "depth", "K") or key in PRECOMPUTED_KEYS:
-                continue
-            out[key] = _repeat_rows(value, B, n_crops)
+            if key not in ("color", "depth", "K", *PRECOMPUTED_KEYS):
+                out[key] = _repeat_rows(value, B, n_crops)
         if train and self.color_aug is not None:
             color = self.color_aug(color.clamp(0.0, 1.0))
         out["color"] = normalize(color.clamp(0.0, 1.0), self.mean.to(color), self.std.to(color))
@@ -459,9 +443,8 @@ class BatchPreprocessor(nn.Module):
             out["depth"] = masks[:, :1]
             if self.encoding is not None:
                 out["depth_enc"] = masks[:, 1:]
-        out["K"] = crop_intrinsics(K, x0, y0)
-        out["crop_box"] = crop_box
-        out["frame_index"] = frame_index
+        out.update(K=crop_intrinsics(K, x0, y0), crop_box=torch.stack([x0, y0, x0 + cw, y0 + ch], dim=1),
+                   frame_index=frame_index)
         return out
 
 

@@ -9,7 +9,7 @@ crop, normalisation) and hands the network inputs (``module.net_inputs``) to one
 ``torchscript`` the network traced (:func:`torch.jit.trace`), frozen (:func:`torch.jit.freeze`: batch norm folded
                into the convolutions, weights as constants) and optimised for inference; built in about a
                second when the relocalizer starts.
-``onnx``       the network exported to ONNX (:func:`reloc.inference.deploy.export_onnx`, the ``torch.export``-based exporter
+``onnx``       the network exported to ONNX (:func:`reloc.inference.networks.export_onnx`, the ``torch.export``-based exporter
                first) and run by ONNX Runtime with as many threads as torch uses. The export (about 10 s) is
                cached under ``$RELOC_CACHE/onnx/``, keyed by the checkpoint file (path, size, modification time),
                the head and the torch version, so later starts only load it.
@@ -85,7 +85,6 @@ class TorchScriptBackend:
     name = "torchscript"
 
     def __init__(self, module, head: str, example: tuple[torch.Tensor, ...]):
-
         net = pose_network(module, head)
         with torch.no_grad(), quiet():
             traced = torch.jit.trace(net, example, check_trace=False)
@@ -105,7 +104,6 @@ class OnnxBackend:
 
     def __init__(self, module, head: str, example: tuple[torch.Tensor, ...], device: torch.device,
                  checkpoint: str | Path | None = None):
-
         ort = _onnxruntime()
         self.names = [s["name"] for s in input_spec(module)]
         self.path = _onnx_cache_path(checkpoint, head, example)

@@ -66,11 +66,8 @@ from reloc.experiment.layout import FINAL_STEM
 from reloc.inference.networks import (
     DEPTH_CENTRE,
     DEPTH_SCALE,
-    EXPORTERS,
-    MIN_OPSET,
     ExportError,
     PipelineNetwork,
-    PoseNetwork,
     choose_head,
     example_inputs,
     export_onnx,
@@ -82,22 +79,7 @@ from reloc.data.transforms import resized_shape
 
 log = logging.getLogger("reloc.export")
 
-__all__ = [
-    "EXPORTERS",
-    "FORMATS",
-    "MIN_OPSET",
-    "ExportError",
-    "PipelineNetwork",
-    "PoseNetwork",
-    "example_inputs",
-    "export_checkpoint",
-    "export_module",
-    "export_onnx",
-    "export_torchscript",
-    "input_spec",
-    "pose_network",
-    "preprocessing_steps",
-]
+__all__ = ["FORMATS", "ExportError", "export_checkpoint", "export_from_config", "export_module", "preprocessing_steps"]
 
 FORMATS = ("torchscript", "onnx")
 
@@ -140,11 +122,9 @@ def preprocessing_steps(module, short_side: int | None) -> list[str]:
     enc = module.inputs.get("encoding")
     ch, cw = module.preprocess.crop_size
     side = f"{short_side} px" if short_side else "the data.short_side the model was trained with (not recorded)"
-    steps = [
-        (f"resize the frame so that its short side is {side} (the long side rounded): colour with PIL's bilinear "
-         "filter, depth by nearest neighbour on pixel centres, K scaled on the half-pixel grid (fx' = sx*fx, "
-         "cx' = sx*(cx + 0.5) - 0.5): reloc.data.cache.resize_frame"),
-    ]
+    steps = [f"resize the frame so that its short side is {side} (the long side rounded): colour with PIL's bilinear "
+             "filter, depth by nearest neighbour on pixel centres, K scaled on the half-pixel grid (fx' = sx*fx, "
+             "cx' = sx*(cx + 0.5) - 0.5): reloc.data.cache.resize_frame"]
     if enc:
         steps.append(
             f"encode the whole resized depth (float metres, 0 / NaN / Inf = invalid) with its K as {enc!r} "
@@ -189,11 +169,11 @@ def export_module(
         raise ValueError(f"formats={list(formats)}: expected one or more of {', '.join(FORMATS)}")
     if int(batch_size) < 1:
         raise ValueError(f"batch_size={batch_size}: expected >= 1")
-    if frame_size is not None and short_side is None and module.hparams.get("short_side") is None:
-        raise ValueError("frame_size= exports the pipeline after the resize to short_side, which this checkpoint "
-                         "does not record: pass short_side=")
     if short_side is None:
         short_side = module.hparams.get("short_side")
+    if frame_size is not None and short_side is None:
+        raise ValueError("frame_size= exports the pipeline after the resize to short_side, which this checkpoint "
+                         "does not record: pass short_side=")
     out_dir = check_writable(Path(out_dir).expanduser(), "set out_dir=... to a writable folder")
     t0 = time.perf_counter()
     head = choose_head(module, head)
@@ -220,10 +200,6 @@ def export_module(
         checks["network"] = {"batch": int(batch_size) + 1, "atol": atol,
                              "max_abs_diff": _compare(ref, files, probe, names, atol, "network")}
 
-    pipeline: dict[str, Any] | None = None
-    if frame_size is not None:
-        pipeline = _export_pipeline(module, head, out_dir, frame_size, int(short_side), formats, opset, exporter,
-                                    check, atol, checks)
     enc = module.inputs.get("encoding")
     payload: dict[str, Any] = {
         "checkpoint": str(checkpoint) if checkpoint is not None else None,
@@ -247,11 +223,12 @@ def export_module(
         "trace_batch": int(batch_size),
         **info,
         "torch": torch.__version__,
-        "check": checks or None,
+        "check": checks or None,  # (the pipeline's checks are added to it below)
         "seconds": None,
     }
-    if pipeline is not None:
-        payload["pipeline"] = pipeline
+    if frame_size is not None:
+        payload["pipeline"] = _export_pipeline(module, head, out_dir, frame_size, int(short_side), formats, opset,
+                                               exporter, check, atol, checks)
     payload["seconds"] = round(time.perf_counter() - t0, 3)
     write_json(out_dir / "export.json", payload)
     return payload
@@ -314,12 +291,8 @@ def export_checkpoint(path: str | Path, out_dir: str | Path | None = None, short
     from reloc.experiment.checkpoints import load_module
 
     path = Path(path).expanduser().resolve()
-    module = load_module(path)
-    if short_side is None:
-        short_side = module.hparams.get("short_side")
-    if out_dir is None:
-        out_dir = default_export_dir(path)
-    return export_module(module, out_dir, short_side=short_side, checkpoint=path, **kwargs)
+    out_dir = default_export_dir(path) if out_dir is None else out_dir
+    return export_module(load_module(path), out_dir, short_side=short_side, checkpoint=path, **kwargs)
 
 
 def default_export_dir(ckpt: Path) -> Path:

@@ -45,8 +45,6 @@ def choose_head(module, head: str | None = None) -> str:
 
 
 EXPORTERS = ("auto", "dynamo", "legacy")
-
-
 MIN_OPSET = 17
 
 
@@ -125,15 +123,10 @@ def input_spec(module) -> list[dict]:
                      f"centre-cropped like the colour, then (d - {DEPTH_CENTRE}) / {DEPTH_SCALE}"}
     if model["name"] == "dual_stream":
         spec = [color, depth]
-    else:
-        inp = model.get("input", "rgb")
-        if inp == "rgb":
-            spec = [color]
-        elif inp == "depth":
-            spec = [depth]
-        else:
-            spec = [{"name": "rgbd", "channels": 3 + CHANNELS[enc],
-                     "what": "the colour input (3 channels) and the depth input (encoded, centred) concatenated"}]
+    else:  # a PoseNet on rgb, depth or rgbd
+        spec = {"rgb": [color], "depth": [depth]}.get(model.get("input", "rgb")) or [
+            {"name": "rgbd", "channels": 3 + CHANNELS[enc],
+             "what": "the colour input (3 channels) and the depth input (encoded, centred) concatenated"}]
     for s in spec:
         s["shape"] = ["batch", s["channels"], ch, cw]
         s["dtype"] = "float32"

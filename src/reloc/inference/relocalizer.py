@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
 
 from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
 from reloc.experiment.stages.sampling import predict as bayesian_predict
@@ -147,13 +148,8 @@ def _shape(x: Any) -> str:
 
 def _as_color(color: Any) -> tuple[torch.Tensor, bool]:
     """``(B, 3, H, W)`` uint8 tensor and whether a batch was given."""
-    try:
-        from PIL import Image
-
-        if isinstance(color, Image.Image):
-            color = np.asarray(color.convert("RGB"))
-    except ImportError:  # pragma: no cover - PIL is a dependency
-        pass
+    if isinstance(color, Image.Image):
+        color = np.asarray(color.convert("RGB"))
     if not _is_array(color):
         raise TypeError(f"color: expected an RGB uint8 numpy array (H, W, 3), a torch tensor (3, H, W) or a PIL "
                         f"image, got {_shape(color)}")
@@ -169,10 +165,9 @@ def _as_color(color: Any) -> tuple[torch.Tensor, bool]:
         hint = (" (for floats in [0, 1] pass (img * 255).round() as uint8)" if t.is_floating_point() else "")
         raise TypeError(f"color: expected uint8 RGB values 0-255, got {t.dtype}{hint}")
     batched = t.ndim == 4
+    t = t if batched else t.unsqueeze(0)
     if numpy:
-        t = t.permute(0, 3, 1, 2) if batched else t.permute(2, 0, 1)
-    if not batched:
-        t = t.unsqueeze(0)
+        t = t.permute(0, 3, 1, 2)
     if t.shape[0] == 0:
         raise ValueError("color: expected at least one frame, got an empty batch (B = 0)")
     if min(t.shape[-2:]) < 3:
@@ -311,31 +306,21 @@ class Relocalizer:
         if self.samples <= 1:
             example: tuple = ()
             if self.backend_name != "eager":  # tracing and export need inputs of the right shapes
-
                 example = tuple(t.to(self.device) for t in example_inputs(self.module.cpu(), 2, seed=0))
                 self.module.to(self.device)
             self.backend = build_backend(self.backend_name, self.module, self.head, self.device, example,
                                          checkpoint=self.checkpoint)
 
     @classmethod
-    def from_checkpoint(
-        cls,
-        path: str | Path,
-        device: str | torch.device = "auto",
-        samples: int = 0,
-        dropout: bool = True,
-        short_side: int | None = None,
-        head: str | None = None,
-        max_rows: int | None = 512,
-        backend: str = "auto",
-        min_valid_depth: float = 0.1,
-    ) -> Relocalizer:
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", *, short_side: int | None = None,
+                        **kwargs: Any) -> Relocalizer:
         """Load a reloc checkpoint (any stage) with :func:`reloc.experiment.checkpoints.load_module`. ``path``: the checkpoint
         file, a stage folder (its ``final.ckpt``) or an experiment folder (the ``final.ckpt`` of its last trained
         stage: ``finetune_all``, else ``finetune_fc``, ``separate``, ``single``; :func:`reloc.experiment.checkpoints.resolve_checkpoint`).
 
         ``short_side``: ``None`` takes the one the checkpoint records (``data.short_side`` of its
-        training run); a checkpoint that records none needs it here.
+        training run); a checkpoint that records none needs it here. ``kwargs``: the other arguments of
+        :class:`Relocalizer` (``samples``, ``dropout``, ``head``, ``max_rows``, ``backend``, ``min_valid_depth``).
         """
         from reloc.scoring.run import load_module  # reloc.evaluate imports Hydra's app machinery
 
@@ -348,8 +333,7 @@ class Relocalizer:
                     f"{path}: the checkpoint records no short_side (the data.short_side its frames were resized to "
                     "before cropping); pass short_side= (e.g. 128 for the CPU default, 256 for experiment=paper)"
                 )
-        return cls(module, short_side, samples=samples, dropout=dropout, head=head, device=device,
-                   max_rows=max_rows, checkpoint=path, backend=backend, min_valid_depth=min_valid_depth)
+        return cls(module, short_side, device=device, checkpoint=path, **kwargs)
 
     # -- what the model needs ---------------------------------------------------------------
     @property
@@ -449,10 +433,8 @@ class Relocalizer:
                 res.update({"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
                             "orientation_std_deg": ori_std.cpu().numpy()})
                 return res
-            b = self.module.preprocess(batch, train=False)
-            inputs = self.module.net_inputs(b)
-            pose = self.backend(*inputs)
-            pose = pose.cpu()
+            inputs = self.module.net_inputs(self.module.preprocess(batch, train=False))
+            pose = self.backend(*inputs).cpu()
             if fallback is not None:  # the colour stream's pose for the frames without usable depth (eager)
                 rows = torch.from_numpy(np.flatnonzero(fallback))
                 color = EagerBackend(self.module, "color")(*(t.index_select(0, rows.to(t.device)) for t in inputs))
@@ -467,15 +449,11 @@ class Relocalizer:
         res = self.run(batch)
         pose = res["pose"]
         matrix = pose_to_matrix(torch.from_numpy(pose)).numpy()
-        pos_std, ori_std = res.get("position_std_m"), res.get("orientation_std_deg")
-        frac, fallback = res.get("depth_valid_fraction"), res.get("depth_fallback")
-        if not batched:
+        extra = {k: res.get(k) for k in ("position_std_m", "orientation_std_deg", "depth_valid_fraction",
+                                          "depth_fallback")}
+        if not batched:  # one frame: scalars (bool for the fallback flag)
             pose, matrix = pose[0], matrix[0]
-            pos_std = None if pos_std is None else float(pos_std[0])
-            ori_std = None if ori_std is None else float(ori_std[0])
-            frac = None if frac is None else float(frac[0])
-            fallback = None if fallback is None else bool(fallback[0])
-        return Prediction(pose=pose, matrix=matrix, position_std_m=pos_std, orientation_std_deg=ori_std,
-                          head=self.head, depth_valid_fraction=frac, depth_fallback=fallback)
+            extra = {k: None if v is None else (bool if k == "depth_fallback" else float)(v[0]) for k, v in extra.items()}
+        return Prediction(pose=pose, matrix=matrix, head=self.head, **extra)
 
     __call__ = predict

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from reloc.data.encodings import encode_depth
-from reloc.common.atomic import atomic_open
+from reloc.report.figures import pyplot, save_figure
 
 __all__ = ["DEFAULT_INTRINSICS", "PANELS", "default_intrinsics", "encode_all", "make_figure", "main"]
 
@@ -82,11 +82,7 @@ def make_figure(
     dpi: int = 100,
 ) -> Path:
     """Write the 2x3 figure of ``color`` (uint8 ``(3, H, W)``) and the encodings of ``depth`` to ``out``."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     color = np.asarray(color)
     if color.ndim != 3 or color.shape[0] != 3 or color.dtype != np.uint8:
         raise ValueError(f"expected color uint8 (3, H, W), got {color.dtype} {color.shape}")
@@ -102,14 +98,7 @@ def make_figure(
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-
-    out = Path(out)
-    try:
-        with atomic_open(out, "wb") as f:
-            fig.savefig(f, format="png")
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -40,7 +40,6 @@ _TRAIN_COLOUR, _GT_COLOUR, _PRED_COLOUR = "tab:red", "tab:blue", "tab:green"
 # ----------------------------------------------------------------------------------- writing
 
 
-
 def pyplot():
     import matplotlib
 
@@ -65,12 +64,17 @@ def save_figure(fig, out: str | Path, dpi: int) -> Path:
 # ----------------------------------------------------------------------------------- Figs. 5 / 7
 
 
-def _errors(values, what: str) -> np.ndarray:
-    """``values`` as a non-empty 1-D float array of finite, non-negative errors (ValueError otherwise)."""
+def _array(values, what: str) -> np.ndarray:
+    """``values`` as a float64 array (ValueError naming ``what`` when they are not numbers)."""
     try:
-        a = np.asarray(values, dtype=np.float64)
+        return np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{what}: not an array of numbers ({e})") from None
+
+
+def _errors(values, what: str) -> np.ndarray:
+    """``values`` as a non-empty 1-D float array of finite, non-negative errors (ValueError otherwise)."""
+    a = _array(values, what)
     if a.ndim != 1:
         raise ValueError(f"{what}: expected a 1-D array, got shape {a.shape}")
     if a.size == 0:
@@ -106,16 +110,16 @@ def cumulative_histogram(
     """
     if not isinstance(runs, Mapping) or not runs:
         raise ValueError("cumulative_histogram needs a non-empty dict of runs")
-    panels = (
-        ("position_error_m", "Position error (m)", "m"),
-        ("orientation_error_deg", "Orientation error (°)", "°"),
+    panels = (  # key, x label, unit as it follows a number, panel title
+        ("position_error_m", "Position error (m)", " m", "(a) Position"),
+        ("orientation_error_deg", "Orientation error (°)", "°", "(b) Orientation"),
     )
     data: dict[str, list[np.ndarray]] = {}
     for name, run in runs.items():
         if not isinstance(run, Mapping):
             raise ValueError(f"run {name!r}: expected a dict of error arrays, got {type(run).__name__}")
         arrays = []
-        for key, _, _ in panels:
+        for key, *_ in panels:
             if key not in run:
                 raise ValueError(f"run {name!r}: missing key {key!r}")
             arrays.append(_errors(run[key], f"run {name!r}, {key!r}"))
@@ -130,13 +134,12 @@ def cumulative_histogram(
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
     styles = ["-", "--", "-.", ":"]
-    for k, (ax, (_, xlabel, unit)) in enumerate(zip(axes, panels)):
+    for k, (ax, (_, xlabel, unit, panel_title)) in enumerate(zip(axes, panels)):
         curves = [cumulative_curve(arrays[k]) for arrays in data.values()]
         xmax = max(float(x[-1] if clip_percentile is None else np.percentile(x, clip_percentile)) for x, _ in curves)
         xmax = xmax * 1.02 if xmax > 0 else 1.0
         for i, (name, (x, y)) in enumerate(zip(data, curves)):
-            med = float(np.median(x))
-            label = f"{name} (median {med:.2f} {unit})" if unit == "m" else f"{name} (median {med:.2f}{unit})"
+            label = f"{name} (median {float(np.median(x)):.2f}{unit})"
             # from (0, 0), one step per frame, then flat at 1 to the right edge
             xs = np.r_[0.0, x, max(xmax, float(x[-1]))]
             ys = np.r_[0.0, y, 1.0]
@@ -147,8 +150,7 @@ def cumulative_histogram(
         ax.set_ylabel("Fraction of frames")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
-    axes[0].set_title("(a) Position", fontsize=10)
-    axes[1].set_title("(b) Orientation", fontsize=10)
+        ax.set_title(panel_title, fontsize=10)
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
@@ -159,10 +161,7 @@ def cumulative_histogram(
 
 
 def _positions(values, what: str) -> np.ndarray:
-    try:
-        a = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{what}: not an array of numbers ({e})") from None
+    a = _array(values, what)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{what}: expected shape (N, 3), got {a.shape}")
     if a.shape[0] == 0:
@@ -185,12 +184,10 @@ def choose_up_axis(xyz: np.ndarray, up_axis: int | str = "auto") -> int:
     if isinstance(up_axis, str):
         key = up_axis.strip().lower()
         if key == "auto":
-            xyz = _positions(xyz, "positions")
-            return int(np.argmin(xyz.std(axis=0)))
+            return int(np.argmin(_positions(xyz, "positions").std(axis=0)))
         if key in _AXES and len(key) == 1:
             return _AXES.index(key)
-        raise ValueError(f"up_axis must be 0, 1, 2, 'x', 'y', 'z' or 'auto', got {up_axis!r}")
-    if isinstance(up_axis, (int, np.integer)) and not isinstance(up_axis, bool) and 0 <= up_axis <= 2:
+    elif isinstance(up_axis, (int, np.integer)) and not isinstance(up_axis, bool) and 0 <= up_axis <= 2:
         return int(up_axis)
     raise ValueError(f"up_axis must be 0, 1, 2, 'x', 'y', 'z' or 'auto', got {up_axis!r}")
 
@@ -293,12 +290,13 @@ def activation_bars(
             if feat not in features:
                 features.append(feat)
     conditions = order_conditions(stats)
+    values = [float(v) for vals in stats.values() for v in vals.values()]
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(6.0, 1.1 + 0.55 * len(features) * (len(conditions) + 0.8)), 4.5))
     width = 0.8 / len(conditions)
     xs = np.arange(len(features), dtype=np.float64)
-    top = max(abs(float(v)) for vals in stats.values() for v in vals.values()) or 1.0
+    top = max(abs(v) for v in values) or 1.0
     for j, cond in enumerate(conditions):
         vals = np.array([float(stats[cond].get(f, np.nan)) for f in features])
         pos = xs - 0.4 + width * (j + 0.5)
@@ -309,7 +307,7 @@ def activation_bars(
     ax.set_xticklabels(features)
     ax.set_ylabel(ylabel)
     ax.set_xlabel("Feature set")
-    lo = min(0.0, min(float(v) for vals in stats.values() for v in vals.values()))
+    lo = min(0.0, *values)
     ax.set_ylim(lo * 1.15, max(0.0, top) * 1.18 if top > 0 else 1.0)
     ax.axhline(0.0, color="0.3", lw=0.8)
     ax.grid(True, axis="y", alpha=0.3, zorder=0)
@@ -317,5 +315,3 @@ def activation_bars(
     ax.set_title(title if title else "Mean feature activations", fontsize=11)
     fig.tight_layout()
     return save_figure(fig, out, dpi)
-
-

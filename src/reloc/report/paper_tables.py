@@ -176,9 +176,7 @@ def table_spec(cfg: DictConfig) -> TableSpec:
         missing = [k for k in ROW_KEYS if r.get(k) in (None, "")]
         if missing:
             raise ReproduceError(f"{where}: table.rows.{rid} lacks {', '.join(missing)} (a row needs {', '.join(ROW_KEYS)})")
-        bayesian = r.get("bayesian", 0)
-        if bayesian is None:
-            bayesian = 0
+        bayesian = 0 if r.get("bayesian") is None else r.get("bayesian")
         if isinstance(bayesian, bool) or not isinstance(bayesian, int) or bayesian < 0 or bayesian == 1:
             raise ReproduceError(f"{where}: table.rows.{rid}.bayesian={bayesian!r}: expected 0 (deterministic) or a "
                                  "number of samples >= 2 (the paper's Bayesian networks use 30)")
@@ -306,9 +304,6 @@ class RunPlan:
     def layout(self) -> ExperimentLayout:
         return ExperimentLayout(self.exp_dir)
 
-    def stage_dir(self, stage: str) -> Path:
-        return self.layout.stage_dir(stage)
-
     @property
     def defaults(self) -> DictConfig:
         """The config of the same config-group choices without the value overrides (composed when first needed)."""
@@ -350,9 +345,7 @@ def plan_runs(cfg: DictConfig, overrides: Sequence[str]) -> tuple[TableSpec, lis
         for key in dict.fromkeys(r.run for r in spec.rows):
             if not _NAME.match(key):
                 raise ReproduceError(f"runs.{key}: a run key is a folder name (letters, digits, _ . -)")
-            run = cfg.runs[key]
-            if run is None:
-                run = []
+            run = [] if cfg.runs[key] is None else cfg.runs[key]
             if isinstance(run, str) or not isinstance(run, (list, tuple, ListConfig)):
                 raise ReproduceError(f"runs.{key}: expected a list of training overrides, got {run!r}")
             extra = [str(o) for o in run]
@@ -389,7 +382,8 @@ def plan_runs(cfg: DictConfig, overrides: Sequence[str]) -> tuple[TableSpec, lis
 
 def _stage_state(plan: RunPlan, stage: str, previous: str | None) -> tuple[str, str]:
     """``("train" | "reuse" | "differs", why)`` for one stage folder of ``plan``."""
-    d, layout = plan.stage_dir(stage), plan.layout
+    layout = plan.layout
+    d = layout.stage_dir(stage)
     final, metrics, recorded = layout.final(stage), layout.metrics_json(stage), layout.config(stage)
     if not final.is_file() or not metrics.is_file():
         if layout.last(stage).is_file():
@@ -557,8 +551,7 @@ def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
 
 
 def _mean_errors(entries: Sequence[Mapping]) -> dict[str, float]:
-    return {POSITION_KEY: float(np.mean([e[POSITION_KEY] for e in entries])),
-            ORIENTATION_KEY: float(np.mean([e[ORIENTATION_KEY] for e in entries]))}
+    return {k: float(np.mean([e[k] for e in entries])) for k in (POSITION_KEY, ORIENTATION_KEY)}
 
 
 def _curves(records: Sequence[dict], spec: TableSpec, conditions: Sequence[str] | None) -> dict[str, dict]:
@@ -575,8 +568,7 @@ def _curves(records: Sequence[dict], spec: TableSpec, conditions: Sequence[str] 
         name = f"{rec['architecture']} ({rec['input']})" + (f" · {scene_label(rec['scene'])}" if rec["scene"] else "")
         if name in runs:  # two rows with the same labels keep a curve each
             name += f" [{rec['id']}]"
-        runs[name] = {"position_error_m": p["position_error_m"][keep],
-                      "orientation_error_deg": p["orientation_error_deg"][keep]}
+        runs[name] = {k: p[k][keep] for k in ("position_error_m", "orientation_error_deg")}
     return runs
 
 
@@ -649,8 +641,7 @@ def _improvement(spec: TableSpec, records: Sequence[dict]) -> dict | None:
         base = {scene_label(r["scene"]): r["results"][cond] for r in records if r["id"] == bid and cond in r["results"]}
         model = {scene_label(r["scene"]): r["results"][cond] for r in records if r["id"] == mid and cond in r["results"]}
         if len(base) == len(model) == len(spec.scenes):  # the mean over the scenes, as the table's last line
-            base_avg, model_avg = _mean_errors(list(base.values())), _mean_errors(list(model.values()))
-            base["Average"], model["Average"] = base_avg, model_avg
+            base["Average"], model["Average"] = _mean_errors(list(base.values())), _mean_errors(list(model.values()))
     else:
         base = next(r for r in records if r["id"] == bid)["results"]
         model = next(r for r in records if r["id"] == mid)["results"]
@@ -659,21 +650,16 @@ def _improvement(spec: TableSpec, records: Sequence[dict]) -> dict | None:
 
 
 def _write_figures(spec: TableSpec, records: Sequence[dict], out_dir: Path) -> list[str]:
-    written = []
-    title = spec.title
-    runs = _curves(records, spec, spec.conditions)
-    if runs:
-        cumulative_histogram(runs, out_dir / "cumulative.png", title=title)
-        written.append("cumulative.png")
+    figures = [("cumulative.png", spec.conditions, spec.title)]  # (file, conditions, title)
     present = order_conditions(c for r in records for c in r["results"])
     if len(present) > 1 and not spec.scenes:
-        for c in present:
-            if c == "all":
-                continue
-            runs = _curves(records, spec, [c])
-            if runs:
-                cumulative_histogram(runs, out_dir / f"cumulative-{c}.png", title=f"{title}: {condition_label(c)}")
-                written.append(f"cumulative-{c}.png")
+        figures += [(f"cumulative-{c}.png", [c], f"{spec.title}: {condition_label(c)}") for c in present if c != "all"]
+    written = []
+    for name, conditions, title in figures:
+        runs = _curves(records, spec, conditions)
+        if runs:
+            cumulative_histogram(runs, out_dir / name, title=title)
+            written.append(name)
     return written
 
 

@@ -42,6 +42,7 @@ import math
 import os
 import sys
 import tempfile
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -140,8 +141,7 @@ class Evaluation:
         """``{"position_error_m", "orientation_error_deg"}`` of ``head`` (default primary), optionally one condition."""
         cols = self.head(head)
         sel = slice(None) if condition is None else cols["condition"] == condition
-        return {"position_error_m": cols["position_error_m"][sel],
-                "orientation_error_deg": cols["orientation_error_deg"][sel]}
+        return {k: cols[k][sel] for k in ("position_error_m", "orientation_error_deg")}
 
     def head(self, head: str | None = None) -> dict[str, np.ndarray]:
         """The prediction columns of ``head`` (default: the primary head); ``RunsError`` for an unknown head."""
@@ -228,11 +228,8 @@ def read_metrics(path: str | Path) -> dict[str, Any]:
 def _prediction_files(folder: Path, metrics: dict) -> dict[str, Path]:
     """head -> CSV for the heads of ``metrics`` whose file exists."""
     per_head = ((metrics.get("files") or {}).get("per_head") or {}) if isinstance(metrics.get("files"), dict) else {}
-    out: dict[str, Path] = {}
-    for h in metrics["heads"]:
-        name = per_head.get(h, f"predictions-{h}.csv")
-        if (folder / name).is_file():
-            out[h] = folder / name
+    candidates = {h: folder / per_head.get(h, f"predictions-{h}.csv") for h in metrics["heads"]}
+    out = {h: path for h, path in candidates.items() if path.is_file()}
     primary = metrics["primary_head"]
     if primary not in out and (folder / "predictions.csv").is_file():
         out[primary] = folder / "predictions.csv"
@@ -275,18 +272,15 @@ def _search(root: Path) -> list[Path]:
 def _unique_labels(records: list[EvaluationFolder]) -> None:
     """Lengthen duplicate labels with the folders' ancestors until every label is unique."""
     for depth in range(1, 64):
-        seen: dict[str, list[EvaluationFolder]] = {}
-        for r in records:
-            seen.setdefault(r.label, []).append(r)
-        dupes = [rs for rs in seen.values() if len(rs) > 1]
+        counts = Counter(r.label for r in records)
+        dupes = [r for r in records if counts[r.label] > 1]
         if not dupes:
             return
-        for rs in dupes:
-            for r in rs:
-                above = r.folder.parts[1:-3]  # the folders above <run>/<stage>/<eval>, without the root
-                r.label = "/".join([*above[max(0, len(above) - depth):], r.run, r.stage, r.folder.name])
-                if depth > len(above):
-                    r.label = str(r.folder)
+        for r in dupes:
+            above = r.folder.parts[1:-3]  # the folders above <run>/<stage>/<eval>, without the root
+            r.label = "/".join([*above[max(0, len(above) - depth):], r.run, r.stage, r.folder.name])
+            if depth > len(above):
+                r.label = str(r.folder)
 
 
 def find_evaluations(paths: str | Path | Iterable[str | Path]) -> list[EvaluationFolder]:
@@ -484,8 +478,7 @@ def uncertainty_markdown(ev: Evaluation) -> str:
     body = []
 
     def rho(u: dict, what: str) -> str:
-        v = (u.get(what) or {}).get("spearman")
-        return "—" if v is None else f"{v:.2f}"
+        return _cell((u.get(what) or {}).get("spearman"), ".2f")
 
     for h, u in unc.items():
         if not u:
@@ -673,10 +666,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    paths = args.paths or runs_from_env()
     if args.execute is not None:
         if args.out is None:
             _parser().error("--execute needs --out EXECUTED.ipynb")
-        find_evaluations(args.paths or runs_from_env())  # a bad path fails here, before a kernel starts
+        find_evaluations(paths)  # a bad path fails here, before a kernel starts
         try:
             from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError
         except ImportError as e:
@@ -689,7 +683,6 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"executed {args.execute} -> {out}")
         return 0
-    paths = args.paths or runs_from_env()
     evals = find_evaluations(paths)
     for e in evals:
         kind = f"Bayesian, {e.samples} samples" if e.bayesian else "deterministic"

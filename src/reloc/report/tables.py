@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Iterable, Mapping
+from itertools import chain
 from pathlib import Path
 
 from reloc.common.atomic import write_text
@@ -65,10 +66,7 @@ MISSING = "—"
 
 def order_conditions(conditions: Iterable[str]) -> list[str]:
     """Distinct ``conditions`` in table order: normal, fast, dynamic, night, any others (first seen first), all."""
-    seen: list[str] = []
-    for c in conditions:
-        if c not in seen:
-            seen.append(c)
+    seen = list(dict.fromkeys(conditions))
 
     def rank(c: str) -> tuple[int, int]:
         key = str(c).strip().lower()
@@ -117,11 +115,13 @@ def markdown_table(header: list[str], rows: list[list[str]], align: list[str], t
 
     dashes = [(":" + "-" * (w + 1)) if a == "l" else ("-" * (w + 1) + ":") for w, a in zip(widths, align)]
     sep = "|" + "|".join(dashes) + "|"
-    lines = [line(header), sep, *(line(r) for r in rows)]
-    text = "\n".join(lines) + "\n"
-    if title:
-        text = f"**{_escape(title)}**\n\n" + text
-    return text
+    text = "\n".join([line(header), sep, *(line(r) for r in rows)]) + "\n"
+    return f"**{_escape(title)}**\n\n{text}" if title else text
+
+
+def _cells(errors: tuple[float, float] | None) -> list[str]:
+    """A (position, orientation) pair as two table cells; ``—`` twice where there is no result."""
+    return [MISSING, MISSING] if errors is None else [format_position(errors[0]), format_orientation(errors[1])]
 
 
 def _number(value: object, where: str, key: str) -> float:
@@ -183,32 +183,22 @@ def paper_table(rows: list[dict], title: str | None = None) -> str:
 
     conditions = order_conditions(p[2] for p in parsed)
     cells: dict[tuple[str, str, str], tuple[float, float]] = {}
-    models: list[tuple[str, str]] = []
     for i, (arch, inp, cond, pos, ori) in enumerate(parsed):
         if (arch, inp, cond) in cells:
             raise ValueError(f"row {i} ({arch}, {inp}): a second row for condition {cond!r}")
         cells[arch, inp, cond] = (pos, ori)
-        if (arch, inp) not in models:
-            models.append((arch, inp))
 
     if len(conditions) == 1:
         header = ["Architecture", "Input", "Median position error", "Median orientation error"]
-        body = [[a, n, format_position(p), format_orientation(o)] for a, n, _, p, o in parsed]
+        body = [[a, n, *_cells((p, o))] for a, n, _, p, o in parsed]
         return markdown_table(header, body, ["l", "l", "r", "r"], title)
 
     header = ["Architecture", "Input"]
     for c in conditions:
         header += [f"{condition_label(c)}: position", f"{condition_label(c)}: orientation"]
-    body = []
-    for arch, inp in models:
-        line = [arch, inp]
-        for c in conditions:
-            if (arch, inp, c) in cells:
-                p, o = cells[arch, inp, c]
-                line += [format_position(p), format_orientation(o)]
-            else:
-                line += [MISSING, MISSING]
-        body.append(line)
+    models = dict.fromkeys((arch, inp) for arch, inp, *_ in parsed)  # in order of first appearance
+    body = [[arch, inp, *chain.from_iterable(_cells(cells.get((arch, inp, c))) for c in conditions)]
+            for arch, inp in models]
     return markdown_table(header, body, ["l", "l"] + ["r"] * (2 * len(conditions)), title)
 
 
@@ -244,18 +234,12 @@ def improvement_table(
     header = ["Condition"]
     for what in ("position", "orientation"):
         header += [f"{baseline_name} {what}", f"{model_name} {what}", f"{what.capitalize()} improvement"]
-    fmts = (format_position, format_orientation)
     body = []
     for c in order_conditions([*baseline, *model]):
+        b, m = base.get(c), mod.get(c)
         line = [condition_label(c)]
-        for k, fmt in enumerate(fmts):
-            b = base[c][k] if c in base else None
-            m = mod[c][k] if c in mod else None
-            line += [
-                MISSING if b is None else fmt(b),
-                MISSING if m is None else fmt(m),
-                MISSING if b is None or m is None else _improvement(b, m),
-            ]
+        for k, (b_cell, m_cell) in enumerate(zip(_cells(b), _cells(m))):  # position, then orientation
+            line += [b_cell, m_cell, MISSING if b is None or m is None else _improvement(b[k], m[k])]
         body.append(line)
     return markdown_table(header, body, ["l"] + ["r"] * 6, title)
 
@@ -263,9 +247,6 @@ def improvement_table(
 def write_table(text: str, out: str | Path) -> Path:
     """Write a table (or any text) to ``out`` atomically (UTF-8); returns ``out``."""
     return write_text(out, text)
-
-
-# ----------------------------------------------------------------------------------- added for reloc.reproduce
 
 
 def improvement_percent(baseline: Mapping, model: Mapping, where: str = "improvement") -> dict[str, float | None]:
@@ -313,16 +294,14 @@ def scene_table(
         parsed[str(scene)] = {c: _errors(v, f"scene {scene!r}, column {c!r}") for c, v in row.items()}
 
     def cell(v: tuple[float, float] | None) -> str:
-        return MISSING if v is None else f"{format_position(v[0])}, {format_orientation(v[1])}"
+        return MISSING if v is None else ", ".join(_cells(v))
 
     body = [[scene_label(s), *(cell(row.get(c)) for c in columns)] for s, row in parsed.items()]
     if average:
         line = ["Average"]
         for c in columns:
             vals = [row[c] for row in parsed.values() if c in row]
-            if len(vals) != len(parsed):
-                line.append(MISSING)
-            else:
-                line.append(cell((sum(v[0] for v in vals) / len(vals), sum(v[1] for v in vals) / len(vals))))
+            mean = None if len(vals) != len(parsed) else tuple(sum(v[k] for v in vals) / len(vals) for k in (0, 1))
+            line.append(cell(mean))
         body.append(line)
     return markdown_table(["Dataset", *columns], body, ["l"] + ["r"] * len(columns), title)

@@ -149,13 +149,10 @@ def pick_device(accelerator: Any = "auto") -> torch.device:
 
 def split_loader(dm, split: str):
     """The evaluation loader (frames in order, evaluation batch size) of ``split`` of a RelocDataModule."""
-    if split == "test":
-        return dm.test_dataloader()
-    if split == "val":
-        return dm.val_dataloader()
-    if split == "train":
-        return dm.train_eval_dataloader()
-    raise ValueError(f"split={split!r}: expected train, val or test")
+    loaders = {"train": dm.train_eval_dataloader, "val": dm.val_dataloader, "test": dm.test_dataloader}
+    if split not in loaders:
+        raise ValueError(f"split={split!r}: expected train, val or test")
+    return loaders[split]()
 
 
 def check_ground_truth(poses: torch.Tensor | np.ndarray, paths: Sequence[str], where: str = "") -> None:
@@ -163,8 +160,7 @@ def check_ground_truth(poses: torch.Tensor | np.ndarray, paths: Sequence[str], w
     p = poses.detach() if isinstance(poses, torch.Tensor) else torch.from_numpy(np.asarray(poses, dtype=np.float64))
     p = p.double().cpu().reshape(-1, 7)
     finite = torch.isfinite(p).all(dim=1)
-    qnorm = torch.where(finite, p[:, 3:].norm(dim=1), torch.zeros(len(p), dtype=p.dtype))
-    bad = ~finite | (qnorm < 1e-6)
+    bad = ~finite | (p[:, 3:].norm(dim=1) < 1e-6)  # (a non-finite norm compares False)
     if bad.any():
         idx = [int(i) for i in torch.nonzero(bad).flatten()]
         first = paths[idx[0]] if idx[0] < len(paths) else f"frame {idx[0]}"
@@ -352,9 +348,8 @@ def activation_stats(result: EvalResult) -> dict[str, dict[str, float]]:
         return {}
     conds = np.asarray(result.conditions)
     out = {"all": {k: float(v.mean()) for k, v in result.activations.items()}}
-    for c in sorted(set(result.conditions)):
-        sel = conds == c
-        out[c] = {k: float(v[sel].mean()) for k, v in result.activations.items()}
+    out.update({c: {k: float(v[conds == c].mean()) for k, v in result.activations.items()}
+                for c in sorted(set(result.conditions))})
     return out
 
 
@@ -391,14 +386,9 @@ def prediction_table(result: EvalResult, head: str) -> dict[str, Any]:
     return table
 
 
-def _json_text(obj: Any) -> str:
-    return json.dumps(obj, indent=2)
-
-
 def _input_labels(meta: dict) -> dict[str, str]:
     """What each head sees, for the table's ``input`` column."""
-    inputs = meta.get("inputs") or {}
-    enc = inputs.get("encoding")
+    enc = (meta.get("inputs") or {}).get("encoding")
     enc_label = {"single": "depth", "triple": "depth x3", "normals": "normals", "jet": "jet depth",
                  "mnd": "MND"}.get(enc, str(enc))
     model = meta.get("model", "")
@@ -457,10 +447,9 @@ def _write_report(result: EvalResult, metrics: dict, out_dir: Path, train_xyz: n
     try:
         paper_table = importlib.import_module("reloc.report.tables").paper_table
     except (ImportError, AttributeError) as e:
-        paper_table = None
         errors.append(f"table.md: {e}")
         log.warning("no table.md: %s", e)
-    if paper_table is not None:
+    else:
         rows = table_rows(result, metrics)
 
         def table(tmp: Path) -> None:
@@ -523,7 +512,7 @@ def write_outputs(
         if errors:
             metrics["report_errors"] = errors
     metrics["files"] = files
-    write_text(out_dir / METRICS_JSON, _json_text(metrics))
+    write_text(out_dir / METRICS_JSON, json.dumps(metrics, indent=2))
     return metrics
 
 
@@ -532,8 +521,7 @@ def write_outputs(
 
 def module_meta(module, checkpoint: str | Path | None, split: str) -> dict:
     """Provenance of a stage module's evaluation."""
-    hp = module.hparams
-    model = hp["model"]
+    model = module.hparams["model"]
     meta = {
         "checkpoint": str(checkpoint) if checkpoint is not None else None,
         "stage": module.stage_name,
@@ -611,11 +599,8 @@ def evaluate_module(
     """
     result = run_model(module, split_loader(dm, split), samples=samples, dropout=dropout, device=device,
                        precision=precision, max_rows=max_rows, split=split)
-    train_xyz = None
-    if report and split != "train":
-        train_xyz = training_positions(dm)
-    info = module_meta(module, checkpoint, split)
-    info.update(meta or {})
+    train_xyz = training_positions(dm) if report and split != "train" else None
+    info = {**module_meta(module, checkpoint, split), **(meta or {})}
     info["bayesian"] = {"samples": result.samples, "dropout": dropout} if result.samples else {"samples": 0}
     title = f"{title or module.stage_name} · {split}" + (
         f" · Bayesian ({result.samples} samples)" if result.samples else "")
