@@ -190,6 +190,9 @@ def test_build_loss():
         build_loss({"_target_": EUCLIDEAN, "s_x_init": 1})
     with pytest.raises(ValueError, match="no _target_"):
         build_loss({"beta": 1})
+    # a checkpoint's config from before loss configs named their _target_: the loss by its kind
+    old = build_loss({"kind": "l1", "aux_weights": [0.3, 0.3, 1.0], "color": {"beta": 25.0}}, "color")
+    assert isinstance(old, L1Loss) and old.beta == 25.0
 
 
 def test_build_dual_stream_loss():

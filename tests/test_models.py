@@ -254,8 +254,10 @@ def test_build_model_posenet_and_round_trip():
     assert {k: v.shape for k, v in m.state_dict().items()} == {k: v.shape for k, v in m2.state_dict().items()}
     with pytest.raises(ValueError, match="unexpected keyword argument 'in_chanels'"):
         build_model({"_target_": "reloc.models.PoseNet", "backbone": SMALL, "in_chanels": 4})
+    # a checkpoint's config from before model configs named their _target_: the network by its name
+    assert isinstance(build_model({"name": "posenet", "backbone": SMALL}), PoseNet)
     with pytest.raises(ValueError, match="no _target_"):
-        build_model({"name": "posenet", "backbone": SMALL})
+        build_model({"name": "vgg", "backbone": SMALL})
 
 
 def test_build_model_dual_stream_and_round_trip():

@@ -298,8 +298,8 @@ class Runner:
             if end > start:
                 load_weights(pl_module, self.init, from_stages=(self.previous,))
                 log.warning("%s ended worse on validation than it started (objective %.4f against %.4f, %s): "
-                            "final.ckpt keeps the %s weights it started from", where, end, start,
-                            self.objective.describe(), self.previous)
+                            "%s keeps the %s weights it started from", where, end, start,
+                            self.objective.describe(), FINAL, self.previous)
 
     def keep_better_start(self, name: str, init: Path | None) -> KeepBetterStart | None:
         """The :class:`KeepBetterStart` callback of stage ``name``, or None where it is off or there is nothing to

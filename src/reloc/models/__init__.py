@@ -78,6 +78,9 @@ __all__ = [
 
 #: model config keys that configure the stage training the network, not the network (reloc.experiment.stages)
 STAGE_KEYS = ("name", "input", "depth_encoding", "same_init", "fusion_init")
+#: the network of a model config without ``_target_``, by its ``name`` (checkpoints written before model configs
+#: named their target)
+NAMED_TARGETS = {"posenet": "reloc.models.PoseNet", "dual_stream": "reloc.models.DualStream.build"}
 
 
 def to_plain_dict(cfg: Any) -> dict[str, Any]:
@@ -112,9 +115,11 @@ def build_model(cfg: Any, *, load_pretrained: bool = True, **kwargs: Any) -> Pos
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
-    cfg = {k: v for k, v in to_plain_dict(cfg).items() if k not in STAGE_KEYS}
-    if "_target_" not in cfg:
-        raise ValueError(f"model config {sorted(cfg)}: no _target_ (reloc.models.PoseNet or reloc.models.DualStream.build)")
+    plain = to_plain_dict(cfg)
+    cfg = {k: v for k, v in plain.items() if k not in STAGE_KEYS}
+    cfg.setdefault("_target_", NAMED_TARGETS.get(plain.get("name")))
+    if cfg["_target_"] is None:
+        raise ValueError(f"model config {sorted(plain)}: no _target_ (reloc.models.PoseNet or reloc.models.DualStream.build)")
     if not load_pretrained:
         cfg["pretrained"] = None
         for stream in ("color", "depth"):

@@ -318,6 +318,12 @@ class DualStreamLoss(nn.Module):
 # from a config
 
 
+#: the loss of a loss config without ``_target_``, by its ``kind`` (checkpoints written before loss configs named
+#: their target)
+KIND_TARGETS = {"euclidean": f"{__name__}.EuclideanLoss", "l1": f"{__name__}.L1Loss",
+                "learned": f"{__name__}.LearnedWeightingLoss"}
+
+
 def build_loss(cfg: Any, stream: str | None = None) -> PoseLoss:
     """The loss of a loss config (``conf/loss/*.yaml``) for ``stream`` (``color``, ``depth``, ``fused`` or None).
 
@@ -332,7 +338,9 @@ def build_loss(cfg: Any, stream: str | None = None) -> PoseLoss:
 
     cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
     own = (cfg.get(stream) if stream else None) or {}
-    shared = {k: v for k, v in cfg.items() if k not in TERMS}
+    shared = {k: v for k, v in cfg.items() if k not in (*TERMS, "kind")}
+    if "_target_" not in cfg and cfg.get("kind") in KIND_TARGETS:  # a checkpoint's config from before _target_
+        shared["_target_"] = KIND_TARGETS[cfg["kind"]]
     if "_target_" not in shared:
         raise ValueError(f"loss config {sorted(cfg)}: no _target_ (e.g. reloc.models.losses.EuclideanLoss)")
     try:
