@@ -28,6 +28,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from omegaconf import DictConfig, OmegaConf
+
 from .backbones import BACKBONES, Backbone, available_backbones, build_backbone, register_backbone
 from .dual_stream import FUSION_POINTS, DualStream
 from .regressors import (
@@ -85,27 +87,11 @@ NAMED_TARGETS = {"posenet": "reloc.models.PoseNet", "dual_stream": "reloc.models
 
 def to_plain_dict(cfg: Any) -> dict[str, Any]:
     """A plain (recursively converted) dict from a dict or an OmegaConf config."""
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover
-        pass
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
     if not isinstance(cfg, Mapping):
         raise TypeError(f"expected a mapping or an OmegaConf DictConfig, got {type(cfg).__name__}")
-    return {k: to_plain_dict(v) if _is_mapping(v) else v for k, v in cfg.items()}
-
-
-def _is_mapping(v: Any) -> bool:
-    if isinstance(v, Mapping):
-        return True
-    try:
-        from omegaconf import DictConfig
-
-        return isinstance(v, DictConfig)
-    except ImportError:  # pragma: no cover
-        return False
+    return {k: to_plain_dict(v) if isinstance(v, (Mapping, DictConfig)) else v for k, v in cfg.items()}
 
 
 def build_model(cfg: Any, *, load_pretrained: bool = True, **kwargs: Any) -> PoseNet | DualStream:
