@@ -1,8 +1,8 @@
 """Typed options of the apps that use a trained checkpoint: ``reloc.evaluate``, ``reloc.predict``, ``reloc.export``.
 
 Each dataclass is registered in Hydra's ConfigStore (``evaluate_options``, ``predict_options``,
-``export_options``) and sits in its app's defaults list (``conf/evaluate.yaml`` ...) after ``train``, so its
-fields are top-level keys of the composed config with their types and defaults: ``split=7`` or
+``export_options``) and sits last in its app's defaults list (``conf/evaluate.yaml`` ..., after ``train`` and
+``_self_``: the root becomes typed there and would refuse keys merged after it), so its fields are top-level keys of the composed config with their types and defaults: ``split=7`` or
 ``bayesian.samples=abc`` stops at composition naming the key, and the library reads ``cfg.split`` with no
 default of its own. ``python -m reloc.evaluate --cfg job`` prints them with the rest of the config.
 """
