@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -416,7 +417,7 @@ def test_overrides_split_and_merge():
         ("table.rows.posenet.head=fused", r"table\.rows\.posenet\.head=fused: stage single reports the heads pose"),
         ("table.rows.dual_stream.stage=single", r"table\.rows\.dual_stream\.stage=single, but run dual_stream is a dual_stream"),
         ("table.improvement.model=other", r"table\.improvement\.model=other is not a row id"),
-        ("+table.rows.posenet.bayesian=1", r"table\.rows\.posenet\.bayesian=1: expected 0 \(deterministic\) or a number"),
+        ("table.rows.posenet.bayesian=1", r"table\.rows\.posenet\.bayesian=1: expected 0 \(deterministic\) or a number"),
     ],
 )
 def test_bad_table_config_is_named(override, message, tmp_path):
@@ -425,6 +426,38 @@ def test_bad_table_config_is_named(override, message, tmp_path):
         over.append("table.rows.dual_stream.head=pose")
     with pytest.raises(rp.ReproduceError, match=message):
         rp.plan_runs(compose_reproduce(over), over)
+
+
+@pytest.mark.parametrize(
+    ("override", "named"),
+    [
+        ("table.rows.posenet.bayesian=many", "table.rows.posenet.bayesian=many"),  # typed: an int
+        ("table.rows.posenet.stgae=single", "table.rows.posenet.stgae"),           # no such key of a row
+        ("table.conditions=normal", "table.conditions=normal"),                    # a list
+    ],
+)
+def test_table_schema_refuses_wrong_keys_and_types_at_composition(override, named):
+    with pytest.raises(Exception, match=re.escape(named)):
+        compose_reproduce(["table=table4", override])
+
+
+def test_table_spec_checks_a_plain_mapping_against_the_schema():
+    """A table built in Python (not composed) gets the schema's checks from table_spec: a missing row key, a type."""
+    cfg = compose_reproduce(["table=table4"])
+    row = {"run": "posenet_rgb", "stage": "single", "head": "pose", "architecture": "PoseNet"}  # no input
+    plain = OmegaConf.create({"table": {"name": "mine", "conditions": ["normal"], "rows": {"a": row}},
+                              "runs": cfg.runs})
+    with pytest.raises(rp.ReproduceError, match=r"table=mine: table\.rows\.a\.input: .*missing"):
+        rp.table_spec(plain)
+    plain.table.rows.a.input = "RGB"
+    spec = rp.table_spec(plain)
+    assert spec.title == "mine" and [(r.id, r.label, r.bayesian) for r in spec.rows] == [("a", "PoseNet (RGB)", 0)]
+    plain.table.rows.a.bayesian = "lots"
+    with pytest.raises(rp.ReproduceError, match=r"table\.rows\.a\.bayesian: Value 'lots'"):
+        rp.table_spec(plain)
+    # Hydra lets ``+`` add a key to a typed table; table_spec's schema check refuses it
+    with pytest.raises(rp.ReproduceError, match=r"table=table4: table\.colour: Key 'colour' not in 'TableConfig'"):
+        rp.table_spec(compose_reproduce(["table=table4", "+table.colour=red"]))
 
 
 def test_command_line_error_names_the_key(tmp_path):

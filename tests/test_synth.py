@@ -6,6 +6,7 @@ import importlib
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,9 +17,9 @@ from omegaconf import OmegaConf
 from PIL import Image
 
 from reloc.data.synth import EGL_HELP, SynthConfig, ensure_benchmark, generate
-gen_mod = importlib.import_module("reloc.data.synth.generate")
+gen_mod = importlib.import_module("reloc.data.synth.benchmark")
 from reloc.data.synth.config import CONDITIONS
-from reloc.data.synth.generate import build_scene, plan_sequences, render_frame
+from reloc.data.synth.benchmark import build_scene, plan_sequences, render_frame
 from reloc.data.synth.mesh import load_ply_mesh
 from reloc.data.synth.render import Renderer, create_egl_context
 from reloc.data.synth.scene import build_room, plane_scene
@@ -527,10 +528,13 @@ def test_ply_errors(tmp_path):
 
 
 def test_config_errors():
-    with pytest.raises(ValueError, match="unknown key"):
+    with pytest.raises(ValueError, match=r"synth\.widht: Key 'widht' not in 'SynthConfig'"):
         SynthConfig.coerce({"widht": 3})
-    with pytest.raises(ValueError, match="unknown key"):
+    with pytest.raises(ValueError, match=r"synth\.sensor\.max_range: Key 'max_range' not in 'SensorConfig'"):
         SynthConfig.coerce({"sensor": {"max_range": 3}})
+    for key, value in (("width", 3.5), ("width", True), ("fps", "fast"), ("conditions", "normal")):
+        with pytest.raises(ValueError, match=rf"synth\.{key}"):
+            SynthConfig.coerce({key: value})
     with pytest.raises(ValueError, match=r"synth.mesh is required"):
         SynthConfig.coerce({"scene": "mesh"})
     with pytest.raises(ValueError, match="condition"):
@@ -558,7 +562,9 @@ def test_pose_list_interpolation():
 # ------------------------------------------------------------------------------- config
 def test_default_yaml_mirrors_the_dataclass():
     path = CONF_DIR / "synth" / "default.yaml"
-    assert SynthConfig.coerce(OmegaConf.load(path)) == SynthConfig()
+    yaml = OmegaConf.load(path)
+    assert list(yaml.pop("defaults")) == ["schema", "_self_"]  # extends the schema registered by ``import reloc``
+    assert SynthConfig.coerce(yaml) == SynthConfig()
     for line in path.read_text().splitlines():
         if line.strip() and not line.lstrip().startswith("#") and ":" in line and not line.rstrip().endswith(":"):
             assert "#" in line, f"default.yaml key without a comment: {line!r}"
@@ -571,12 +577,19 @@ def test_hydra_configs_compose():
         cfg = compose("render")
         assert SynthConfig.coerce(cfg.synth) == SynthConfig() and cfg.out is None
         rep = compose("render", overrides=["synth=replica"])
-        assert OmegaConf.is_missing(rep.synth, "mesh") and OmegaConf.is_missing(rep.synth, "trajectory")
+        assert rep.synth.mesh is None and rep.synth.trajectory is None
         with pytest.raises(ValueError, match="synth.mesh is required"):
             SynthConfig.coerce(rep.synth)
         rep = compose("render", overrides=["synth=replica", "synth.mesh=/m.ply", "synth.trajectory=/t.txt"])
         c = SynthConfig.coerce(rep.synth)
         assert c.scene == "mesh" and c.mesh == "/m.ply" and c.width == 320 and c.mesh_gamma != 1.0
+        # typed at composition: a wrong key or type stops there, naming it, in every app that composes the benchmark
+        for app, key in (("render", "synth"), ("train", "data.synth")):
+            assert OmegaConf.get_type(OmegaConf.select(compose(app), key)) is SynthConfig
+            for bad, named in ((f"{key}.widht=3", f"{key}.widht"), (f"{key}.fps=fast", f"{key}.fps=fast"),
+                               (f"{key}.room.furniture=2.5", f"{key}.room.furniture=2.5")):
+                with pytest.raises(Exception, match=re.escape(named)):
+                    compose(app, overrides=[bad])
 
 
 @needs_egl

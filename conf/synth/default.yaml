@@ -1,5 +1,9 @@
 # The rendered benchmark (reloc.data.synth): a procedural room in the 7-Scenes layout.
-# Mirrors reloc.data.synth.config.SynthConfig; the scene folder is <name>-<hash of these values>.
+# Extends reloc.data.synth.config.SynthConfig (its schema: a wrong key or type stops at composition, naming it);
+# the scene folder is <name>-<hash of these values>.
+defaults:
+  - schema                    # SynthConfig, registered in Hydra's ConfigStore as synth/schema
+  - _self_
 scene: room                   # what to render: room (procedural, seeded) | mesh (a PLY mesh along a trajectory file)
 name: room                    # scene folder name prefix (a short hash of this config is appended)
 seed: 0                       # seeds the room, the camera paths, the people and all sensor noise
@@ -17,8 +21,8 @@ val_frames: 100               # frames per validation sequence (room scenes)
 test_frames: 100              # frames per test sequence (room scenes)
 test_sequences: 1             # test sequences per condition
 conditions: [normal, night, fast, dynamic]  # test conditions (paper Table IV), each its own test sequence(s)
-mesh: ???                     # scene=mesh only, required there: PLY triangle mesh with vertex colours (metres); unused by rooms
-trajectory: ???               # scene=mesh only, required there: one row-major 4x4 camera-to-world matrix per line (OpenCV axes)
+mesh: null                    # scene=mesh only, required there: PLY triangle mesh with vertex colours (metres); unused by rooms
+trajectory: null              # scene=mesh only, required there: one row-major 4x4 camera-to-world matrix per line (OpenCV axes)
 mesh_gamma: 1.0               # scene=mesh: exponent on the 8-bit vertex colours (c**gamma) before sRGB decoding; >1 adds contrast
 room:
   size_min: [4.0, 3.5, 2.5]   # smallest room extents x, y, height (m)

@@ -7,8 +7,8 @@ defaults:
 
 scene: mesh                   # render a PLY mesh along a trajectory file
 name: replica                 # scene folder name prefix
-mesh: ???                     # required: PLY triangle mesh with vertex colours (metres), e.g. office0_mesh.ply
-trajectory: ???               # required: one row-major 4x4 camera-to-world matrix per line, OpenCV axes, e.g. traj.txt
+mesh: null                    # required: PLY triangle mesh with vertex colours (metres), e.g. office0_mesh.ply
+trajectory: null              # required: one row-major 4x4 camera-to-world matrix per line, OpenCV axes, e.g. traj.txt
 mesh_gamma: 2.5               # the decimated scan's vertex colours are washed out: restore contrast (fit to Replica's renders)
 sensor:
   exposure: 0.2               # Replica's own renders of office0 are much darker than its vertex colours (fit to frame000000.jpg)

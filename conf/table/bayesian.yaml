@@ -1,6 +1,9 @@
 # Not a table of the paper: its Table III comparison of the Bayesian networks (MC dropout, 30 random crops per
 # frame) with the deterministic ones, on the challenging conditions of Table IV (runs on the rendered benchmark
 # and reuses Table IV's checkpoints: only the Bayesian evaluations are new). python -m reloc.reproduce table=bayesian
+defaults:
+  - schema          # reloc.report.table_config.TableConfig: typed keys
+  - _self_
 name: bayesian
 title: "Bayesian PoseNet and Bayesian dual-stream CNN in challenging conditions"
 conditions: [normal, fast, dynamic, night]

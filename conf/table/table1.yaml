@@ -1,4 +1,7 @@
 # Table I: depth encodings. PoseNet on each depth encoding alone against PoseNet on colour.
+defaults:
+  - schema          # reloc.report.table_config.TableConfig: typed keys
+  - _self_
 name: table1
 title: "Table I: Relocalization with different depth image encodings (PoseNet)"
 conditions: [normal]   # test conditions shown (a pair of columns each when several); all: every test frame

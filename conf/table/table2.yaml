@@ -1,4 +1,7 @@
 # Table II: network architectures for RGB-D input (PoseNet early fusion against the dual-stream CNN).
+defaults:
+  - schema          # reloc.report.table_config.TableConfig: typed keys
+  - _self_
 name: table2
 title: "Table II: Network architectures with RGB-D images as input"
 conditions: [normal]   # test conditions shown (a pair of columns each when several); all: every test frame

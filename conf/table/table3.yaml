@@ -2,6 +2,9 @@
 # (needs sevenscenes_root=...). Each run trains once per scene with data=sevenscenes data.root=${sevenscenes_root}/<scene>;
 # the Bayesian columns evaluate the same checkpoints with MC dropout and `bayesian` random crops per frame
 # (written to <stage>/eval-test-bayes<N>/, as `python -m reloc.evaluate bayesian.samples=N`).
+defaults:
+  - schema          # reloc.report.table_config.TableConfig: typed keys
+  - _self_
 name: table3
 title: "Table III: Median relocalization error on Microsoft 7-Scenes"
 conditions: [all]      # test conditions shown; all: every test frame of the scene

@@ -1,5 +1,8 @@
 # Table IV: challenging conditions (normal, fast movement, dynamic, night-time), PoseNet against the
 # dual-stream CNN, with the improvement in percent.
+defaults:
+  - schema          # reloc.report.table_config.TableConfig: typed keys
+  - _self_
 name: table4
 title: "Table IV: Indoor relocalization in challenging conditions"
 conditions: [normal, fast, dynamic, night]  # test conditions shown (a pair of columns each); all: every test frame

@@ -1,1 +1,1 @@
-from reloc.common import options as _options  # noqa: F401  (registers the apps' typed options in ConfigStore)
+"""Shared helpers with no dependency on the rest of the package: paths, atomic writes, the command line, logging, the apps' typed options."""

@@ -11,8 +11,8 @@ them, each as ``<full key>=<value>: expected <what>``.
 **Keys added with ``+``** (``+lr=0.1``): Hydra adds them without complaint, and nothing would read them.
 :func:`check_added_keys` refuses a ``+key=value`` override whose key is none the configs define
 (:func:`known_keys`: the keys of ``conf/``'s primary configs and of every option of every group),
-except under the free-form mappings (``data.reader_kwargs``, ``data.synth``, ``augment``, ``depth_augment``,
-``objective.metrics``, ``hydra``, ``logger``, ``callbacks``, ``stage``): there a new key is what the user
+except under the free-form mappings (``data.reader_kwargs``, ``augment``, ``depth_augment``,
+``objective.metrics``, ``hydra``, ``logger``, ``callbacks``, ``stage``, ``table``, ``runs``): there a new key is what the user
 means to give. ``++key=value`` (Hydra's "add or override") is checked alike.
 
 The apps call both before their work (``reloc.train``, ``reloc.evaluate``, ``reloc.predict``,
@@ -31,6 +31,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.common.options import EvaluateOptions, ExportOptions, PredictOptions
 from reloc.common.paths import CONF_DIR
+from reloc.data.synth.config import SynthConfig
 
 __all__ = ["ConfigError", "check_added_keys", "check_config", "known_keys"]
 
@@ -243,8 +244,8 @@ def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
 # ----------------------------------------------------------------------------------------- added keys
 
 #: mappings whose keys are the user's to choose (a new key there is not a typo)
-FREE_FORM = ("data.reader_kwargs", "data.synth", "synth", "augment", "depth_augment", "objective.metrics", "hydra",
-             "logger", "callbacks", "stage", "table", "runs")
+FREE_FORM = ("data.reader_kwargs", "augment", "depth_augment", "objective.metrics", "hydra", "logger", "callbacks",
+             "stage", "table", "runs")
 
 
 def _flat_keys(node: Any, prefix: str = "") -> set[str]:
@@ -262,11 +263,12 @@ def _flat_keys(node: Any, prefix: str = "") -> set[str]:
 @functools.lru_cache(maxsize=1)
 def known_keys() -> frozenset[str]:
     """Every dotted key that a file of ``conf/`` defines: the primary configs' keys, the apps' typed options
-    (:mod:`reloc.common.options`), and for each group the keys of every one of its options under the group's
-    package (``conf/model/*.yaml`` under ``model.``, ...)."""
+    (:mod:`reloc.common.options`), the rendered benchmark's schema, and for each group the
+    keys of every one of its options under the group's package (``conf/model/*.yaml`` under ``model.``, ...)."""
     keys: set[str] = set()
-    for node in (EvaluateOptions, PredictOptions, ExportOptions):
-        keys |= _flat_keys(OmegaConf.to_container(OmegaConf.structured(node)))
+    for node, prefix in ((EvaluateOptions, ""), (PredictOptions, ""), (ExportOptions, ""), (SynthConfig, "synth."),
+                         (SynthConfig, "data.synth.")):
+        keys |= _flat_keys(OmegaConf.to_container(OmegaConf.structured(node)), prefix)
     for f in CONF_DIR.glob("*.yaml"):
         keys |= _flat_keys(OmegaConf.to_container(OmegaConf.load(f), resolve=False))
     for group in (p for p in CONF_DIR.iterdir() if p.is_dir()):

@@ -53,7 +53,7 @@ import logging
 import re
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -65,10 +65,12 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from reloc.common.atomic import check_writable, write_json, write_text
 from reloc.common.paths import CONF_DIR
 from reloc.report.figures import cumulative_histogram
+from reloc.report.table_config import TableConfig
 from reloc.scoring.predictions import load_predictions
 from reloc.report.tables import (
     ORIENTATION_KEY,
@@ -104,7 +106,6 @@ __all__ = [
     "weight_config",
 ]
 
-ROW_KEYS = ("run", "stage", "head", "architecture", "input")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _MAX_LISTED = 12  # differing keys listed per stage in a message
 
@@ -149,67 +150,52 @@ class TableSpec:
         return next(r for r in self.rows if r.id == row_id)
 
 
-def _strings(value: Any, where: str) -> list[str]:
-    if isinstance(value, str) or not isinstance(value, (list, tuple, ListConfig)):
-        raise ReproduceError(f"{where}: expected a list of names, got {value!r}")
-    out = [str(v) for v in value]
-    if not out:
-        raise ReproduceError(f"{where}: empty list")
-    return out
-
-
 def table_spec(cfg: DictConfig) -> TableSpec:
     """The ``table`` of ``cfg`` as a :class:`TableSpec`; ReproduceError naming the key when it is malformed."""
     t = cfg.get("table")
     if not isinstance(t, (DictConfig, Mapping)) or not t.get("name"):
         raise ReproduceError("table: no table selected; pick one with table=table1|table2|table3|table4|bayesian")
-    name = str(t.name)
-    where = f"table={name}"
+    where = f"table={t['name']}"
+    try:  # the schema's keys and types (a composed table has them, but ``+table.x=...`` may add a key) and required keys
+        t = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TableConfig), OmegaConf.to_container(
+            OmegaConf.create(t), resolve=True)))
+    except OmegaConfBaseException as e:
+        raise ReproduceError(f"{where}: table.{e.full_key}: {str(e.msg).splitlines()[0]}") from None
     runs = cfg.get("runs") or {}
-    rows_cfg = t.get("rows")
-    if not isinstance(rows_cfg, (DictConfig, Mapping)) or not rows_cfg:
-        raise ReproduceError(f"{where}: table.rows must map a row id to {{{', '.join(ROW_KEYS)}}}")
-    rows = []
-    for rid, r in rows_cfg.items():
-        if not isinstance(r, (DictConfig, Mapping)):
-            raise ReproduceError(f"{where}: table.rows.{rid} must be a mapping with keys {', '.join(ROW_KEYS)}")
-        missing = [k for k in ROW_KEYS if r.get(k) in (None, "")]
-        if missing:
-            raise ReproduceError(f"{where}: table.rows.{rid} lacks {', '.join(missing)} (a row needs {', '.join(ROW_KEYS)})")
-        bayesian = 0 if r.get("bayesian") is None else r.get("bayesian")
-        if isinstance(bayesian, bool) or not isinstance(bayesian, int) or bayesian < 0 or bayesian == 1:
-            raise ReproduceError(f"{where}: table.rows.{rid}.bayesian={bayesian!r}: expected 0 (deterministic) or a "
-                                 "number of samples >= 2 (the paper's Bayesian networks use 30)")
-        row = Row(str(rid), *(str(r[k]) for k in ROW_KEYS), bayesian=bayesian)
+    rows = [Row(str(rid), **asdict(r)) for rid, r in t.rows.items()]
+    if not rows:
+        raise ReproduceError(f"{where}: table.rows is empty: map a row id to {{run, stage, head, architecture, input}}")
+    for row in rows:
+        key = f"{where}: table.rows.{row.id}"
+        if row.bayesian < 0 or row.bayesian == 1:
+            raise ReproduceError(f"{key}.bayesian={row.bayesian}: expected 0 (deterministic) or a number of samples >= 2 "
+                                 "(the paper's Bayesian networks use 30)")
         if row.run not in runs:
-            raise ReproduceError(f"{where}: table.rows.{rid}.run={row.run} is not a key of runs: "
-                                 f"(defined: {', '.join(runs) or 'none'})")
+            raise ReproduceError(f"{key}.run={row.run} is not a key of runs: (defined: {', '.join(runs) or 'none'})")
         if row.stage not in STAGE_HEADS:
-            raise ReproduceError(f"{where}: table.rows.{rid}.stage={row.stage}: expected one of {', '.join(STAGE_HEADS)}")
+            raise ReproduceError(f"{key}.stage={row.stage}: expected one of {', '.join(STAGE_HEADS)}")
         if row.head not in STAGE_HEADS[row.stage]:
-            raise ReproduceError(f"{where}: table.rows.{rid}.head={row.head}: stage {row.stage} reports the heads "
+            raise ReproduceError(f"{key}.head={row.head}: stage {row.stage} reports the heads "
                                  f"{', '.join(STAGE_HEADS[row.stage])}")
-        rows.append(row)
-    conditions = _strings(t.get("conditions"), f"{where}: table.conditions")
-    scenes = t.get("scenes")
-    if scenes is not None:
-        scenes = _strings(scenes, f"{where}: table.scenes")
-        bad = [s for s in scenes if not _NAME.match(s)]
-        if bad:
-            raise ReproduceError(f"{where}: table.scenes: {bad} are not folder names")
-        if len(conditions) != 1:
-            raise ReproduceError(f"{where}: a table over scenes shows one condition; table.conditions={conditions}")
-    improvement = t.get("improvement")
-    if improvement is not None:
-        if not isinstance(improvement, (DictConfig, Mapping)) or set(improvement) != {"baseline", "model"}:
-            raise ReproduceError(f"{where}: table.improvement must be {{baseline: <row id>, model: <row id>}} or null")
+    if not t.conditions:
+        raise ReproduceError(f"{where}: table.conditions is empty")
+    if t.scenes is not None:
+        bad = [s for s in t.scenes if not _NAME.match(s)]
+        if bad or not t.scenes:
+            raise ReproduceError(f"{where}: table.scenes: {bad or 'an empty list'}: expected folder names")
+        if len(t.conditions) != 1:
+            raise ReproduceError(f"{where}: a table over scenes shows one condition; table.conditions={t.conditions}")
+    improvement = None
+    if t.improvement is not None:
         ids = [r.id for r in rows]
         for k in ("baseline", "model"):
-            if improvement[k] not in ids:
-                raise ReproduceError(f"{where}: table.improvement.{k}={improvement[k]} is not a row id ({', '.join(ids)})")
-        improvement = (str(improvement.baseline), str(improvement.model))
-    return TableSpec(name=name, title=str(t.get("title") or name), conditions=conditions, rows=rows, scenes=scenes,
-                     scene_data=str(t.get("scene_data") or "sevenscenes"), improvement=improvement)
+            if getattr(t.improvement, k) not in ids:
+                raise ReproduceError(f"{where}: table.improvement.{k}={getattr(t.improvement, k)} is not a row id "
+                                     f"({', '.join(ids)})")
+        improvement = (t.improvement.baseline, t.improvement.model)
+    return TableSpec(name=t.name, title=t.title or t.name, conditions=list(t.conditions), rows=rows,
+                     scenes=None if t.scenes is None else list(t.scenes), scene_data=t.scene_data,
+                     improvement=improvement)
 
 
 # ------------------------------------------------------------------------------ composing the runs

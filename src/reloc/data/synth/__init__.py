@@ -13,22 +13,23 @@ Entry points:
 - ``python -m reloc.data.synth [hydra overrides]``: the command line (``conf/render.yaml``).
 
 ``cfg`` is a :class:`SynthConfig` or a dict / ``DictConfig`` with its keys
-(``conf/synth/default.yaml`` documents each).
+(``conf/synth/default.yaml`` documents each). Names are imported on first use: ``import reloc`` registers
+:class:`SynthConfig` in Hydra's ConfigStore without loading the renderer.
 """
 
-from reloc.data.synth.config import CONDITIONS, GENERATOR_VERSION, SynthConfig
-from reloc.data.synth.generate import default_root, ensure_benchmark, format_summary, generate, read_summary
-from reloc.data.synth.render import EGL_HELP, Renderer
+from __future__ import annotations
 
-__all__ = [
-    "CONDITIONS",
-    "GENERATOR_VERSION",
-    "SynthConfig",
-    "Renderer",
-    "EGL_HELP",
-    "default_root",
-    "ensure_benchmark",
-    "generate",
-    "read_summary",
-    "format_summary",
-]
+import importlib
+
+#: public name -> the module that defines it
+_EXPORTS = {**dict.fromkeys(("CONDITIONS", "GENERATOR_VERSION", "SynthConfig"), "reloc.data.synth.config"),
+            **dict.fromkeys(("Renderer", "EGL_HELP"), "reloc.data.synth.render"),
+            **dict.fromkeys(("default_root", "ensure_benchmark", "generate", "read_summary", "format_summary"),
+                            "reloc.data.synth.benchmark")}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'reloc.data.synth' has no attribute {name!r}")

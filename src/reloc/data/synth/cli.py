@@ -29,7 +29,7 @@ log = logging.getLogger("reloc.data.synth")
 def main(cfg: DictConfig) -> None:
     """Render (or find) the benchmark of ``cfg.synth`` under ``cfg.out`` and print a summary."""
     from reloc.data.synth.config import SynthConfig
-    from reloc.data.synth.generate import default_root, ensure_benchmark, format_summary, generate
+    from reloc.data.synth.benchmark import default_root, ensure_benchmark, format_summary, generate
 
     start = time.perf_counter()
     force = cfg.get("force", False)

@@ -1,8 +1,9 @@
 """Configuration of the rendered benchmark (mirrored by ``conf/synth/default.yaml``).
 
-``SynthConfig`` is the one source of truth; ``SynthConfig.coerce`` accepts the dataclass itself,
-a plain dict or an OmegaConf ``DictConfig`` with the same keys (missing keys take the defaults,
-unknown keys are an error), so the Hydra YAML and Python callers share one schema.
+``SynthConfig`` is the one schema: it is registered in Hydra's ConfigStore as ``synth/schema``, which every
+``conf/synth/*.yaml`` extends, so a mistyped key or a value of the wrong type (``data.synth.widht=3``,
+``synth.fps=fast``) stops at composition naming the key. ``SynthConfig.coerce`` gives the same checks to the
+dataclass itself, a plain dict or a ``DictConfig`` (missing keys take the defaults), then checks the values.
 """
 
 from __future__ import annotations
@@ -13,9 +14,11 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 __all__ = [
     "CONDITIONS",
@@ -35,8 +38,6 @@ GENERATOR_VERSION = "1.0"
 
 #: the capture conditions of the paper's Table IV
 CONDITIONS = ("normal", "night", "fast", "dynamic")
-
-_MISSING = "???"  # OmegaConf's mandatory-value marker, as it appears in a non-resolved container
 
 
 @dataclass
@@ -154,8 +155,8 @@ class SynthConfig:
     test_frames: int = 100
     test_sequences: int = 1
     conditions: list[str] = field(default_factory=lambda: list(CONDITIONS))
-    mesh: str | None = None
-    trajectory: str | None = None
+    mesh: Optional[str] = None  # typing.Optional: OmegaConf does not read X | None
+    trajectory: Optional[str] = None
     mesh_gamma: float = 1.0
     room: RoomConfig = field(default_factory=RoomConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -168,16 +169,17 @@ class SynthConfig:
     # -- construction -----------------------------------------------------------------------
     @classmethod
     def coerce(cls, cfg: Any) -> SynthConfig:
-        """A validated ``SynthConfig`` from a ``SynthConfig``, dict or ``DictConfig``."""
+        """A validated ``SynthConfig`` from a ``SynthConfig``, dict or ``DictConfig`` (``None``: the defaults)."""
         if isinstance(cfg, SynthConfig):
-            out = dataclasses.replace(cfg)
-        elif cfg is None:
-            out = cls()
-        else:
-            data = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False) if isinstance(cfg, DictConfig) else cfg
-            if not isinstance(data, dict):
-                raise TypeError(f"synth config: expected a mapping, got {type(cfg).__name__}")
-            out = _build(cls, data, "synth")
+            cfg = dataclasses.asdict(cfg)
+        if cfg is not None and not (isinstance(cfg, dict) or OmegaConf.is_dict(cfg)):
+            raise TypeError(f"synth config: expected a mapping, got {type(cfg).__name__}")
+        try:
+            data = OmegaConf.to_container(OmegaConf.create(cfg or {}), resolve=True)  # a typed node may hold an added key
+            out = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), data))
+        except OmegaConfBaseException as e:  # unknown key, wrong type: one line naming the key
+            raise ValueError(f"synth.{e.full_key}: {e.msg.splitlines()[0]}" if getattr(e, "full_key", None)
+                             else f"synth config: {e}") from None
         out.validate()
         return out
 
@@ -224,12 +226,10 @@ class SynthConfig:
         _fail_if(bad, f"synth.conditions: unknown condition(s) {bad}; known: {list(CONDITIONS)}")
         _fail_if(len(set(self.conditions)) != len(self.conditions),
                  f"synth.conditions lists a condition twice: {self.conditions}")
-        for key in ("mesh", "trajectory"):  # required by mesh scenes; a room drops OmegaConf's unset marker
-            _fail_if(self.scene == "mesh" and getattr(self, key) in (None, "", _MISSING),
+        for key in ("mesh", "trajectory"):  # required by mesh scenes
+            _fail_if(self.scene == "mesh" and getattr(self, key) in (None, ""),
                      f"synth.{key} is required for scene=mesh (e.g. python -m reloc.data.synth synth=replica "
                      "synth.mesh=/path/office0_mesh.ply synth.trajectory=/path/traj.txt)")
-            if getattr(self, key) == _MISSING:
-                setattr(self, key, None)
         _fail_if(self.mesh_gamma <= 0, f"synth.mesh_gamma must be > 0, got {self.mesh_gamma}")
         r = self.room
         for key in ("size_min", "size_max"):
@@ -272,53 +272,6 @@ class SynthConfig:
 
 
 # -- helpers ------------------------------------------------------------------------------------
-def _build(cls: type, data: dict, where: str):
-    hints = get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known keys: {sorted(fields)}")
-    kwargs = {}
-    for name, value in data.items():
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint):
-            if value is None:
-                continue
-            if isinstance(value, dataclasses.Field) or dataclasses.is_dataclass(value):
-                value = dataclasses.asdict(value)
-            if not isinstance(value, dict):
-                raise ValueError(f"{where}.{name}: expected a mapping, got {value!r}")
-            kwargs[name] = _build(hint, value, f"{where}.{name}")
-        else:
-            kwargs[name] = _cast(value, hint, f"{where}.{name}")
-    return cls(**kwargs)
-
-
-def _cast(value: Any, hint: Any, where: str) -> Any:
-    if value == _MISSING:
-        return value
-    text = str(hint)
-    is_list = text.startswith(("list[", "typing.List["))
-    wrong_type = (
-        (hint is bool and not isinstance(value, bool))
-        or (hint in (int, float) and isinstance(value, bool))
-        or (hint is int and isinstance(value, float) and not value.is_integer())
-        or (is_list and not isinstance(value, (list, tuple)))
-    )
-    try:
-        if wrong_type:
-            raise TypeError
-        if hint in (bool, int, float, str):
-            return hint(value)
-        if is_list:
-            return [_cast(v, hint.__args__[0], where) for v in value]
-        if "None" in text:  # str | None
-            return None if value is None else str(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: expected {text}, got {value!r}") from None
-    return value
-
-
 def _fail_if(bad: Any, message: str) -> None:
     if bad:
         raise ValueError(message)
@@ -342,3 +295,6 @@ def _file_digest(path: Path, key: str) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+ConfigStore.instance().store(group="synth", name="schema", node=SynthConfig)
