@@ -22,6 +22,11 @@ crop: [96, 128]      # crop (h, w) taken on the device from the cached images: 8
 # Position outputs standardised by the training set's per-axis mean/std (undone inside the network, so every
 # output is in metres) and quaternion biases started at the mean training orientation (reloc.models.regressors)
 standardize_targets: true
+# A random crop off the frame's centre shows what the camera would see turned towards the crop's centre (a shift of
+# dx pixels: about atan(dx/fx), up to 4 degrees at the default crop): true trains on that turned camera's pose, and
+# sampled crops' predictions (bayesian.samples) are turned back before they are averaged; false: every crop of a
+# frame has the frame's pose (label noise of up to the crop's turn)
+crop_pose: true
 # Colour-only photometric augmentation in training (Kornia, on the device, after the crop; null: off):
 # exposure gain·x^gamma with probability p, saturation, sensor noise, motion blur
 augment:
@@ -78,8 +83,9 @@ stages:
     lr_scale: 0.1           # the paper's 0.8x is for SGD; with Adam 0.1x (docs/results.md; experiment=paper: 0.8)
     val_every: 60
     freeze_bn: false        # true: batch-norm statistics stay stage two's (layers in eval mode; weights still train)
-    # true: when stage three ends worse on validation (the objective below) than stage two did, final.ckpt keeps
-    # stage two's weights (metrics.json: kept_start); on 400 frames training the streams again costs orientation
+    # true: when stage three ends worse on validation than stage two did in any term of the objective below
+    # (position or orientation), final.ckpt keeps stage two's weights (metrics.json: kept_start, worse_in); on
+    # 400 frames training the streams again trades orientation for position
     keep_better_start: true
   single:
     max_steps: 200          # PoseNet baselines (one network, one stage)

@@ -213,3 +213,22 @@ def test_run_model_sampling_matches_predict(cfg):
         np.testing.assert_array_equal(res.heads[h].pose, pose.numpy())
         np.testing.assert_array_equal(res.heads[h].position_std_m, pos_std.numpy())
         np.testing.assert_array_equal(res.heads[h].orientation_std_deg, ori_std.numpy())
+
+
+def test_sampled_crops_are_turned_back_before_they_are_averaged():
+    """crop_pose: a network that predicts each crop's turned camera exactly averages back to the frame's pose."""
+    from reloc.common.geometry import rotate_camera, rotation_between
+
+    S = 3
+    frame = torch.tensor([[1.0, 2.0, 3.0, 0.8, 0.2, -0.4, 0.4]], dtype=torch.float64)
+    frame[:, 3:] /= frame[:, 3:].norm()
+    dirs = torch.tensor([[0.05, 0.0, 1.0], [-0.03, 0.04, 1.0], [0.0, -0.06, 1.0]], dtype=torch.float64)
+    turn = rotation_between(torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(S, 3), dirs)
+    per_crop = rotate_camera(frame.expand(S, 7), turn)
+    module = StubStage(per_crop, S)
+    inputs = {"frame_index": torch.zeros(S, dtype=torch.long), "crop_rotation": turn.float()}
+    pose, _, ori_std = aggregate(module, inputs, {"pose": per_crop}, S)["pose"]
+    torch.testing.assert_close(pose[0], frame[0], atol=1e-6, rtol=0)
+    assert ori_std[0] < 1e-3
+    pose, _, ori_std = aggregate(module, {"frame_index": inputs["frame_index"]}, {"pose": per_crop}, S)["pose"]
+    assert ori_std[0] > 1.0  # without the turns, the crops disagree by degrees

@@ -10,6 +10,8 @@ from reloc.common.geometry import (
     mean_pose,
     pose_errors,
     pose_to_matrix,
+    rotate_camera,
+    rotation_between,
 )
 
 
@@ -125,3 +127,31 @@ def test_shape_errors():
         pose_errors(torch.zeros(3, 6), torch.zeros(3, 6))
     with pytest.raises(ValueError, match="differ"):
         pose_errors(torch.zeros(3, 7), torch.zeros(2, 7))
+
+
+def test_rotation_between_turns_one_direction_into_the_other():
+    a = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 2.0, 3.0]], dtype=torch.float64)
+    b = torch.tensor([[math.sin(0.1), 0.0, math.cos(0.1)], [0.0, 0.0, 2.0], [-3.0, 1.0, 0.5]], dtype=torch.float64)
+    R = rotation_between(a, b)
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(3, dtype=torch.float64))
+    torch.testing.assert_close((R @ (a / a.norm(dim=1, keepdim=True)).unsqueeze(-1)).squeeze(-1),
+                               b / b.norm(dim=1, keepdim=True))
+    # a yaw of 0.1 rad about the camera's y axis (x right, y down, z forward), and no turn for equal directions
+    c, s = math.cos(0.1), math.sin(0.1)
+    torch.testing.assert_close(R[0], torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float64))
+    torch.testing.assert_close(R[1], torch.eye(3, dtype=torch.float64))
+
+
+def test_rotate_camera_turns_in_the_cameras_own_axes():
+    """A camera looking along world +x (R_wc = rot_z(90) · [camera z → world x]) turned by a yaw of 30°: its
+    optical axis (third column of R_wc) turns in the world, its position stays."""
+    look_x = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)  # z→x, x→-y, y→-z
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = look_x, torch.tensor([1.0, 2.0, 3.0])
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    yaw = torch.tensor([[[c, 0, s], [0, 1, 0], [-s, 0, c]]], dtype=torch.float64)
+    out = pose_to_matrix(rotate_camera(matrix_to_pose(T[None]), yaw))[0]
+    torch.testing.assert_close(out[:3, 3], torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    # turning right (camera +x is world -y) moves the optical axis from +x towards -y
+    torch.testing.assert_close(out[:3, 2], torch.tensor([c, -s, 0.0], dtype=torch.float64))

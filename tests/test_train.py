@@ -81,15 +81,20 @@ def test_stage_three_keeps_stage_two_weights_when_it_ends_worse_on_validation(sc
     m2 = json.loads(m2_path.read_text())
     s2 = model_state(exp / "finetune_fc" / "final.ckpt")
     weights = [k for k in s2 if k.startswith("model.")]
-    for start, kept in ((0.0, True), (1e6, False)):
-        m2["val"].update({"val/median_position_m": start, "val/median_orientation_deg": start})
+    # (start position, start orientation, stage two kept, the terms stage three ended worse in): one term worse is
+    # enough, although the objective (1e6 m + 0.02 x 0 degrees) says stage three is far better
+    cases = ((0.0, 0.0, True, ["val/median_position_m", "val/median_orientation_deg"]), (1e6, 1e6, False, []),
+             (1e6, 0.0, True, ["val/median_orientation_deg"]))
+    for pos, ori, kept, worse in cases:
+        m2["val"].update({"val/median_position_m": pos, "val/median_orientation_deg": ori})
         m2_path.write_text(json.dumps(m2))
         capsys.readouterr()
         train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
         m3 = json.loads((exp / "finetune_all" / "metrics.json").read_text())
         s3 = model_state(exp / "finetune_all" / "final.ckpt")
         assert m3["kept_start"]["kept"] is kept and m3["kept_start"]["previous"] == "finetune_fc"
-        assert m3["kept_start"]["start_objective"] == pytest.approx(start * 1.02)  # 1 x metres + 0.02 x degrees
+        assert list(m3["kept_start"]["worse_in"]) == worse
+        assert m3["kept_start"]["start_objective"] == pytest.approx(pos + 0.02 * ori)  # 1 x metres + 0.02 x degrees
         assert all(torch.equal(s2[k], s3[k]) for k in weights) is kept
         out = capsys.readouterr().out
         if kept:  # stage two's weights, evaluated again by stage three: stage two's test medians exactly
@@ -257,4 +262,6 @@ def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
     ckpt = torch.load(base / "final.ckpt", map_location="cpu", weights_only=False)
     assert ckpt["reloc"]["model"]["backbone"] == cfg.model.backbone and ckpt["reloc"]["model"]["input"] == "rgb"
     out = capsys.readouterr().out
-    assert "PoseNet RGB, same budget" in out.splitlines()[-3]  # the last row, above the frame counts
+    lines = out.splitlines()
+    frames = max(i for i, line in enumerate(lines) if line.startswith("frames:"))
+    assert "PoseNet RGB, same budget" in lines[frames - 1]  # the last row, above the frame counts

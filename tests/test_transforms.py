@@ -1,5 +1,7 @@
 """On-device batch preprocessing: crop consistency, intrinsics, randomness, n_crops, jitter, checks."""
 
+import math
+
 import pytest
 import torch
 
@@ -389,3 +391,43 @@ def test_depth_augmentation_corrupts_depth_only_and_only_in_training(device):
         assert torch.equal(aug(batch, train=False)[k], plain(batch, train=False)[k])
     with pytest.raises(ValueError, match=r"depth_augment\.hole_p"):
         BatchPreprocessor(crop_size=8, depth_aug={"hole_p": 2})
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_crop_pose_turns_the_label_towards_the_crops_centre(device):
+    """crop_pose: the turned camera sees the point at the crop's centre where the centre crop's camera sees the
+    centre of its crop; the label turns in training only, and the centre crop's turn is the identity."""
+    from reloc.common.geometry import rotate_camera
+
+    torch.manual_seed(0)
+    batch = make_batch(B=8, device=device)
+    batch["pose"] = torch.tensor([[0.5, -1.0, 2.0, 0.9, 0.1, -0.3, 0.2]], device=device).expand(8, 7).clone()
+    batch["pose"][:, 3:] /= batch["pose"][:, 3:].norm(dim=1, keepdim=True)
+    pre = BatchPreprocessor(crop_size=(24, 32), encoding=None, crop_pose=True).to(device)
+    out = pre(batch, train=True)
+    K = batch["K"].double()
+    ch, cw = 24, 32
+    centre = pre(batch, train=False)
+    x0c, y0c = centre["crop_box"][0, :2].tolist()
+    assert torch.equal(centre["pose"], batch["pose"])  # evaluation: the frame's pose
+    torch.testing.assert_close(centre["crop_rotation"].double(), torch.eye(3, dtype=torch.float64).expand(8, 3, 3).to(device))
+    assert len({tuple(b) for b in out["crop_box"].tolist()}) > 1  # the crops differ
+    for i in range(8):
+        x0, y0 = out["crop_box"][i, :2].tolist()
+        ray = torch.linalg.solve(K[i], torch.tensor([x0 + (cw - 1) / 2, y0 + (ch - 1) / 2, 1.0], dtype=torch.float64,
+                                                    device=device))
+        ref = torch.linalg.solve(K[i], torch.tensor([x0c + (cw - 1) / 2, y0c + (ch - 1) / 2, 1.0], dtype=torch.float64,
+                                                    device=device))
+        R = out["crop_rotation"][i].double()
+        seen = R.T @ ray  # the crop-centre point in the turned camera's axes: on the centre crop's central ray
+        torch.testing.assert_close(seen / seen.norm(), ref / ref.norm(), atol=1e-6, rtol=0)
+        # hand-computed yaw: a horizontal shift of dx pixels turns about the y axis by atan(u/fx) - atan(u_ref/fx)
+        fx, cx = K[i, 0, 0].item(), K[i, 0, 2].item()
+        yaw = math.atan2(R[0, 2].item(), R[2, 2].item())
+        if y0 == y0c:
+            assert yaw == pytest.approx(math.atan((x0 + (cw - 1) / 2 - cx) / fx) - math.atan((x0c + (cw - 1) / 2 - cx) / fx),
+                                        abs=1e-6)
+    torch.testing.assert_close(out["pose"], rotate_camera(batch["pose"], out["crop_rotation"]).to(out["pose"].dtype))
+    assert torch.equal(out["pose"][:, :3], batch["pose"][:, :3])  # the position stays
+    off = BatchPreprocessor(crop_size=(24, 32), encoding=None).to(device)(batch, train=True)
+    assert "crop_rotation" not in off and torch.equal(off["pose"], batch["pose"])

@@ -11,6 +11,7 @@ import math
 
 import torch
 from kornia.geometry.conversions import (
+    axis_angle_to_rotation_matrix,
     quaternion_to_rotation_matrix,
     rotation_matrix_to_quaternion,
 )
@@ -21,6 +22,8 @@ __all__ = [
     "matrix_to_pose",
     "pose_to_matrix",
     "pose_errors",
+    "rotate_camera",
+    "rotation_between",
     "mean_pose",
     "check_rigid",
 ]
@@ -63,6 +66,24 @@ def pose_to_matrix(pose: torch.Tensor) -> torch.Tensor:
     T[:, :3, 3] = pose[:, :3]
     T[:, 3, 3] = 1
     return T.reshape(*batch, 4, 4)
+
+
+def rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(N, 3, 3)``: the smallest rotation that turns direction ``a`` into direction ``b`` (each ``(N, 3)``)."""
+    a = a / a.norm(dim=-1, keepdim=True)
+    b = b / b.norm(dim=-1, keepdim=True)
+    axis = torch.linalg.cross(a, b, dim=-1)
+    s = axis.norm(dim=-1, keepdim=True)
+    angle = torch.atan2(s, (a * b).sum(-1, keepdim=True))
+    return axis_angle_to_rotation_matrix(axis / s.clamp_min(1e-12) * angle)
+
+
+def rotate_camera(pose: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """The ``(N, 7)`` poses of cameras turned by ``R`` ``(N, 3, 3)`` about their centres, in their own axes
+    (camera-to-world rotation ``R_wc · R``; the position stays)."""
+    T = pose_to_matrix(pose)
+    T[:, :3, :3] = T[:, :3, :3] @ R.to(T)
+    return matrix_to_pose(T)
 
 
 def pose_errors(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

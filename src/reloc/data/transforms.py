@@ -34,7 +34,12 @@ Pipeline, per batch:
    slicing, so nothing is interpolated) and are never touched by intensity augmentations, so an enabled
    colour jitter (training only, applied after the crop) changes the colour only. Each sample of a batch
    gets its own random window.
-5. ``K`` is updated for the crop, ``cx -= x0``, ``cy -= y0``, so it describes the output pixels.
+5. ``K`` is updated for the crop, ``cx -= x0``, ``cy -= y0``, so it describes the output pixels. With
+   ``crop_pose``, a crop off the centre is read as the view of the centre crop's camera turned towards that crop's
+   centre (a shift of ``dx`` pixels turns it by about ``atan(dx / fx)``): ``crop_rotation`` is that turn and, in
+   training, the pose label turns with it (the colour pixels of a turned camera are a homography of the crop's,
+   within a pixel for the few degrees a crop turns; the depth values and the normals of the encoding keep the
+   centre camera's axes, off by the cosine of that angle).
 6. training only, when ``color_aug`` is set: photometric augmentation of the colour crops alone (the
    depth stream never sees it), what a dark or a fast sequence does to a camera, each sample drawn on
    its own: motion blur (``blur_p``, a ``blur_kernel`` line at a random angle), exposure
@@ -48,7 +53,11 @@ Output dict (``N = n_crops``; rows are ordered frame-major: frame 0's N crops, t
 - ``depth``: float32 ``(B·N, 1, h, w)``, metres, cropped (only if the batch has ``depth``)
 - ``depth_enc``: float32 ``(B·N, C, h, w)`` in ``[0, 1]`` (only when ``encoding`` is set)
 - ``K``: float32 ``(B·N, 3, 3)``, intrinsics of the output pixels
-- ``pose``: ``(B·N, 7)``, passed through (repeated per crop)
+- ``pose``: ``(B·N, 7)``, passed through (repeated per crop); with ``crop_pose`` in training, turned by
+  ``crop_rotation``
+- ``crop_rotation``: float32 ``(B·N, 3, 3)``, only with ``crop_pose``: the turn of each crop's camera from the
+  centre crop's, in camera axes (the identity for the centre crop); a prediction for a crop turned back by its
+  transpose is one for the centre crop (:func:`reloc.experiment.stages.sampling.aggregate`)
 - ``crop_box``: int64 ``(B·N, 4)`` = ``(x0, y0, x1, y1)``, ``x1``/``y1`` exclusive, in pixels of the
   (resized) frame
 - ``frame_index``: int64 ``(B·N,)``, the row of the input batch each output row came from
@@ -69,6 +78,7 @@ from kornia.enhance import normalize
 from kornia.geometry.transform import resize
 from torch import nn
 
+from reloc.common.geometry import rotate_camera, rotation_between
 from reloc.data.encodings import CHANNELS, EncodingSpec, check_method
 
 __all__ = [
@@ -236,6 +246,9 @@ class BatchPreprocessor(nn.Module):
             docstring; keys :data:`COLOR_AUG_KEYS`), or ``None`` (off).
         depth_aug: sensor faults of the metric depth in training, before it is encoded (holes, near
             occluders, pixel dropout; keys :data:`DEPTH_AUG_KEYS`), or ``None`` (off).
+        crop_pose: a crop is the view of a camera turned towards its centre: output ``crop_rotation`` and turn
+            the training pose labels with it (step 5 of the module docstring); ``False``: every crop of a frame
+            has the frame's pose.
     """
 
     def __init__(
@@ -252,8 +265,10 @@ class BatchPreprocessor(nn.Module):
         normal_sigma: float = 0.0,
         color_aug=None,
         depth_aug=None,
+        crop_pose: bool = False,
     ):
         super().__init__()
+        self.crop_pose = bool(crop_pose)
         self.color_aug = build_color_aug(color_aug)
         self.depth_aug = build_depth_aug(depth_aug)
         self.crop_size = _pair(crop_size, "crop_size")
@@ -445,7 +460,22 @@ class BatchPreprocessor(nn.Module):
                 out["depth_enc"] = masks[:, 1:]
         out.update(K=crop_intrinsics(K, x0, y0), crop_box=torch.stack([x0, y0, x0 + cw, y0 + ch], dim=1),
                    frame_index=frame_index)
+        if self.crop_pose:
+            out["crop_rotation"] = self.crop_rotation(K, x0, y0, (H, W))
+            if train and "pose" in out:
+                out["pose"] = rotate_camera(out["pose"], out["crop_rotation"]).to(out["pose"].dtype)
         return out
+
+    def crop_rotation(self, K: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, frame: tuple[int, int]) -> torch.Tensor:
+        """``(N, 3, 3)``: the turn from the camera of the centre crop of a ``frame`` (H, W) to one looking through
+        the centre of the crops at ``(x0, y0)`` (intrinsics ``K`` of the frame), in camera axes."""
+        ref = self.eval_aug.forward_parameters((1, 3, *frame))
+        ref = next(p.data["src"] for p in ref if p.name.startswith("CenterCrop"))[0, 0].round().to(K)
+        half = torch.tensor([(self.crop_size[1] - 1) / 2, (self.crop_size[0] - 1) / 2], device=K.device, dtype=K.dtype)
+        centres = torch.stack([x0, y0], dim=1).to(K) + half
+        rays = torch.linalg.solve(K, torch.cat([centres, torch.ones_like(centres[:, :1])], dim=1).unsqueeze(-1))
+        ref_ray = torch.linalg.solve(K, torch.cat([ref + half, torch.ones_like(half[:1])]).expand(len(K), 3).unsqueeze(-1))
+        return rotation_between(ref_ray.squeeze(-1), rays.squeeze(-1))
 
 
 def _boxes(n: int, H: int, W: int, scale: tuple[float, float], device) -> torch.Tensor:

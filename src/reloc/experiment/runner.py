@@ -115,6 +115,11 @@ def requested_stage(cfg: DictConfig) -> str:
     return name
 
 
+
+def describe_worse(worse: dict[str, list[float]]) -> str:
+    """``val/median_orientation_deg 12.37 against 11.14, ...``: the validation metrics a stage ended worse in."""
+    return ", ".join(f"{m} {end:.3f} against {start:.3f}" for m, (end, start) in worse.items())
+
 class Runner:
     """Runs the requested stage(s) of one experiment, chaining checkpoints through ``exp_dir``."""
 
@@ -164,6 +169,7 @@ class Runner:
             short_side=cfg.data.get("short_side"),
             augment=cfg.get("augment"),
             depth_augment=self.depth_augment(name),
+            crop_pose=cfg.crop_pose,
             **extra,
         )
 
@@ -276,9 +282,10 @@ class Runner:
     class KeepBetterStart(L.Callback):
         """``stages.<name>.keep_better_start``: when ``fit`` ends (before :class:`FinalCheckpoint` writes), compare the
         stage's last validation with the previous stage's (its ``metrics.json`` ``val``, the same weights the stage
-        started from) on the sweep objective (``objective.metrics``), and where the stage ended worse put the
-        previous stage's weights back, so ``final.ckpt`` holds the better of the two. ``decision`` says what happened
-        (``metrics.json`` ``kept_start``)."""
+        started from) on each term of the sweep objective (``objective.metrics``: the primary head's position and
+        orientation by default), and where the stage ended worse in any of them put the previous stage's weights
+        back, so ``final.ckpt`` holds a stage no worse than the one before it. ``decision`` says what happened
+        (``metrics.json`` ``kept_start``: the terms that got worse, both objectives, the trained weights' validation)."""
 
         def __init__(self, init: Path, previous: str, previous_val: dict, objective):
             self.init, self.previous, self.previous_val, self.objective = init, previous, previous_val, objective
@@ -293,13 +300,14 @@ class Runner:
             except ObjectiveError as e:
                 log.warning("%s: keep_better_start cannot compare (%s): the trained weights are kept", where, e)
                 return
-            self.decision = {"kept": end > start, "previous": self.previous, "start_objective": start,
-                             "trained_objective": end, "trained_val": trained_val}
-            if end > start:
+            worse = {m: [trained_val[m], float(self.previous_val[m])] for m, w in self.objective.terms.items()
+                     if w * (trained_val[m] - float(self.previous_val[m])) > 0}
+            self.decision = {"kept": bool(worse), "previous": self.previous, "worse_in": worse,
+                             "start_objective": start, "trained_objective": end, "trained_val": trained_val}
+            if worse:
                 load_weights(pl_module, self.init, from_stages=(self.previous,))
-                log.warning("%s ended worse on validation than it started (objective %.4f against %.4f, %s): "
-                            "%s keeps the %s weights it started from", where, end, start,
-                            self.objective.describe(), FINAL, self.previous)
+                log.warning("%s ended worse on validation than it started (%s): %s keeps the %s weights it started "
+                            "from", where, describe_worse(worse), FINAL, self.previous)
 
     def keep_better_start(self, name: str, init: Path | None) -> KeepBetterStart | None:
         """The :class:`KeepBetterStart` callback of stage ``name``, or None where it is off or there is nothing to
@@ -551,9 +559,8 @@ def results_table(results: dict[str, dict]) -> str:
     for info in STAGE_TABLE:
         kept = results.get(info.name, {}).get("kept_start")
         if kept and kept["kept"]:
-            lines.append(f"{info.label}: ended worse on validation than it started (objective {kept['trained_objective']:.3f} "
-                         f"against {kept['start_objective']:.3f}), so it keeps the {STAGE_INFO[kept['previous']].label} "
-                         "weights it started from")
+            lines.append(f"{info.label}: ended worse on validation than it started ({describe_worse(kept['worse_in'])}), "
+                         f"so it keeps the {STAGE_INFO[kept['previous']].label} weights it started from")
     return "\n".join(lines)
 
 

@@ -84,6 +84,9 @@ class PoseStage(L.LightningModule):
             :func:`reloc.data.transforms.build_color_aug`), or ``None``.
         depth_augment: depth-only sensor faults in training (``depth_augment``;
             :meth:`reloc.data.transforms.BatchPreprocessor.corrupt_depth`), or ``None``.
+        crop_pose: a random crop's pose label is the centre camera turned towards the crop's centre (``crop_pose``
+            of ``conf/train.yaml``; :class:`reloc.data.transforms.BatchPreprocessor`), and sampled crops' predictions
+            are turned back before they are averaged.
     """
 
     stage_name = "base"
@@ -111,6 +114,7 @@ class PoseStage(L.LightningModule):
         short_side: int | None = None,
         augment: Any = None,
         depth_augment: Any = None,
+        crop_pose: bool = False,
         stage: str | None = None,
     ):
         """``stage``: the stage name a checkpoint's hyper-parameters record (``load_from_checkpoint`` passes it
@@ -123,7 +127,8 @@ class PoseStage(L.LightningModule):
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
                                    "lr_scale": lr_scale, "stage": self.stage_name,
                                    "short_side": None if short_side is None else int(short_side),
-                                   "augment": augment, "depth_augment": depth_augment})
+                                   "augment": augment, "depth_augment": depth_augment,
+                                   "crop_pose": bool(crop_pose)})
         self.inputs = model_inputs(model, encoding)
         spec = build_encoding(encoding, self.inputs["encoding"])
         self.preprocess = BatchPreprocessor(
@@ -133,6 +138,7 @@ class PoseStage(L.LightningModule):
             normal_sigma=spec.normal_sigma,
             color_aug=augment,
             depth_aug=depth_augment,
+            crop_pose=crop_pose,
         )
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler

@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from reloc.common.geometry import mean_pose, normalize_pose
+from reloc.common.geometry import mean_pose, normalize_pose, rotate_camera
 from reloc.experiment.registry import FUSION_TRAINED_STAGES
 from reloc.models import dropout_active
 
@@ -88,9 +88,13 @@ def aggregate(module, inputs: dict, outputs: dict, samples: int) -> dict[str, He
     expected = torch.arange(n_frames, device=fi.device).repeat_interleave(samples)
     if not torch.equal(fi, expected):
         raise ValueError("the preprocessed rows are not frame-major (frame 0's samples, then frame 1's, ...)")
+    turn = inputs.get("crop_rotation")  # crop_pose: each crop's prediction turned back to the centre crop's camera
     heads = {}
     for head, pose in module.head_poses(outputs).items():
-        pose = normalize_pose(pose.detach().double()).reshape(n_frames, samples, 7)
+        pose = normalize_pose(pose.detach().double())
+        if turn is not None:
+            pose = rotate_camera(pose, turn.transpose(1, 2))
+        pose = pose.reshape(n_frames, samples, 7)
         heads[head] = mean_pose(pose, dim=-2)
     return heads
 
