@@ -184,6 +184,7 @@ def rendered_root(small: bool = False) -> Path:
     from reloc.common.paths import CONF_DIR
 
     cfg = OmegaConf.load(CONF_DIR / "synth" / "default.yaml")
+    cfg.pop("defaults")  # the schema it extends: SynthConfig itself (ensure_benchmark checks against it)
     if small:
         smoke = OmegaConf.load(CONF_DIR / "experiment" / "smoke.yaml")
         cfg = OmegaConf.merge(cfg, smoke.data.synth)

@@ -22,6 +22,7 @@ from reloc.experiment.stages.sampling import forward_samples
 from reloc.experiment.checkpoints import CheckpointError
 from reloc.scoring.run import evaluate
 from reloc.scoring.predictions import load_predictions
+from reloc.common.geometry import rotate_camera
 from reloc.common.paths import CONF_DIR
 from reloc.inference.relocalizer import Prediction, Relocalizer
 
@@ -170,8 +171,11 @@ def test_bayesian_mean_and_spread_of_the_sampled_poses(run):
     torch.manual_seed(7)  # the same crops and dropout masks, drawn directly
     batch, _ = bayes.prepare(colors, depths, K)
     with torch.inference_mode():
-        _, out = forward_samples(bayes.module, batch, 6, dropout=True)
-    raw = bayes.module.head_poses(out)["fused"].double().numpy().reshape(3, 6, 7)
+        b, out = forward_samples(bayes.module, batch, 6, dropout=True)
+    # crop_pose (the default): each crop predicts the camera turned towards its centre; turned back, as sampling does
+    assert bayes.module.hparams.crop_pose and b["crop_rotation"].shape == (18, 3, 3)
+    raw = rotate_camera(bayes.module.head_poses(out)["fused"].double(), b["crop_rotation"].double().transpose(1, 2))
+    raw = raw.numpy().reshape(3, 6, 7)
     for i in range(3):
         t, q = raw[i, :, :3], raw[i, :, 3:]
         q = q / np.linalg.norm(q, axis=1, keepdims=True)

@@ -563,7 +563,7 @@ def test_pose_list_interpolation():
 def test_default_yaml_mirrors_the_dataclass():
     path = CONF_DIR / "synth" / "default.yaml"
     yaml = OmegaConf.load(path)
-    assert list(yaml.pop("defaults")) == ["schema", "_self_"]  # extends the schema registered by ``import reloc``
+    assert list(yaml.pop("defaults")) == ["schema", "_self_"]  # extends the schema hydra_plugins.reloc_configs registers
     assert SynthConfig.coerce(yaml) == SynthConfig()
     for line in path.read_text().splitlines():
         if line.strip() and not line.lstrip().startswith("#") and ":" in line and not line.rstrip().endswith(":"):

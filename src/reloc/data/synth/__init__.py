@@ -13,8 +13,8 @@ Entry points:
 - ``python -m reloc.data.synth [hydra overrides]``: the command line (``conf/render.yaml``).
 
 ``cfg`` is a :class:`SynthConfig` or a dict / ``DictConfig`` with its keys
-(``conf/synth/default.yaml`` documents each). Names are imported on first use: ``import reloc`` registers
-:class:`SynthConfig` in Hydra's ConfigStore without loading the renderer.
+(``conf/synth/default.yaml`` documents each). Names are imported on first use, so registering
+:class:`SynthConfig` in Hydra's ConfigStore (``hydra_plugins.reloc_configs``) loads no renderer.
 """
 
 from __future__ import annotations
