@@ -115,10 +115,10 @@ def requested_stage(cfg: DictConfig) -> str:
     return name
 
 
-
 def describe_worse(worse: dict[str, list[float]]) -> str:
     """``val/median_orientation_deg 12.37 against 11.14, ...``: the validation metrics a stage ended worse in."""
     return ", ".join(f"{m} {end:.3f} against {start:.3f}" for m, (end, start) in worse.items())
+
 
 class Runner:
     """Runs the requested stage(s) of one experiment, chaining checkpoints through ``exp_dir``."""
