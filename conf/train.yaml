@@ -85,7 +85,8 @@ stages:
     freeze_bn: false        # true: batch-norm statistics stay stage two's (layers in eval mode; weights still train)
     # true: when stage three ends worse on validation than stage two did in any term of the objective below
     # (position or orientation), final.ckpt keeps stage two's weights (metrics.json: kept_start, worse_in); on
-    # 400 frames training the streams again trades orientation for position
+    # 400 frames training the streams again trades orientation for position. Off (with a warning) where the
+    # validation frames are the test frames (a dataset without a validation split): the test split chooses nothing
     keep_better_start: true
   single:
     max_steps: 200          # PoseNet baselines (one network, one stage)

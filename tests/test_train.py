@@ -74,7 +74,10 @@ def test_stage_three_starts_from_stage_two_weights(scene, tmp_path):
 
 def test_stage_three_keeps_stage_two_weights_when_it_ends_worse_on_validation(scene, tmp_path, capsys):
     """keep_better_start: stage three's last validation against stage two's (its metrics.json, here rewritten to
-    a start no training can beat, then to one any training beats) decides which weights final.ckpt holds."""
+    a start no training can beat, then to one any training beats) decides which weights final.ckpt holds. The scene
+    has a validation sequence of its own: where the validation frames are the test frames, the guard is off."""
+    scene = write_seven_scenes(tmp_path / "with-val", sequences={"seq-01": 12, "seq-02": 6, "seq-03": 6}, train=(1,),
+                               test=(2,), val=(3,), size=(64, 48))
     train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
     exp = tmp_path / "smoke"
     m2_path = exp / "finetune_fc" / "metrics.json"
@@ -265,3 +268,21 @@ def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
     lines = out.splitlines()
     frames = max(i for i, line in enumerate(lines) if line.startswith("frames:"))
     assert "PoseNet RGB, same budget" in lines[frames - 1]  # the last row, above the frame counts
+
+
+def test_stage_three_guard_is_off_where_validation_is_the_test_split(scene, tmp_path, caplog):
+    """Without a validation split (val_split auto: the test frames), keep_better_start would choose by the test split:
+    it stays off, says so, and final.ckpt holds what stage three trained."""
+    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+    exp = tmp_path / "smoke"
+    m2_path = exp / "finetune_fc" / "metrics.json"
+    m2 = json.loads(m2_path.read_text())
+    m2["val"].update({"val/median_position_m": 0.0, "val/median_orientation_deg": 0.0})  # no training beats it
+    m2_path.write_text(json.dumps(m2))
+    with caplog.at_level(logging.WARNING, logger="reloc.train"):
+        train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
+    assert "the validation frames are the test frames" in caplog.text
+    m3 = json.loads((exp / "finetune_all" / "metrics.json").read_text())
+    assert "kept_start" not in m3
+    s2, s3 = model_state(exp / "finetune_fc" / "final.ckpt"), model_state(exp / "finetune_all" / "final.ckpt")
+    assert not all(torch.equal(s2[k], s3[k]) for k in s2 if k.startswith("model."))

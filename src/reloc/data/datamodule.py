@@ -178,6 +178,11 @@ class RelocDataModule(L.LightningDataModule):
             return "val" if self.reader_kind == "7scenes" and (Path(root) / "ValSplit.txt").is_file() else "test"
         return split
 
+    def val_is_test(self) -> bool:
+        """Whether the validation frames are the test frames (``val_split: auto`` on a dataset without a validation
+        split: 7-Scenes without ``ValSplit.txt``, a TUM time-block split)."""
+        return self.root_and_split("val") == self.root_and_split("test")
+
     @property
     def tum_time_blocks(self) -> bool:
         """Whether this is one TUM sequence split by time (``reader_kwargs.time_blocks`` given)."""

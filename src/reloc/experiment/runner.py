@@ -311,8 +311,14 @@ class Runner:
 
     def keep_better_start(self, name: str, init: Path | None) -> KeepBetterStart | None:
         """The :class:`KeepBetterStart` callback of stage ``name``, or None where it is off or there is nothing to
-        compare (no previous stage, or its ``metrics.json`` has no validation metrics)."""
+        compare (no previous stage, its ``metrics.json`` has no validation metrics, or the validation frames are the
+        test frames: choosing by them would be choosing by the test split)."""
         if init is None or not self.cfg.stages[name].get("keep_better_start", False):
+            return None
+        if self.dm.val_is_test():
+            log.warning("stage %s: keep_better_start is on, but the validation frames are the test frames (the dataset "
+                        "has no validation split): the trained weights are kept, so the test split chooses nothing "
+                        "(give a validation split, e.g. data.val_split or a ValSplit.txt, to compare)", name)
             return None
         prev = PREVIOUS[name]
         path = ExperimentLayout(init.resolve().parent.parent).metrics_json(prev)  # beside <exp>/<prev>/final.ckpt
