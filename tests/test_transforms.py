@@ -421,12 +421,18 @@ def test_crop_pose_turns_the_label_towards_the_crops_centre(device):
         R = out["crop_rotation"][i].double()
         seen = R.T @ ray  # the crop-centre point in the turned camera's axes: on the centre crop's central ray
         torch.testing.assert_close(seen / seen.norm(), ref / ref.norm(), atol=1e-6, rtol=0)
-        # hand-computed yaw: a horizontal shift of dx pixels turns about the y axis by atan(u/fx) - atan(u_ref/fx)
-        fx, cx = K[i, 0, 0].item(), K[i, 0, 2].item()
-        yaw = math.atan2(R[0, 2].item(), R[2, 2].item())
-        if y0 == y0c:
-            assert yaw == pytest.approx(math.atan((x0 + (cw - 1) / 2 - cx) / fx) - math.atan((x0c + (cw - 1) / 2 - cx) / fx),
-                                        abs=1e-6)
+    # hand-computed yaw: crops on the centre crop's row, shifted by dx pixels, turn about the camera's y axis by
+    # atan((u - cx) / fx) - atan((u_ref - cx) / fx), and not about the others
+    xs = torch.arange(0, batch["color"].shape[-1] - cw + 1, device=device)
+    Kf = batch["K"][:1].expand(len(xs), 3, 3).float()
+    R = pre.crop_rotation(Kf, xs, torch.full_like(xs, y0c), tuple(batch["color"].shape[-2:])).double()
+    fx, cx = K[0, 0, 0].item(), K[0, 0, 2].item()
+    for x, Ri in zip(xs.tolist(), R):
+        yaw = math.atan((x + (cw - 1) / 2 - cx) / fx) - math.atan((x0c + (cw - 1) / 2 - cx) / fx)
+        c, s = math.cos(yaw), math.sin(yaw)
+        torch.testing.assert_close(Ri, torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float64,
+                                                    device=device), atol=1e-6, rtol=0)
+    assert abs(math.degrees(math.asin(R[0, 0, 2].item()))) > 1  # the end crops turn by degrees
     torch.testing.assert_close(out["pose"], rotate_camera(batch["pose"], out["crop_rotation"]).to(out["pose"].dtype))
     assert torch.equal(out["pose"][:, :3], batch["pose"][:, :3])  # the position stays
     off = BatchPreprocessor(crop_size=(24, 32), encoding=None).to(device)(batch, train=True)
