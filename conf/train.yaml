@@ -49,9 +49,11 @@ depth_augment:
   occluder_p: 0.3
   occluder_depth: [0.6, 2.0]
   dropout: 0.02
-# GPU path (trainer=gpu trains under bf16 autocast): the network's weights and inputs in channels-last memory format
-# (auto: on a CUDA device), and torch.compile of the network (nn.Module.compile: same checkpoint keys; it pays off
-# on long GPU runs, not on the CPU default's few hundred steps)
+# Speed (trainer=gpu trains under bf16 autocast): the network's weights and inputs in channels-last memory format
+# while a stage trains (auto: on a CUDA device and on the CPU, where it makes the default's steps a quarter faster;
+# the test evaluation at a stage's end runs in the default layout, as reloc.evaluate does), and torch.compile of
+# the network (nn.Module.compile: same checkpoint keys; it pays off on long GPU runs, not on the CPU default's few
+# hundred steps)
 channels_last: auto
 compile: false
 # A stage folder holding last.ckpt but no final.ckpt (a killed run): auto continues it exactly (weights, optimiser,

@@ -95,6 +95,64 @@ def test_datamodule_uses_val_split_when_present(tmp_path):
     assert len(dm.dataset("val")) == 3
 
 
+def test_val_blocks_cut_a_validation_split_out_of_the_training_sequences(tmp_path):
+    """val_blocks {size 5, period 3, gap 1} on 30-frame training sequences: blocks 2 and 5 (frames 10-14, 25-29)
+    are the validation split, frames 9, 15 and 24 (next to them) are dropped, the rest is the training split;
+    per sequence, and never the test sequence."""
+    root = write_seven_scenes(tmp_path / "d", sequences={"seq-01": 30, "seq-02": 4, "seq-03": 30}, train=(1, 3),
+                              test=(2,), size=(32, 24))
+    dm = RelocDataModule(source="7scenes", root=str(root), short_side=None, cache_dir=str(tmp_path / "cache"),
+                         val_blocks={"size": 5, "period": 3, "gap": 1})
+    dm.setup("fit")
+    frames = {s: [(f.sequence, f.extra["frame"]) for f in dm.dataset(s).frames] for s in ("train", "val")}
+    held = [*range(10, 15), *range(25, 30)]
+    kept = [*range(0, 9), *range(16, 24)]
+    assert frames["val"] == [(q, i) for q in ("seq-01", "seq-03") for i in held]
+    assert frames["train"] == [(q, i) for q in ("seq-01", "seq-03") for i in kept]
+    assert dm.val_from_train and not dm.val_is_test()
+    sample = dm.dataset("val")[0]  # decoded (and cached) like any split
+    assert sample["color"].shape == (3, 24, 32) and sample["sequence"] == "seq-01"
+    # without val_blocks: the training split whole, validation on the test frames
+    dm = RelocDataModule(source="7scenes", root=str(root), short_side=None, cache=False)
+    assert len(dm.dataset("train")) == 60 and dm.val_is_test() and not dm.val_from_train
+    # a ValSplit.txt (or val_split naming a split) wins over val_blocks
+    with_val = write_seven_scenes(tmp_path / "v", sequences={"seq-01": 30, "seq-02": 4, "seq-03": 5}, train=(1,),
+                                  test=(2,), val=(3,), size=(32, 24))
+    dm = RelocDataModule(source="7scenes", root=str(with_val), short_side=None, cache=False,
+                         val_blocks={"size": 5, "period": 3, "gap": 1})
+    assert len(dm.dataset("train")) == 30 and len(dm.dataset("val")) == 5 and not dm.val_from_train
+    dm = RelocDataModule(source="7scenes", root=str(root), short_side=None, cache=False, val_split="test",
+                         val_blocks={"size": 5, "period": 3, "gap": 1})
+    assert len(dm.dataset("train")) == 60 and dm.val_is_test()
+
+
+def test_val_blocks_errors_name_the_key(tmp_path):
+    root = write_seven_scenes(tmp_path / "d", sequences={"seq-01": 8, "seq-02": 2}, train=(1,), test=(2,),
+                              size=(32, 24))
+    with pytest.raises(ValueError, match=r"data\.val_blocks\.sz: unknown key"):
+        RelocDataModule(source="7scenes", root=str(root), val_blocks={"sz": 5})
+    with pytest.raises(ValueError, match=r"data\.val_blocks\.gap must be less than half"):
+        RelocDataModule(source="7scenes", root=str(root), val_blocks={"size": 4, "gap": 2})
+    dm = RelocDataModule(source="7scenes", root=str(root), short_side=None, cache=False,
+                         val_blocks={"size": 5, "period": 3, "gap": 1})
+    # 8 frames: blocks 0 and 1 only, none held out
+    with pytest.raises(ValueError, match=r"data\.val_blocks=.*val split.*is empty.*'seq-01': 8"):
+        dm.setup("fit")
+
+
+def test_sevenscenes_config_cuts_validation_blocks_and_the_paper_does_not(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from reloc.common.paths import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        seven = compose("train", overrides=["data=sevenscenes", "data.root=/x"])
+        paper = compose("train", overrides=["data=sevenscenes", "data.root=/x", "experiment=paper"])
+        rendered = compose("train")
+    assert dict(seven.data.val_blocks) == {"size": 50, "period": 6, "gap": 5}
+    assert paper.data.val_blocks is None and rendered.data.val_blocks is None
+
+
 def test_datamodule_requires_root(tmp_path):
     with pytest.raises(ValueError, match="data.root is required"):
         RelocDataModule(source="7scenes").scene_root

@@ -270,19 +270,27 @@ def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
     assert "PoseNet RGB, same budget" in lines[frames - 1]  # the last row, above the frame counts
 
 
-def test_stage_three_guard_is_off_where_validation_is_the_test_split(scene, tmp_path, caplog):
+@pytest.mark.parametrize("val_blocks", [None, "{size:3,period:2,gap:0}"])
+def test_stage_three_guard_is_off_where_validation_is_the_test_split(scene, tmp_path, caplog, val_blocks):
     """Without a validation split (val_split auto: the test frames), keep_better_start would choose by the test split:
-    it stays off, says so, and final.ckpt holds what stage three trained."""
-    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+    it stays off, says so, and final.ckpt holds what stage three trained. data.val_blocks cuts validation frames out
+    of the training sequence (frames 3-5 and 9-11 of seq-01 here), and the guard is on again."""
+    blocks = [] if val_blocks is None else [f"data.val_blocks={val_blocks}"]
+    train(cfg_for(scene, tmp_path, "+stage=finetune_fc", *blocks))
     exp = tmp_path / "smoke"
     m2_path = exp / "finetune_fc" / "metrics.json"
     m2 = json.loads(m2_path.read_text())
     m2["val"].update({"val/median_position_m": 0.0, "val/median_orientation_deg": 0.0})  # no training beats it
     m2_path.write_text(json.dumps(m2))
     with caplog.at_level(logging.WARNING, logger="reloc.train"):
-        train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
-    assert "the validation frames are the test frames" in caplog.text
+        train(cfg_for(scene, tmp_path, "+stage=finetune_all", *blocks))
     m3 = json.loads((exp / "finetune_all" / "metrics.json").read_text())
-    assert "kept_start" not in m3
     s2, s3 = model_state(exp / "finetune_fc" / "final.ckpt"), model_state(exp / "finetune_all" / "final.ckpt")
+    if val_blocks is not None:
+        assert "the validation frames are the test frames" not in caplog.text
+        assert m3["kept_start"]["kept"] is True
+        assert all(torch.equal(s2[k], s3[k]) for k in s2 if k.startswith("model."))
+        return
+    assert "the validation frames are the test frames" in caplog.text
+    assert "kept_start" not in m3
     assert not all(torch.equal(s2[k], s3[k]) for k in s2 if k.startswith("model."))

@@ -19,6 +19,7 @@ data:
   batch_size: 32
   eval_batch_size: 128
   num_workers: 4
+  val_blocks: null    # the paper trains on every training frame (and keeps stage three: nothing is chosen)
 model:
   backbone: googlenet
   pretrained: imagenet

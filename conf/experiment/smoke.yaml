@@ -14,6 +14,7 @@ data:
   short_side: 56
   batch_size: 8
   eval_batch_size: 32
+  val_blocks: null           # 7-Scenes-layout test scenes are shorter than one block: validation on the test split
   synth:                     # a small benchmark when rendering (ignored with data.root=...)
     width: 160
     height: 120

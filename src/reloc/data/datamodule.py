@@ -4,9 +4,15 @@ Splits (documented choice):
 
 - ``train``: the dataset's training split (7-Scenes ``TrainSplit.txt``, PoseNet ``dataset_train.txt``).
 - ``val``: ``val_split: auto`` takes the dataset's validation split when it has one (the rendered
-  benchmark writes ``ValSplit.txt``, a separate normal-condition sequence) and otherwise the test
-  split, as 7-Scenes and the PoseNet repositories do (they have no validation set). Set
-  ``val_split`` to a split name to choose explicitly.
+  benchmark writes ``ValSplit.txt``, a separate normal-condition sequence, and ``val_root`` names a folder).
+  A dataset without one (7-Scenes and Cambridge have no validation set) gets, with ``val_blocks:
+  {size, period, gap}``, a validation split cut out of its training frames by time
+  (:func:`~reloc.data.readers.hold_out_blocks`: in each training sequence every ``period``-th block of
+  ``size`` consecutive frames is held out, and ``gap`` frames on either side of it are dropped, so no
+  training frame is a near-copy of a validation frame); the training split loses those frames. Without
+  ``val_blocks`` the validation frames are the test frames (:meth:`RelocDataModule.val_is_test`), as in the
+  7-Scenes and PoseNet repositories: nothing may then be chosen by validation. Set ``val_split`` to a
+  split name to choose explicitly.
 - ``test``: the test split, all conditions; each sample carries its ``condition`` so metrics are
   reported per condition.
 
@@ -105,6 +111,7 @@ class RelocDataModule(L.LightningDataModule):
         train_split: str = "train",
         val_split: str = "auto",
         test_split: str = "test",
+        val_blocks: dict | None = None,
         short_side: int | None = 256,
         batch_size: int = 32,
         eval_batch_size: int | None = None,
@@ -123,6 +130,9 @@ class RelocDataModule(L.LightningDataModule):
         self.render_dir = render_dir
         self.reader_kwargs = dict(reader_kwargs or {})
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        from reloc.data.readers import resolve_time_blocks
+
+        self.val_blocks = resolve_time_blocks(dict(val_blocks) if val_blocks is not None else None, "data.val_blocks")
         self.short_side = short_side
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
@@ -180,8 +190,41 @@ class RelocDataModule(L.LightningDataModule):
 
     def val_is_test(self) -> bool:
         """Whether the validation frames are the test frames (``val_split: auto`` on a dataset without a validation
-        split: 7-Scenes without ``ValSplit.txt``, a TUM time-block split)."""
-        return self.root_and_split("val") == self.root_and_split("test")
+        split and without ``val_blocks``: 7-Scenes without ``ValSplit.txt``, a TUM time-block split)."""
+        return not self.val_from_train and self.root_and_split("val") == self.root_and_split("test")
+
+    @property
+    def val_from_train(self) -> bool:
+        """Whether the validation split is cut out of the training frames (``val_blocks`` given, ``val_split:
+        auto``, and the dataset has no validation split of its own: no ``ValSplit.txt``, no ``val_root``)."""
+        if self.val_blocks is None or self.splits["val"] != "auto" or self.val_root:
+            return False
+        return self._split_name("val") != "val"
+
+    def _held_out(self, stage: str):
+        """The ``train`` or ``val`` frames of :attr:`val_from_train`: the reader's training split cut by
+        :func:`~reloc.data.readers.hold_out_blocks`."""
+        from reloc.data.readers import build_dataset, hold_out_blocks
+        from reloc.data.schema import FrameDataset
+
+        root, split = self.root_and_split("train")
+        reader = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
+        kept, held = hold_out_blocks(reader.frames, self.val_blocks)
+        frames = {"train": kept, "val": held}[stage]
+        if not frames:
+            lengths = {}
+            for f in reader.frames:
+                lengths[f.sequence] = lengths.get(f.sequence, 0) + 1
+            b = self.val_blocks
+            raise ValueError(
+                f"data.val_blocks={b}: the {stage} split cut from the training split {split!r} of {root} is empty "
+                f"(training sequences and their frames: {lengths}); a block is held out only in a sequence of more "
+                f"than period - 1 = {b['period'] - 1} blocks of size {b['size']}: use a smaller data.val_blocks.size "
+                "or .period, or data.val_blocks=null (validation on the test split)"
+            )
+        ds = FrameDataset(frames, f"{reader.name} ({stage} blocks of {split!r})")
+        ds.has_depth = reader.has_depth
+        return ds
 
     @property
     def tum_time_blocks(self) -> bool:
@@ -216,7 +259,11 @@ class RelocDataModule(L.LightningDataModule):
             from reloc.data.readers import build_dataset
 
             root, split = self.root_and_split(stage)
-            ds = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
+            if stage in ("train", "val") and self.val_from_train:
+                ds = self._held_out(stage)
+                split = f"{split} ({'kept' if stage == 'train' else 'held-out'} blocks of data.val_blocks)"
+            else:
+                ds = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
             if len(ds) == 0:
                 raise ValueError(f"{root}: split {split!r} of the {self.reader_kind} reader has no frames")
             if self.cache:

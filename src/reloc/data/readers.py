@@ -67,6 +67,7 @@ __all__ = [
     "TUM_TIME_BLOCKS",
     "resolve_time_blocks",
     "time_block_splits",
+    "hold_out_blocks",
     "PoseNetText",
     "concat_datasets",
     "build_dataset",
@@ -562,23 +563,22 @@ def tum_intrinsics(intrinsics, root: Path, size: tuple[int, int]) -> np.ndarray:
 TUM_TIME_BLOCKS = {"size": 20, "period": 4, "gap": 2}
 
 
-def resolve_time_blocks(time_blocks) -> dict[str, int] | None:
-    """Validate :class:`TUMRGBD`'s ``time_blocks`` (``None`` or a mapping ``{size, period, gap}``).
+def resolve_time_blocks(time_blocks, name: str = "time_blocks") -> dict[str, int] | None:
+    """Validate a time-block split (``None`` or a mapping ``{size, period, gap}``): :class:`TUMRGBD`'s
+    ``time_blocks``, or the data module's ``val_blocks`` (``name``: the key the messages name).
 
     Missing keys take :data:`TUM_TIME_BLOCKS`; returns the resolved plain ``dict`` (or ``None``).
-    Raises ``ValueError`` naming ``time_blocks.<key>`` and the value for an unknown key, a value
+    Raises ``ValueError`` naming ``<name>.<key>`` and the value for an unknown key, a value
     that is not an integer, ``size < 1``, ``period < 2``, ``gap < 0`` or ``2 * gap >= size``.
     """
     if time_blocks is None:
         return None
     if not isinstance(time_blocks, Mapping):
-        raise ValueError(
-            f"time_blocks must be a mapping {{size: N, period: P, gap: G}} or null, got {time_blocks!r}"
-        )
+        raise ValueError(f"{name} must be a mapping {{size: N, period: P, gap: G}} or null, got {time_blocks!r}")
     unknown = [str(k) for k in time_blocks if k not in TUM_TIME_BLOCKS]
     if unknown:
         raise ValueError(
-            f"time_blocks.{unknown[0]}: unknown key (value {time_blocks[unknown[0]]!r}); "
+            f"{name}.{unknown[0]}: unknown key (value {time_blocks[unknown[0]]!r}); "
             f"valid keys: {', '.join(TUM_TIME_BLOCKS)}"
         )
     out = dict(TUM_TIME_BLOCKS)
@@ -587,18 +587,18 @@ def resolve_time_blocks(time_blocks) -> dict[str, int] | None:
             continue
         v = time_blocks[key]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-            raise ValueError(f"time_blocks.{key} must be an integer, got {v!r}")
+            raise ValueError(f"{name}.{key} must be an integer, got {v!r}")
         out[key] = int(v)
     size, period, gap = out["size"], out["period"], out["gap"]
     if size < 1:
-        raise ValueError(f"time_blocks.size must be >= 1 (frames per block), got {size}")
+        raise ValueError(f"{name}.size must be >= 1 (frames per block), got {size}")
     if period < 2:
-        raise ValueError(f"time_blocks.period must be >= 2 (every period-th block is held out), got {period}")
+        raise ValueError(f"{name}.period must be >= 2 (every period-th block is held out), got {period}")
     if gap < 0:
-        raise ValueError(f"time_blocks.gap must be >= 0, got {gap}")
+        raise ValueError(f"{name}.gap must be >= 0, got {gap}")
     if 2 * gap >= size:
         raise ValueError(
-            f"time_blocks.gap must be less than half of time_blocks.size={size} (2*gap < size, so a "
+            f"{name}.gap must be less than half of {name}.size={size} (2*gap < size, so a "
             f"training block between two held-out blocks keeps a frame), got {gap}"
         )
     return out
@@ -850,6 +850,27 @@ class PoseNetText(FrameDataset):
         if not out:
             raise DataError(f"PoseNet file {path} lists no images (after its 3 header lines)")
         return out
+
+
+def hold_out_blocks(frames: Sequence[Frame], blocks: Mapping) -> tuple[list[Frame], list[Frame]]:
+    """Cut a validation split out of training frames by time: ``(kept, held)``.
+
+    The frames (in reader order) are taken sequence by sequence (each run of consecutive frames with one
+    ``sequence``), and each sequence is split by :func:`time_block_splits` with ``blocks`` (a resolved
+    ``{size, period, gap}``): its held-out blocks go to ``held``, its other frames, less the ``gap`` frames
+    next to each held-out block, to ``kept``. A sequence of at most ``(period - 1) * size`` frames has no held-out
+    block and is kept whole. Both lists keep the reader's order.
+    """
+    from itertools import groupby
+
+    kept: list[Frame] = []
+    held: list[Frame] = []
+    for _, run in groupby(frames, key=lambda f: f.sequence):
+        run = list(run)
+        split = time_block_splits(len(run), blocks["size"], blocks["period"], blocks["gap"])
+        kept += [run[i] for i in split["train"]]
+        held += [run[i] for i in split["test"]]
+    return kept, held
 
 
 # --------------------------------------------------------------------------------- factory

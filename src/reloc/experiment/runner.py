@@ -91,9 +91,11 @@ class FeatureDataModule(L.LightningDataModule):
 
 
 def use_channels_last(setting: Any, device: torch.device) -> bool:
-    """``channels_last`` of ``conf/train.yaml``: ``auto`` is on for a CUDA device, off elsewhere."""
+    """``channels_last`` of ``conf/train.yaml``: ``auto`` is on for a CUDA device and the CPU (oneDNN's
+    convolutions, the depthwise ones of EfficientNet-Lite above all, run a quarter faster on it: docs/benchmarks.md),
+    off elsewhere."""
     if setting == "auto":
-        return device.type == "cuda"
+        return device.type in ("cuda", "cpu")
     if not isinstance(setting, bool):
         raise ValueError(f"channels_last={setting!r}: expected auto, true or false")
     return setting
@@ -318,7 +320,8 @@ class Runner:
         if self.dm.val_is_test():
             log.warning("stage %s: keep_better_start is on, but the validation frames are the test frames (the dataset "
                         "has no validation split): the trained weights are kept, so the test split chooses nothing "
-                        "(give a validation split, e.g. data.val_split or a ValSplit.txt, to compare)", name)
+                        "(give a validation split to compare: data.val_blocks, cut from the training sequences, "
+                        "data.val_split or a ValSplit.txt)", name)
             return None
         prev = PREVIOUS[name]
         path = ExperimentLayout(init.resolve().parent.parent).metrics_json(prev)  # beside <exp>/<prev>/final.ckpt
@@ -462,6 +465,8 @@ class Runner:
             result["skipped_nonfinite_batches"] = module.skipped_nonfinite
         # under ddp_spawn the test medians go to metrics.json only: the workers that held the loggers' runs are gone
         eval_loggers = () if self.spawned(trainer) else trainer.loggers
+        # the test evaluation in the default memory layout, as `python -m reloc.evaluate` runs it: the same digits
+        module.accelerate(channels_last=False)
         with self.rank_zero_writes(trainer, f"stage {name}") as zero:  # DDP: rank zero evaluates and writes
             if zero:
                 if cfg.evaluate_at_end:

@@ -151,12 +151,12 @@ class PoseStage(L.LightningModule):
     channels_last = False
 
     def accelerate(self, channels_last: bool = False, compile: bool = False) -> None:
-        """GPU settings (``channels_last`` and ``compile`` of ``conf/train.yaml``): the network's weights and
-        inputs in channels-last memory format (what tensor cores want under bf16 autocast), and the network
+        """Speed settings (``channels_last`` and ``compile`` of ``conf/train.yaml``): the network's weights and
+        inputs in channels-last memory format (what tensor cores want under bf16 autocast, and what oneDNN's CPU
+        convolutions run fastest on), or back in the default layout with ``channels_last=False``; and the network
         compiled in place (:meth:`torch.nn.Module.compile`: the checkpoint keys stay the same)."""
         self.channels_last = bool(channels_last)
-        if self.channels_last:
-            self.model.to(memory_format=torch.channels_last)
+        self.model.to(memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
         if compile:
             self.model.compile()
 
