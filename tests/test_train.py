@@ -294,3 +294,42 @@ def test_stage_three_guard_is_off_where_validation_is_the_test_split(scene, tmp_
     assert "the validation frames are the test frames" in caplog.text
     assert "kept_start" not in m3
     assert not all(torch.equal(s2[k], s3[k]) for k in s2 if k.startswith("model."))
+
+
+def test_channels_last_auto_is_on_for_the_cpu_and_cuda_only():
+    """channels_last=auto trains in channels-last memory format on CUDA and on the CPU (oneDNN's convolutions: a
+    quarter faster there, docs/benchmarks.md), not elsewhere; a value other than auto/true/false is refused."""
+    from reloc.experiment.runner import use_channels_last
+
+    assert use_channels_last("auto", torch.device("cpu")) is True
+    assert use_channels_last("auto", torch.device("cuda", 0)) is True
+    assert use_channels_last("auto", torch.device("mps")) is False
+    assert use_channels_last(False, torch.device("cpu")) is False
+    with pytest.raises(ValueError, match="channels_last='yes'"):
+        use_channels_last("yes", torch.device("cpu"))
+
+
+def test_a_stage_trains_in_channels_last_and_is_evaluated_in_the_default_layout(scene, tmp_path, monkeypatch):
+    """The default (auto) on the CPU: the network's convolution weights are channels-last while fit runs, and back
+    in the default layout when the stage evaluates its test split (so its digits are reloc.evaluate's)."""
+    import reloc.experiment.runner as runner_mod
+
+    seen = {}
+    real_fit, real_eval = runner_mod.L.Trainer.fit, runner_mod.evaluate_stage
+
+    def conv_layout(module):
+        conv = next(m for m in module.model.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size[0] > 1)
+        return conv.weight.is_contiguous(memory_format=torch.channels_last), conv.weight.is_contiguous()
+
+    def fit(self, module, *args, **kwargs):
+        seen["fit"] = conv_layout(module)
+        return real_fit(self, module, *args, **kwargs)
+
+    def evaluate(module, *args, **kwargs):
+        seen["evaluate"] = conv_layout(module)
+        return real_eval(module, *args, **kwargs)
+
+    monkeypatch.setattr(runner_mod.L.Trainer, "fit", fit)
+    monkeypatch.setattr(runner_mod, "evaluate_stage", evaluate)
+    train(cfg_for(scene, tmp_path, "+stage=separate", "stages.separate.max_steps=2"))
+    assert seen == {"fit": (True, False), "evaluate": (False, True)}
