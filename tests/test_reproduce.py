@@ -468,3 +468,15 @@ def test_command_line_error_names_the_key(tmp_path):
     assert proc.returncode != 0
     assert "sevenscenes_root=/path/to/7scenes" in proc.stderr + proc.stdout
     assert list((tmp_path / "tables" / "table3" / "hydra").glob("*/reproduce.log"))
+
+
+def test_a_stage_after_one_that_trains_names_the_stage_it_starts_from(tmp_path):
+    """A run with no stage trained yet: stage one trains because it has no final.ckpt, and each later stage because
+    the stage right before it trains in this invocation (the reason names that stage, not stage one)."""
+    plan = rp.RunPlan(key="dual_stream", scene=None, overrides=[], cfg=OmegaConf.create({"paths": {"exp_dir": str(tmp_path)}}),
+                      stages=["separate", "finetune_fc", "finetune_all"])
+    rp.check_plans([plan], retrain=False)
+    assert plan.train == ["separate", "finetune_fc", "finetune_all"]
+    assert "has no final.ckpt" in plan.reasons["separate"]
+    assert plan.reasons["finetune_fc"] == "it starts from stage separate, trained in this invocation"
+    assert plan.reasons["finetune_all"] == "it starts from stage finetune_fc, trained in this invocation"

@@ -404,7 +404,7 @@ def check_plans(plans: Sequence[RunPlan], retrain: bool) -> None:
             previous = plan.stages[i - 1] if i else None
             if plan.train:  # an earlier stage of the chain trains: this one starts from new weights
                 plan.train.append(stage)
-                plan.reasons[stage] = f"it starts from stage {plan.train[0]}, trained in this invocation"
+                plan.reasons[stage] = f"it starts from stage {previous}, trained in this invocation"
                 continue
             state, why = _stage_state(plan, stage, previous)
             if state == "reuse":
