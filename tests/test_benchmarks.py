@@ -123,3 +123,28 @@ def test_gpu_check_without_a_gpu_exits_2(tmp_path):
     assert res.returncode == 2
     assert len(res.stderr.strip().splitlines()) == 1 and "--cpu-dry-run" in res.stderr
     assert not (tmp_path / "check").exists()
+
+
+def test_seed_table_averages_the_conditions_every_run_has(tmp_path):
+    """benchmarks/seed_table.py: mean ± standard deviation over runs, for the conditions the runs share (a TUM run
+    has only normal and all), and a clear error naming a missing metrics.json."""
+    spec = importlib.util.spec_from_file_location("bench_seed_table", BENCH / "seed_table.py")
+    seed_table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(seed_table)
+    runs = []
+    for i, (pos, ori) in enumerate(((0.1, 2.0), (0.3, 4.0))):
+        run = tmp_path / f"seed{i}"
+        m = {c: {"median_position_m": pos, "median_orientation_deg": ori} for c in ("normal", "all")}
+        heads: dict[str, dict] = {}
+        for _, stage, head in seed_table.ROWS:  # stage one holds two heads (colour and depth)
+            heads.setdefault(stage, {})[head] = m
+        for stage, test in heads.items():
+            (run / stage).mkdir(parents=True)
+            (run / stage / "metrics.json").write_text(json.dumps({"test": test}))
+        runs.append(run)
+    lines = seed_table.table(runs).splitlines()
+    assert lines[0] == "| network | normal | all |"
+    assert lines[2] == "| colour stream (stage 1) | 0.200 ± 0.141 / 3.0 ± 1.4° | 0.200 ± 0.141 / 3.0 ± 1.4° |"
+    assert seed_table.table(runs[:1]).splitlines()[2].endswith("| 0.100 / 2.00° |")
+    with pytest.raises(SystemExit, match=r"nope/separate/metrics\.json: no such file"):
+        seed_table.table([tmp_path / "nope"])
