@@ -95,7 +95,7 @@ def test_datamodule_uses_val_split_when_present(tmp_path):
     assert len(dm.dataset("val")) == 3
 
 
-def test_val_blocks_cut_a_validation_split_out_of_the_training_sequences(tmp_path):
+def test_val_blocks_cut_a_validation_split_out_of_the_training_sequences(tmp_path, monkeypatch):
     """val_blocks {size 5, period 3, gap 1} on 30-frame training sequences: blocks 2 and 5 (frames 10-14, 25-29)
     are the validation split, frames 9, 15 and 24 (next to them) are dropped, the rest is the training split;
     per sequence, and never the test sequence."""
@@ -103,7 +103,13 @@ def test_val_blocks_cut_a_validation_split_out_of_the_training_sequences(tmp_pat
                               test=(2,), size=(32, 24))
     dm = RelocDataModule(source="7scenes", root=str(root), short_side=None, cache_dir=str(tmp_path / "cache"),
                          val_blocks={"size": 5, "period": 3, "gap": 1})
+    import reloc.data.readers as readers
+
+    built = []
+    real_build = readers.build_dataset
+    monkeypatch.setattr(readers, "build_dataset", lambda *a, **k: built.append(a[2]) or real_build(*a, **k))
     dm.setup("fit")
+    assert built == ["train"]  # the training split is read once for both of its parts
     frames = {s: [(f.sequence, f.extra["frame"]) for f in dm.dataset(s).frames] for s in ("train", "val")}
     held = [*range(10, 15), *range(25, 30)]
     kept = [*range(0, 9), *range(16, 24)]

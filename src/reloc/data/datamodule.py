@@ -144,6 +144,7 @@ class RelocDataModule(L.LightningDataModule):
         # auto: pinned host memory when there is a CUDA GPU, so Lightning copies each batch without blocking
         self.pin_memory = torch.cuda.is_available() if pin_memory == "auto" else pin_memory
         self.datasets: dict[str, Any] = {}
+        self._cut: tuple | None = None  # (training reader, kept frames, held-out frames) of val_blocks
         self._scene_root: Path | None = None
         self.encoding: EncodingSpec | None = None
         self.seed = int(seed)
@@ -208,8 +209,10 @@ class RelocDataModule(L.LightningDataModule):
         from reloc.data.schema import FrameDataset
 
         root, split = self.root_and_split("train")
-        reader = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
-        kept, held = hold_out_blocks(reader.frames, self.val_blocks)
+        if self._cut is None:  # the training split is read once for both of its parts
+            reader = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
+            self._cut = (reader, *hold_out_blocks(reader.frames, self.val_blocks))
+        reader, kept, held = self._cut
         frames = {"train": kept, "val": held}[stage]
         if not frames:
             lengths = {}
