@@ -49,6 +49,16 @@ depth_augment:
   occluder_p: 0.3
   occluder_depth: [0.6, 2.0]
   dropout: 0.02
+# Something passing in front of the camera in training (a person walking through the view: the dynamic condition),
+# in the colour and the depth of the same pixels, in the stages listed (single: the PoseNet baselines, which see the
+# same frames; null: off): with probability p, an upright box of `scale` of the frame's area, width/height in
+# `aspect`, a random textured colour, one depth in `depth` metres
+occlude:
+  stages: [separate, finetune_fc, finetune_all, single]
+  p: 0.5
+  scale: [0.05, 0.3]
+  aspect: [0.25, 0.8]
+  depth: [1.0, 2.6]
 # Speed (trainer=gpu trains under bf16 autocast): the network's weights and inputs in channels-last memory format
 # while a stage trains (auto: on a CUDA device and on the CPU, where it makes the default's steps a quarter faster;
 # the test evaluation at a stage's end runs in the default layout, as reloc.evaluate does), and torch.compile of

@@ -6,6 +6,7 @@ import logging
 import pytest
 import torch
 from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 
 from conftest import compose_train
 from fakedata import write_posenet_txt, write_seven_scenes
@@ -250,6 +251,21 @@ def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
     assert runner.build_module("separate").preprocess.depth_aug is None
     off = Runner(cfg_for(scene, tmp_path, "depth_augment=null"))
     assert off.depth_augment("finetune_fc") is None
+
+
+def test_occluders_in_every_stage_and_the_baseline_but_not_in_the_paper(scene, tmp_path):
+    """occlude (colour and depth at once) reaches every stage's preprocessor, the PoseNet baseline's included, with
+    the settings of the config; occlude.stages narrows it; experiment=paper (the paper's crops only) has none."""
+    runner = Runner(cfg_for(scene, tmp_path))
+    want = {k: v for k, v in OmegaConf.to_container(runner.cfg.occlude).items() if k != "stages"}
+    for stage in ("separate", "finetune_fc", "finetune_all", "single"):
+        assert runner.staged("occlude", stage) == want
+    occ = runner.build_module("separate").preprocess.occlude
+    assert occ == {"p": want["p"], **{k: tuple(want[k]) for k in ("scale", "aspect", "depth")}}
+    narrow = Runner(cfg_for(scene, tmp_path, "occlude.stages=[single]"))
+    assert narrow.build_module("separate").preprocess.occlude is None and narrow.staged("occlude", "single")
+    paper = compose_train(["experiment=paper"], tmp_path)
+    assert paper.occlude is None and paper.depth_augment is None
 
 
 def test_same_budget_posenet_baseline(scene, tmp_path, capsys):

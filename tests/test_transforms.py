@@ -394,6 +394,40 @@ def test_depth_augmentation_corrupts_depth_only_and_only_in_training(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_occluders_cover_the_same_pixels_in_colour_and_depth_and_only_in_training(device):
+    """occlude p=1: every frame gets one upright box, at one depth in the range, whose colour is the fill; the
+    pixels outside it are the frame's, in both modalities; evaluation sees the frame as measured."""
+    batch = make_batch(B=6, device=device)
+    pre = BatchPreprocessor(crop_size=(24, 32), encoding="mnd",
+                            occlude=dict(p=1.0, scale=[0.1, 0.2], aspect=[0.3, 0.5], depth=[0.6, 0.7])).to(device)
+    torch.manual_seed(7)
+    color = batch["color"].float() / 255
+    c, d = pre.occlude_frames(color, batch["depth"])
+    H_, W_ = color.shape[-2:]
+    for k in range(6):
+        box = (d[k, 0] >= 0.6) & (d[k, 0] <= 0.7)  # the frame's own depths are all >= 1 m
+        assert 0.1 * H_ * W_ - H_ - W_ <= box.sum() <= 0.2 * H_ * W_ + H_ + W_  # the area, within a pixel row/column
+        ys, xs = box.nonzero().unbind(1)
+        h, w = int(ys.max() - ys.min() + 1), int(xs.max() - xs.min() + 1)
+        assert box.sum() == h * w  # one axis-aligned box
+        assert 0.3 - 2 / h <= w / h <= 0.5 + 2 / h, (w, h)  # upright: narrower than it is tall
+        assert torch.unique(d[k, 0][box]).numel() == 1  # one surface at one depth
+        changed = (c[k] != color[k]).any(0)
+        assert not changed[~box].any() and torch.equal(d[k, 0][~box], batch["depth"][k, 0][~box])
+        assert changed[box].float().mean() > 0.9  # its colour is the fill's, not the scene's
+    torch.manual_seed(7)
+    a = pre(batch, train=True)
+    assert ((a["depth"] >= 0.6) & (a["depth"] <= 0.7)).any()  # the crops see it, and the encoding is of it
+    plain = BatchPreprocessor(crop_size=(24, 32), encoding="mnd").to(device)
+    for k in ("depth", "depth_enc", "color"):
+        assert torch.equal(pre(batch, train=False)[k], plain(batch, train=False)[k])
+    with pytest.raises(ValueError, match=r"occlude: unknown keys \['size'\]"):
+        BatchPreprocessor(crop_size=8, occlude={"size": 0.3})
+    with pytest.raises(ValueError, match=r"occlude\.scale"):
+        BatchPreprocessor(crop_size=8, occlude={"scale": [0.2, 1.5]})
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_crop_pose_turns_the_label_towards_the_crops_centre(device):
     """crop_pose: the turned camera sees the point at the crop's centre where the centre crop's camera sees the
     centre of its crop; the label turns in training only, and the centre crop's turn is the identity."""

@@ -12,6 +12,7 @@ name: paper
 crop: 224
 augment: null        # the paper's augmentation is the random crop alone
 depth_augment: null
+occlude: null
 crop_pose: false     # every crop of a frame has the frame's pose, as in the paper
 baseline: null
 data:

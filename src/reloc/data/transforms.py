@@ -19,12 +19,15 @@ Pipeline, per batch:
    depth nearest (``nearest-exact``, no new depth values), ``K`` scaled on the half-pixel grid of that
    resampling:
    ``fx' = sx·fx``, ``cx' = sx·(cx + 0.5) - 0.5`` (likewise ``y``), ``sx = W'/W``, ``sy = H'/H``.
+   Training only: with ``occlude``, an upright box of a frame (probability ``p``) shows something in front of the scene, in the
+   colour and the depth of the same pixels (:meth:`BatchPreprocessor.occlude_frames`); then, with ``depth_aug``,
+   the depth alone gets sensor faults (:meth:`BatchPreprocessor.corrupt_depth`).
 3. encode the depth of the **full** (resized) frame with the full-frame ``K``
    (:func:`reloc.data.encodings.encode_depth`), *then* crop the encoded map. When the batch already carries that
    encoding (``depth_enc``, uint16 ``(B, C, H, W)`` scaled by :data:`ENC_LEVELS`, with ``depth_enc_spec`` =
    this preprocessor's :attr:`encoding_spec` key: the frame cache's encode-once arrays,
    :meth:`reloc.data.cache.CachedFrames.use_encoding`), it is used instead of encoding again, except in
-   training with ``depth_aug`` (the corrupted depth must be encoded); a batch whose ``depth_enc_spec`` is
+   training with ``depth_aug`` or ``occlude`` (the corrupted depth must be encoded); a batch whose ``depth_enc_spec`` is
    another encoding's raises ``ValueError``. Encoding before cropping means the
    normals at the crop border see their real neighbours (no Sobel border artefacts, and the hole-rim mask
    is right there too), and with ``n_crops > 1`` each frame is encoded once rather than once per crop.
@@ -70,6 +73,7 @@ Randomness comes from torch's global RNG (Kornia samples the crop windows and ji
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import kornia.augmentation as KA
@@ -147,6 +151,9 @@ COLOR_AUG_KEYS = ("p", "gain", "gamma", "saturation", "noise_std", "noise_p", "b
 #: keys of ``depth_aug``: holes (``hole_p``, boxes of ``hole_scale`` of the frame set invalid), near occluders
 #: (``occluder_p``, boxes at ``occluder_depth`` metres) and per-pixel dropout (``dropout``)
 DEPTH_AUG_KEYS = ("hole_p", "hole_scale", "occluder_p", "occluder_depth", "dropout")
+#: keys of ``occlude``: with probability ``p`` a box of ``scale`` of the frame's area and ``aspect`` (width / height)
+#: shows something at ``depth`` metres in front of the scene, in the colour and the depth at once
+OCCLUDE_KEYS = ("p", "scale", "aspect", "depth")
 
 
 def _aug_settings(cfg, keys: tuple[str, ...], what: str) -> dict | None:
@@ -176,6 +183,25 @@ def build_depth_aug(cfg) -> dict | None:
         lo_hi = out[k]
         if len(lo_hi) != 2 or not 0 < lo_hi[0] <= lo_hi[1]:
             raise ValueError(f"depth_augment.{k} must be [low, high] with 0 < low <= high, got {list(lo_hi)}")
+    return out
+
+
+def build_occlusion(cfg) -> dict | None:
+    """The checked ``occlude`` settings (see :meth:`BatchPreprocessor.occlude_frames`), or None (off)."""
+    cfg = _aug_settings(cfg, OCCLUDE_KEYS, "occlude")
+    if cfg is None:
+        return None
+    out = {"p": float(cfg.get("p", 0.5)),
+           **{k: tuple(float(v) for v in cfg.get(k, default))
+              for k, default in (("scale", (0.04, 0.25)), ("aspect", (0.25, 0.8)), ("depth", (1.0, 2.6)))}}
+    if not 0 <= out["p"] <= 1:
+        raise ValueError(f"occlude.p must be a probability in [0, 1], got {out['p']}")
+    for k in ("scale", "aspect", "depth"):
+        lo_hi = out[k]
+        if len(lo_hi) != 2 or not 0 < lo_hi[0] <= lo_hi[1]:
+            raise ValueError(f"occlude.{k} must be [low, high] with 0 < low <= high, got {list(lo_hi)}")
+    if out["scale"][1] > 1:
+        raise ValueError(f"occlude.scale is a fraction of the frame's area (at most 1), got {list(out['scale'])}")
     return out
 
 
@@ -246,6 +272,9 @@ class BatchPreprocessor(nn.Module):
             docstring; keys :data:`COLOR_AUG_KEYS`), or ``None`` (off).
         depth_aug: sensor faults of the metric depth in training, before it is encoded (holes, near
             occluders, pixel dropout; keys :data:`DEPTH_AUG_KEYS`), or ``None`` (off).
+        occlude: something passing in front of the camera in training (a person in a dynamic sequence), in
+            the colour and the depth of the same pixels (keys :data:`OCCLUDE_KEYS`;
+            :meth:`occlude_frames`), or ``None`` (off).
         crop_pose: a crop is the view of a camera turned towards its centre: output ``crop_rotation`` and turn
             the training pose labels with it (step 5 of the module docstring); ``False``: every crop of a frame
             has the frame's pose.
@@ -266,11 +295,13 @@ class BatchPreprocessor(nn.Module):
         color_aug=None,
         depth_aug=None,
         crop_pose: bool = False,
+        occlude=None,
     ):
         super().__init__()
         self.crop_pose = bool(crop_pose)
         self.color_aug = build_color_aug(color_aug)
         self.depth_aug = build_depth_aug(depth_aug)
+        self.occlude = build_occlusion(occlude)
         self.crop_size = _pair(crop_size, "crop_size")
         self.encoding = None if encoding is None else check_method(encoding)
         if not max_depth > 0:
@@ -319,6 +350,26 @@ class BatchPreprocessor(nn.Module):
         if a["dropout"] > 0:
             out[:, 0][torch.rand(B, H, W, device=dev) < a["dropout"]] = 0.0
         return out
+
+    def occlude_frames(self, color: torch.Tensor, depth: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Training-time occluders (``occlude``), per sample: with probability ``p`` an axis-aligned box
+        (``scale`` of the frame's area, ``aspect`` = width / height: upright, as a person walking past) shows a
+        surface at one depth in ``depth`` metres, in the depth and in the colour of the same pixels. Its
+        colour is a random hue shaded by a coarse random texture (a 4x6 grid of brightness factors in
+        [0.6, 1], bilinearly upsampled), so neither stream can tell it by one colour. Frames: ``color``
+        float ``(B, 3, H, W)`` in [0, 1], ``depth`` metres ``(B, 1, H, W)`` or None; returns new tensors."""
+        a = self.occlude
+        B, _, H, W = color.shape
+        dev = color.device
+        box = _boxes(B, H, W, a["scale"], dev, aspect=a["aspect"]) & (torch.rand(B, device=dev) < a["p"])[:, None, None]
+        shade = 0.6 + 0.4 * torch.rand(B, 1, 4, 6, device=dev)
+        shade = torch.nn.functional.interpolate(shade, size=(H, W), mode="bilinear", align_corners=False)
+        fill = torch.rand(B, 3, 1, 1, device=dev) * shade
+        color = torch.where(box[:, None], fill.to(color.dtype), color)
+        if depth is not None:
+            near = torch.empty(B, 1, 1, 1, device=dev).uniform_(*a["depth"]).to(depth.dtype)
+            depth = torch.where(box[:, None], near, depth)
+        return color, depth
 
     @property
     def depth_channels(self) -> int:
@@ -392,8 +443,8 @@ class BatchPreprocessor(nn.Module):
         if not isinstance(enc, torch.Tensor) or enc.dtype != torch.uint16 or tuple(enc.shape) != (B, C, H, W):
             raise ValueError(f"expected a precomputed depth_enc uint16 ({B}, {C}, {H}, {W}) (the frames' size; "
                              f"not combinable with resize_short_side), got {_desc(enc)}")
-        if train and self.depth_aug is not None:
-            return None  # the depth is corrupted before encoding: encode it here
+        if train and (self.depth_aug is not None or self.occlude is not None):
+            return None  # the depth is corrupted or occluded before encoding: encode it here
         return enc.to(torch.float32) * (1.0 / ENC_LEVELS)
 
     # ----------------------------------------------------------------- forward
@@ -423,6 +474,8 @@ class BatchPreprocessor(nn.Module):
         if ch > H or cw > W:
             raise ValueError(f"crop_size {self.crop_size} does not fit in the {H}x{W} frame")
 
+        if train and self.occlude is not None:
+            color, depth = self.occlude_frames(color, depth)
         if train and depth is not None and self.depth_aug is not None:
             depth = self.corrupt_depth(depth)
 
@@ -478,10 +531,12 @@ class BatchPreprocessor(nn.Module):
         return rotation_between(ref_ray.squeeze(-1), rays.squeeze(-1))
 
 
-def _boxes(n: int, H: int, W: int, scale: tuple[float, float], device) -> torch.Tensor:
-    """``(n, H, W)`` bool masks of one random axis-aligned box each, covering ``scale`` of the frame's area."""
+def _boxes(n: int, H: int, W: int, scale: tuple[float, float], device,
+           aspect: tuple[float, float] = (math.exp(-1.0), math.exp(1.0))) -> torch.Tensor:
+    """``(n, H, W)`` bool masks of one random axis-aligned box each, covering ``scale`` of the frame's area, its
+    width / height log-uniform in ``aspect``."""
     area = torch.empty(n, device=device).uniform_(*scale) * H * W
-    aspect = torch.exp(torch.empty(n, device=device).uniform_(-1.0, 1.0))
+    aspect = torch.exp(torch.empty(n, device=device).uniform_(math.log(aspect[0]), math.log(aspect[1])))
     h = (area / aspect).sqrt().clamp(1, H)
     w = (area * aspect).sqrt().clamp(1, W)
     y0 = torch.rand(n, device=device) * (H - h)

@@ -180,7 +180,7 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     pretrained = {k: model_cfg[k] for k in _PRETRAINED_KEYS if model_cfg.get(k)}
     model_cfg.update({k: None for k in pretrained})
     init = {"model": model_cfg, "encoding": meta["encoding"], "short_side": meta.get("short_side", hp.get("short_side")),
-            "augment": None, "depth_augment": None}  # evaluation and prediction never augment
+            "augment": None, "depth_augment": None, "occlude": None}  # evaluation and prediction never augment
     if not hp.get("loss"):  # written before the loss was recorded
         init["loss"] = to_container(cfg.loss) if cfg is not None else {"_target_": "reloc.models.losses.EuclideanLoss"}
     if "crop" not in hp:

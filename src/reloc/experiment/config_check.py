@@ -11,7 +11,7 @@ them, each as ``<full key>=<value>: expected <what>``.
 **Keys added with ``+``** (``+lr=0.1``): Hydra adds them without complaint, and nothing would read them.
 :func:`check_added_keys` refuses a ``+key=value`` override whose key is none the configs define
 (:func:`known_keys`: the keys of ``conf/``'s primary configs and of every option of every group),
-except under the free-form mappings (``data.reader_kwargs``, ``augment``, ``depth_augment``,
+except under the free-form mappings (``data.reader_kwargs``, ``augment``, ``depth_augment``, ``occlude``,
 ``objective.metrics``, ``hydra``, ``logger``, ``callbacks``, ``stage``, ``table``, ``runs``): there a new key is what the user
 means to give. ``++key=value`` (Hydra's "add or override") is checked alike.
 
@@ -245,7 +245,7 @@ def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
 # ----------------------------------------------------------------------------------------- added keys
 
 #: mappings whose keys are the user's to choose (a new key there is not a typo)
-FREE_FORM = ("data.reader_kwargs", "augment", "depth_augment", "objective.metrics", "hydra", "logger", "callbacks",
+FREE_FORM = ("data.reader_kwargs", "augment", "depth_augment", "occlude", "objective.metrics", "hydra", "logger", "callbacks",
              "stage", "table", "runs")
 
 

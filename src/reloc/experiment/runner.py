@@ -171,6 +171,7 @@ class Runner:
             short_side=cfg.data.get("short_side"),
             augment=cfg.get("augment"),
             depth_augment=self.depth_augment(name),
+            occlude=self.staged("occlude", name),
             crop_pose=cfg.crop_pose,
             **extra,
         )
@@ -178,7 +179,12 @@ class Runner:
     def depth_augment(self, name: str) -> dict | None:
         """``depth_augment`` for stage ``name``: its settings without ``stages``, or None where it is off or
         ``depth_augment.stages`` does not name this stage."""
-        da = self.cfg.get("depth_augment")
+        return self.staged("depth_augment", name)
+
+    def staged(self, key: str, name: str) -> dict | None:
+        """The augmentation settings ``cfg[key]`` for stage ``name`` without their ``stages`` list, or None where
+        they are off or ``<key>.stages`` does not name this stage (no ``stages``: every stage)."""
+        da = self.cfg.get(key)
         if not da:
             return None
         da = OmegaConf.to_container(da, resolve=True)

@@ -84,6 +84,8 @@ class PoseStage(L.LightningModule):
             :func:`reloc.data.transforms.build_color_aug`), or ``None``.
         depth_augment: depth-only sensor faults in training (``depth_augment``;
             :meth:`reloc.data.transforms.BatchPreprocessor.corrupt_depth`), or ``None``.
+        occlude: something passing in front of the camera in training, in colour and depth at once (``occlude``;
+            :meth:`reloc.data.transforms.BatchPreprocessor.occlude_frames`), or ``None``.
         crop_pose: a random crop's pose label is the centre camera turned towards the crop's centre (``crop_pose``
             of ``conf/train.yaml``; :class:`reloc.data.transforms.BatchPreprocessor`), and sampled crops' predictions
             are turned back before they are averaged.
@@ -115,6 +117,7 @@ class PoseStage(L.LightningModule):
         augment: Any = None,
         depth_augment: Any = None,
         crop_pose: bool = False,
+        occlude: Any = None,
         stage: str | None = None,
     ):
         """``stage``: the stage name a checkpoint's hyper-parameters record (``load_from_checkpoint`` passes it
@@ -124,10 +127,11 @@ class PoseStage(L.LightningModule):
             raise ValueError(f"hyper-parameters of stage {stage!r} given to the {self.stage_name!r} stage module")
         model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
         augment, crop, depth_augment = to_container(augment), to_container(crop), to_container(depth_augment)
+        occlude = to_container(occlude)
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
                                    "lr_scale": lr_scale, "stage": self.stage_name,
                                    "short_side": None if short_side is None else int(short_side),
-                                   "augment": augment, "depth_augment": depth_augment,
+                                   "augment": augment, "depth_augment": depth_augment, "occlude": occlude,
                                    "crop_pose": bool(crop_pose)})
         self.inputs = model_inputs(model, encoding)
         spec = build_encoding(encoding, self.inputs["encoding"])
@@ -139,6 +143,7 @@ class PoseStage(L.LightningModule):
             color_aug=augment,
             depth_aug=depth_augment,
             crop_pose=crop_pose,
+            occlude=occlude,
         )
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
