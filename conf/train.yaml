@@ -50,11 +50,14 @@ depth_augment:
   occluder_depth: [0.6, 2.0]
   dropout: 0.02
 # Something passing in front of the camera in training (a person walking through the view: the dynamic condition),
-# in the colour and the depth of the same pixels, in the stages listed (single: the PoseNet baselines, which see the
-# same frames; null: off): with probability p, an upright box of `scale` of the frame's area, width/height in
-# `aspect`, a random textured colour, one depth in `depth` metres
+# in the colour and the depth of the same pixels, in the stages listed (separate | finetune_fc | finetune_all |
+# single, the PoseNet baselines): with probability p, an upright box of `scale` of the frame's area, width/height in
+# `aspect`, a random textured colour, one depth in `depth` metres. Off by default (no stage): in the fusion stages
+# (occlude.stages=[finetune_fc,finetune_all]) it cut dynamic orientation by 5 degrees over three seeds, but every
+# other condition lost a little and the overall median 0.7 degrees; in every stage (one seed) it cost the colour
+# stream 3 degrees and the final network 1.5 (docs/results.md)
 occlude:
-  stages: [separate, finetune_fc, finetune_all, single]
+  stages: []
   p: 0.5
   scale: [0.05, 0.3]
   aspect: [0.25, 0.8]

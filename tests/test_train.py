@@ -254,9 +254,14 @@ def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
 
 
 def test_occluders_in_every_stage_and_the_baseline_but_not_in_the_paper(scene, tmp_path):
-    """occlude (colour and depth at once) reaches every stage's preprocessor, the PoseNet baseline's included, with
-    the settings of the config; occlude.stages narrows it; experiment=paper (the paper's crops only) has none."""
-    runner = Runner(cfg_for(scene, tmp_path))
+    """occlude (colour and depth at once) is off by default (no stage); listed stages, the PoseNet baseline's
+    included, get the settings of the config in their preprocessors; experiment=paper (the paper's crops only)
+    has none."""
+    default = Runner(cfg_for(scene, tmp_path))
+    for stage in ("separate", "finetune_fc", "finetune_all", "single"):
+        assert default.staged("occlude", stage) is None
+    assert default.build_module("finetune_fc").preprocess.occlude is None
+    runner = Runner(cfg_for(scene, tmp_path, "occlude.stages=[separate,finetune_fc,finetune_all,single]"))
     want = {k: v for k, v in OmegaConf.to_container(runner.cfg.occlude).items() if k != "stages"}
     for stage in ("separate", "finetune_fc", "finetune_all", "single"):
         assert runner.staged("occlude", stage) == want
