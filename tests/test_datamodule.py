@@ -263,13 +263,16 @@ def test_cached_encoding_gives_the_network_inputs_of_encoding_on_the_fly(scene, 
     assert "depth_enc" not in cache[0]
 
 
-def test_depth_faults_encode_the_corrupted_depth_not_the_cache(scene, tmp_path):
-    """With depth_aug in training the preprocessor encodes the corrupted depth itself (the cached encoding is of
-    the intact frame); in evaluation it uses the cache."""
+@pytest.mark.parametrize("aug", [{"depth_aug": {"hole_p": 1.0, "hole_scale": [0.3, 0.4]}},
+                                 {"occlude": {"p": 1.0, "scale": [0.3, 0.4], "depth": [0.5, 0.5]}}],
+                         ids=["depth_aug", "occlude"])
+def test_depth_faults_encode_the_corrupted_depth_not_the_cache(scene, tmp_path, aug):
+    """With depth_aug or occlude in training the preprocessor encodes the corrupted depth itself (the cached
+    encoding is of the intact frame); in evaluation it uses the cache."""
     from reloc.data.transforms import BatchPreprocessor
 
     cache = CachedFrames(SevenScenes(scene, "all"), tmp_path / "cache", short_side=36)
-    pre = BatchPreprocessor(crop_size=(28, 36), encoding="mnd", depth_aug={"hole_p": 1.0, "hole_scale": [0.3, 0.4]})
+    pre = BatchPreprocessor(crop_size=(28, 36), encoding="mnd", **aug)
     raw = default_collate([cache[i] for i in range(4)])
     cache.use_encoding(pre.encoding_spec)
     pre_encoded = default_collate([cache[i] for i in range(4)])
@@ -278,7 +281,11 @@ def test_depth_faults_encode_the_corrupted_depth_not_the_cache(scene, tmp_path):
     torch.manual_seed(1)
     got = pre(pre_encoded, train=True)
     assert torch.equal(got["depth_enc"], want["depth_enc"])  # encoded here, from the same corrupted depth
-    assert (want["depth"] == 0).float().mean() > (pre(raw, train=False)["depth"] == 0).float().mean()
+    if "depth_aug" in aug:  # holes
+        assert (want["depth"] == 0).float().mean() > (pre(raw, train=False)["depth"] == 0).float().mean()
+    else:  # an occluder at 0.5 m, nearer than anything in the scene
+        assert (want["depth"] == 0.5).float().mean() > 0.1 and not (pre(raw, train=False)["depth"] == 0.5).any()
+        assert torch.equal(got["color"], want["color"])
     assert (pre(pre_encoded, train=False)["depth_enc"] - pre(raw, train=False)["depth_enc"]).abs().max() <= 1e-5
 
 

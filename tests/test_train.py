@@ -253,7 +253,7 @@ def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
     assert off.depth_augment("finetune_fc") is None
 
 
-def test_occluders_in_every_stage_and_the_baseline_but_not_in_the_paper(scene, tmp_path):
+def test_occluders_off_by_default_and_only_in_the_stages_listed(scene, tmp_path):
     """occlude (colour and depth at once) is off by default (no stage); listed stages, the PoseNet baseline's
     included, get the settings of the config in their preprocessors; experiment=paper (the paper's crops only)
     has none."""

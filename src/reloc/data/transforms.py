@@ -193,7 +193,7 @@ def build_occlusion(cfg) -> dict | None:
         return None
     out = {"p": float(cfg.get("p", 0.5)),
            **{k: tuple(float(v) for v in cfg.get(k, default))
-              for k, default in (("scale", (0.04, 0.25)), ("aspect", (0.25, 0.8)), ("depth", (1.0, 2.6)))}}
+              for k, default in (("scale", (0.05, 0.3)), ("aspect", (0.25, 0.8)), ("depth", (1.0, 2.6)))}}
     if not 0 <= out["p"] <= 1:
         raise ValueError(f"occlude.p must be a probability in [0, 1], got {out['p']}")
     for k in ("scale", "aspect", "depth"):
