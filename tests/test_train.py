@@ -243,14 +243,14 @@ def test_smoke_renders_a_small_benchmark(tmp_path):
 
 def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
     runner = Runner(cfg_for(scene, tmp_path))
-    assert runner.depth_augment("separate") is None  # stage one trains the depth stream on measured depth
+    assert runner.staged("depth_augment", "separate") is None  # stage one trains the depth stream on measured depth
     for stage in ("finetune_fc", "finetune_all"):
-        da = runner.depth_augment(stage)
+        da = runner.staged("depth_augment", stage)
         assert da is not None and "stages" not in da and da["hole_p"] > 0
         assert runner.build_module(stage).preprocess.depth_aug is not None
     assert runner.build_module("separate").preprocess.depth_aug is None
     off = Runner(cfg_for(scene, tmp_path, "depth_augment=null"))
-    assert off.depth_augment("finetune_fc") is None
+    assert off.staged("depth_augment", "finetune_fc") is None
 
 
 def test_occluders_off_by_default_and_only_in_the_stages_listed(scene, tmp_path):

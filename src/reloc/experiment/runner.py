@@ -170,16 +170,11 @@ class Runner:
             fail_on_nonfinite=cfg.fail_on_nonfinite,
             short_side=cfg.data.get("short_side"),
             augment=cfg.get("augment"),
-            depth_augment=self.depth_augment(name),
+            depth_augment=self.staged("depth_augment", name),
             occlude=self.staged("occlude", name),
             crop_pose=cfg.crop_pose,
             **extra,
         )
-
-    def depth_augment(self, name: str) -> dict | None:
-        """``depth_augment`` for stage ``name``: its settings without ``stages``, or None where it is off or
-        ``depth_augment.stages`` does not name this stage."""
-        return self.staged("depth_augment", name)
 
     def staged(self, key: str, name: str) -> dict | None:
         """The augmentation settings ``cfg[key]`` for stage ``name`` without their ``stages`` list, or None where
