@@ -22,6 +22,10 @@ crop: [96, 128]      # crop (h, w) taken on the device from the cached images: 8
 # Position outputs standardised by the training set's per-axis mean/std (undone inside the network, so every
 # output is in metres) and quaternion biases started at the mean training orientation (reloc.models.regressors)
 standardize_targets: true
+# Quaternion outputs standardised the same way: raw quaternion = mean + spread * FC(x), the spread the per-component
+# standard deviation of the training quaternions (reloc.models.regressors). Measured (docs/results.md, 2026-12-18):
+# better single-stream networks (PoseNet RGB, each stream), no gain for the fused network, so off by default
+standardize_orientation: false
 # A random crop off the frame's centre shows what the camera would see turned towards the crop's centre (a shift of
 # dx pixels: about atan(dx/fx), up to 4 degrees at the default crop): true trains on that turned camera's pose, and
 # sampled crops' predictions (bayesian.samples) are turned back before they are averaged; false: every crop of a

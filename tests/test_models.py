@@ -428,6 +428,7 @@ def test_warm_started_fusion_reproduces_the_stream_regressors(fusion):
                 m.wpqr.weight.normal_(std=0.5)
                 m.xyz_mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
                 m.xyz_scale.copy_(torch.tensor([0.3, 0.2, 0.1]))
+                m.wpqr_scale.copy_(torch.tensor([0.1, 0.4, 0.25, 0.5]))  # standardize_orientation
         color, depth = _x(3), _x(1)
         aux = 0 if fusion == "regression1" else 1
         stream = (lambda out: out["pose"]) if fusion == "final" else (lambda out: out["aux"][aux])
@@ -470,6 +471,41 @@ def test_pose_prior_standardises_positions_inside_the_network():
     fresh = PoseNet(SMALL, in_channels=3)
     fresh.load_state_dict(old, strict=True)
     assert torch.equal(fresh.head.pose.xyz_mean, torch.zeros(3)) and torch.equal(fresh.head.pose.xyz_scale, torch.ones(3))
+
+
+def test_orientation_prior_standardises_the_quaternion_outputs():
+    """standardize_orientation: raw quaternion = bias + spread * (W x), the spread the per-component std of the
+    training quaternions after each is sign-aligned with their mean (q and -q are one rotation)."""
+    from reloc.models import PoseRegressor, set_pose_prior
+
+    poses = torch.tensor([[0, 0, 0, 1.0, 0, 0, 0], [0, 0, 0, 0.8, 0.6, 0, 0], [0, 0, 0, -0.8, 0, -0.6, 0]])
+    m = PoseNet(SMALL, in_channels=3)
+    # aligned: w (1, .8, .8), x (0, .6, 0), y (0, 0, .6), z (0, 0, 0): population std, z at the 0.05 floor
+    expected = [0.08**0.5 / 3, 0.08**0.5, 0.08**0.5, 0.05]
+    assert set_pose_prior(m, poses, orientation=True)["quaternion_scale"] == pytest.approx(expected, rel=1e-6)
+    for reg in (m.head.pose, m.aux1.pose, m.aux2.pose):
+        torch.testing.assert_close(reg.wpqr_scale, torch.tensor(expected))
+    assert set_pose_prior(m, poses)["quaternion_scale"] == [1.0] * 4  # off: the plain linear layer
+    assert torch.equal(m.head.pose.wpqr_scale, torch.ones(4))
+
+    r = PoseRegressor(2)
+    with torch.no_grad():
+        r.wpqr.weight.copy_(torch.tensor([[1.0, 0], [0, 1], [1, 1], [0, 0]]))
+        r.wpqr.bias.copy_(torch.tensor([0.9, 0.1, -0.2, 0.0]))
+        r.wpqr_scale.copy_(torch.tensor([0.5, 0.25, 0.1, 2.0]))
+        out = r(torch.tensor([[2.0, 3.0]]))
+    # hand-computed: bias + scale * (W x) = (0.9 + 0.5*2, 0.1 + 0.25*3, -0.2 + 0.1*5, 0 + 2*0)
+    torch.testing.assert_close(out[0, 3:], torch.tensor([1.9, 0.85, 0.3, 0.0]))
+    # a state dict from before the orientation scale loads as the plain layer (ones)
+    old = {k: v for k, v in r.state_dict().items() if k != "wpqr_scale"}
+    fresh = PoseRegressor(2)
+    fresh.wpqr_scale.fill_(3.0)
+    fresh.load_state_dict(old, strict=True)
+    assert torch.equal(fresh.wpqr_scale, torch.ones(4))
+    # off (ones), the head is the plain linear layer to the last bit, so earlier runs train to the same digits
+    wide = PoseRegressor(2048)
+    x = torch.randn(8, 2048, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(wide(x)[:, 3:], wide.wpqr(x))
 
 
 def test_warmup_cosine_schedule():

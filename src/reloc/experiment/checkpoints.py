@@ -81,7 +81,7 @@ def check_compatible(ckpt: dict, path, model_cfg: dict, inputs: dict, allow_fusi
 
 
 #: the fusion head's pose prior (reloc.models.regressors.set_pose_prior), kept from a stage-one checkpoint
-_FUSION_PRIOR = ("fusion.pose.xyz_mean", "fusion.pose.xyz_scale", "fusion.pose.wpqr.bias")
+_FUSION_PRIOR = ("fusion.pose.xyz_mean", "fusion.pose.xyz_scale", "fusion.pose.wpqr.bias", "fusion.pose.wpqr_scale")
 
 
 def load_weights(module, path: str | Path, from_stages: tuple[str, ...]) -> dict:

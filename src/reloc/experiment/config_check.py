@@ -136,6 +136,7 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("seed", integer(0)),
     ("crop", crop_size),
     ("standardize_targets", boolean),
+    ("standardize_orientation", boolean),
     ("crop_pose", boolean),
     ("fail_on_nonfinite", boolean),
     ("evaluate_at_end", boolean),

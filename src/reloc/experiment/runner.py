@@ -413,7 +413,7 @@ class Runner:
                 module.init_fusion(str(cfg.model.get("fusion_init", "random")))
         elif cfg.get("standardize_targets", False):
             poses = np.stack([np.asarray(f.pose, dtype=np.float64) for f in self.dm.dataset("train").frames])
-            module.set_pose_prior(torch.from_numpy(poses))
+            module.set_pose_prior(torch.from_numpy(poses), orientation=bool(cfg.get("standardize_orientation", False)))
         stage_dir.mkdir(parents=True, exist_ok=True)
         module.run_config = OmegaConf.to_container(cfg, resolve=True)  # recorded in every checkpoint (resume check)
         resume, resumed = self.resume_point(name, stage_dir, module)

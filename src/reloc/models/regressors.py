@@ -32,6 +32,13 @@ every output of the network is in metres while the layer works at unit scale; th
 starts at the training set's mean orientation. Without it (``mean = 0``, ``scale = 1``) a layer
 trained with Adam at 1e-4 moves its outputs by about 1e-4 a step and needs thousands of steps to
 reach a scene's coordinates or its cameras' typical rotation.
+
+With ``orientation=True`` (the training option ``standardize_orientation``, off by default) the quaternion is
+standardised the same way: ``wpqr = bias + wpqr_scale · (W x)``, ``wpqr_scale`` the per-component
+standard deviation of the sign-aligned training quaternions (a buffer; ones: the plain linear layer).
+Adam moves a weight by about the learning rate a step whatever the gradient's size, so this sets how
+far one step turns the prediction: by a training-set spread's fraction rather than by a fixed
+fraction of a unit quaternion (docs/results.md).
 """
 
 from __future__ import annotations
@@ -66,11 +73,14 @@ class PoseRegressor(nn.Module):
         # position = xyz_mean + xyz_scale * xyz(x) (the identity until set_pose_prior)
         self.register_buffer("xyz_mean", torch.zeros(3))
         self.register_buffer("xyz_scale", torch.ones(3))
+        # raw quaternion = wpqr.bias + wpqr_scale * (wpqr.weight @ x) (ones until set_pose_prior(orientation=True))
+        self.register_buffer("wpqr_scale", torch.ones(4))
         self.reset_parameters()
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
-        for name, default in (("xyz_mean", 0.0), ("xyz_scale", 1.0)):  # checkpoints from before the pose prior
-            state_dict.setdefault(prefix + name, torch.full((3,), default))
+        # checkpoints from before the pose prior, or before its orientation scale
+        for name, default, n in (("xyz_mean", 0.0, 3), ("xyz_scale", 1.0, 3), ("wpqr_scale", 1.0, 4)):
+            state_dict.setdefault(prefix + name, torch.full((n,), default))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     def reset_parameters(self) -> None:
@@ -81,16 +91,23 @@ class PoseRegressor(nn.Module):
             self.wpqr.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.cat([self.xyz(x) * self.xyz_scale + self.xyz_mean, self.wpqr(x)], dim=-1)
+        if bool((self.wpqr_scale == 1).all()):  # the plain layer, to the last bit (standardize_orientation off)
+            wpqr = self.wpqr(x)
+        else:
+            wpqr = nn.functional.linear(x, self.wpqr.weight) * self.wpqr_scale + self.wpqr.bias
+        return torch.cat([self.xyz(x) * self.xyz_scale + self.xyz_mean, wpqr], dim=-1)
 
 
 @torch.no_grad()
-def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05) -> dict[str, list[float]]:
+def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05, orientation: bool = False,
+                   min_orientation_scale: float = 0.05) -> dict[str, list[float]]:
     """Set every :class:`PoseRegressor` of ``model`` to the statistics of training ``poses`` ``(N, 7)``.
 
     Position: ``xyz_mean`` = the mean training position, ``xyz_scale`` = its per-axis standard deviation
     (at least ``min_scale`` metres, so an axis the camera hardly moves along keeps a usable scale).
-    Orientation: the quaternion bias = the sign-aligned mean training quaternion. Returns the values set.
+    Orientation: the quaternion bias = the sign-aligned mean training quaternion; with ``orientation``,
+    ``wpqr_scale`` = the per-component standard deviation of the training quaternions, each sign-aligned
+    with that mean (at least ``min_orientation_scale``; otherwise ones). Returns the values set.
     """
     from reloc.common.geometry import mean_pose
 
@@ -100,12 +117,17 @@ def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05) -> 
     mean, _, _ = mean_pose(poses)  # arithmetic mean position, sign-aligned mean quaternion
     xyz_mean = mean[:3]
     xyz_scale = poses[:, :3].std(0, unbiased=False).clamp_min(min_scale)
+    q = nn.functional.normalize(poses[:, 3:], dim=1)
+    q = torch.where((q @ mean[3:] < 0)[:, None], -q, q)  # q and -q are one rotation: the one nearer the mean
+    wpqr_scale = q.std(0, unbiased=False).clamp_min(min_orientation_scale) if orientation else torch.ones(4)
     regressors = [m for m in model.modules() if isinstance(m, PoseRegressor)]
     for r in regressors:
         r.xyz_mean.copy_(xyz_mean)
         r.xyz_scale.copy_(xyz_scale)
         r.wpqr.bias.copy_(mean[3:])
-    return {"xyz_mean": xyz_mean.tolist(), "xyz_scale": xyz_scale.tolist(), "quaternion": mean[3:].tolist()}
+        r.wpqr_scale.copy_(wpqr_scale)
+    return {"xyz_mean": xyz_mean.tolist(), "xyz_scale": xyz_scale.tolist(), "quaternion": mean[3:].tolist(),
+            "quaternion_scale": wpqr_scale.tolist()}
 
 
 class AuxPool(nn.Module):

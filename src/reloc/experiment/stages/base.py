@@ -175,15 +175,16 @@ class PoseStage(L.LightningModule):
             self.preprocess.mean.copy_(torch.tensor(norm["mean"]))
             self.preprocess.std.copy_(torch.tensor(norm["std"]))
 
-    def set_pose_prior(self, poses) -> dict:
-        """Standardise the position outputs and start the quaternion biases at the training poses'
-        statistics (:func:`reloc.models.regressors.set_pose_prior`); stored with the weights."""
+    def set_pose_prior(self, poses, orientation: bool = False) -> dict:
+        """Standardise the position outputs (and with ``orientation`` the quaternion outputs) and start the
+        quaternion biases at the training poses' statistics (:func:`reloc.models.regressors.set_pose_prior`);
+        stored with the weights."""
         from reloc.models import set_pose_prior
 
-        prior = set_pose_prior(self.model, poses)
-        log.info("stage %s: pose prior from %d training poses: position mean %s m, scale %s m, mean quaternion %s",
-                 self.stage_name, len(poses), *(["%s" % [round(v, 3) for v in prior[k]]
-                                                 for k in ("xyz_mean", "xyz_scale", "quaternion")]))
+        prior = set_pose_prior(self.model, poses, orientation=orientation)
+        log.info("stage %s: pose prior from %d training poses: position mean %s m, scale %s m, mean quaternion %s, "
+                 "quaternion scale %s", self.stage_name, len(poses), *(["%s" % [round(v, 3) for v in prior[k]]
+                 for k in ("xyz_mean", "xyz_scale", "quaternion", "quaternion_scale")]))
         return prior
 
     def on_train_start(self) -> None:
