@@ -108,6 +108,29 @@ def test_stage_three_keeps_stage_two_weights_when_it_ends_worse_on_validation(sc
             assert m3["val"] == m3["kept_start"]["trained_val"] and "ended worse" not in out
 
 
+def test_standardize_orientation_scales_every_quaternion_output_and_stage_two_keeps_it(scene, tmp_path):
+    import numpy as np
+    from reloc.models import PoseRegressor, set_pose_prior
+
+    cfg = cfg_for(scene, tmp_path, "+stage=finetune_fc", "standardize_orientation=true")
+    train(cfg)
+    poses = np.stack([f.pose for f in Runner(cfg).dm.dataset("train").frames])
+    reference = PoseRegressor(1)
+    expected = torch.tensor(set_pose_prior(reference, torch.from_numpy(poses), orientation=True)["quaternion_scale"])
+    assert not torch.allclose(expected, torch.ones(4))
+    s1 = model_state(tmp_path / "smoke" / "separate" / "final.ckpt")
+    s2 = model_state(tmp_path / "smoke" / "finetune_fc" / "final.ckpt")
+    heads = [k for k in s1 if k.endswith("wpqr_scale") and not k.startswith("model.fusion.")]
+    assert len(heads) >= 2  # both streams' heads (and their auxiliary heads)
+    for k in heads:  # stage one: every regressor at the training quaternions' spread, buffers stay as set
+        torch.testing.assert_close(s1[k].float(), expected.float())
+    torch.testing.assert_close(s2["model.fusion.pose.wpqr_scale"].float(), expected.float())  # the fusion head too
+    # off (the default): the plain layer's ones everywhere
+    train(cfg_for(scene, tmp_path / "off", "+stage=separate"))
+    off = model_state(tmp_path / "off" / "smoke" / "separate" / "final.ckpt")
+    assert all(torch.equal(off[k], torch.ones(4)) for k in heads)
+
+
 def test_missing_previous_stage_is_trained_first(scene, tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="reloc.train"):
         train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
