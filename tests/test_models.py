@@ -428,7 +428,7 @@ def test_warm_started_fusion_reproduces_the_stream_regressors(fusion):
                 m.wpqr.weight.normal_(std=0.5)
                 m.xyz_mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
                 m.xyz_scale.copy_(torch.tensor([0.3, 0.2, 0.1]))
-                m.wpqr_scale.copy_(torch.tensor([0.1, 0.4, 0.25, 0.5]))  # standardize_orientation
+                m.set_orientation_scale(torch.tensor([0.1, 0.4, 0.25, 0.5]))  # standardize_orientation
         color, depth = _x(3), _x(1)
         aux = 0 if fusion == "regression1" else 1
         stream = (lambda out: out["pose"]) if fusion == "final" else (lambda out: out["aux"][aux])
@@ -492,10 +492,13 @@ def test_orientation_prior_standardises_the_quaternion_outputs():
     with torch.no_grad():
         r.wpqr.weight.copy_(torch.tensor([[1.0, 0], [0, 1], [1, 1], [0, 0]]))
         r.wpqr.bias.copy_(torch.tensor([0.9, 0.1, -0.2, 0.0]))
-        r.wpqr_scale.copy_(torch.tensor([0.5, 0.25, 0.1, 2.0]))
+        r.set_orientation_scale(torch.tensor([0.5, 0.25, 0.1, 2.0]))
         out = r(torch.tensor([[2.0, 3.0]]))
     # hand-computed: bias + scale * (W x) = (0.9 + 0.5*2, 0.1 + 0.25*3, -0.2 + 0.1*5, 0 + 2*0)
     torch.testing.assert_close(out[0, 3:], torch.tensor([1.9, 0.85, 0.3, 0.0]))
+    loaded = PoseRegressor(2)  # a scaled state dict loads as the scaled layer
+    loaded.load_state_dict(r.state_dict())
+    assert torch.equal(loaded(torch.tensor([[2.0, 3.0]])), out)
     # a state dict from before the orientation scale loads as the plain layer (ones)
     old = {k: v for k, v in r.state_dict().items() if k != "wpqr_scale"}
     fresh = PoseRegressor(2)

@@ -179,7 +179,7 @@ class DualStream(nn.Module):
             start += n
         pose.xyz_mean.copy_(regs[0].xyz_mean)
         pose.xyz_scale.copy_(regs[0].xyz_scale)
-        pose.wpqr_scale.copy_(regs[0].wpqr_scale)
+        pose.set_orientation_scale(regs[0].wpqr_scale)
 
     # -- freezing ------------------------------------------------------------------------------
 

@@ -75,6 +75,9 @@ class PoseRegressor(nn.Module):
         self.register_buffer("xyz_scale", torch.ones(3))
         # raw quaternion = wpqr.bias + wpqr_scale * (wpqr.weight @ x) (ones until set_pose_prior(orientation=True))
         self.register_buffer("wpqr_scale", torch.ones(4))
+        # whether wpqr_scale is not all ones: a Python flag (no data-dependent branch for torch.export), kept in
+        # step with the buffer by set_orientation_scale and by loading a state dict
+        self.orientation_scaled = False
         self.reset_parameters()
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
@@ -82,6 +85,13 @@ class PoseRegressor(nn.Module):
         for name, default, n in (("xyz_mean", 0.0, 3), ("xyz_scale", 1.0, 3), ("wpqr_scale", 1.0, 4)):
             state_dict.setdefault(prefix + name, torch.full((n,), default))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        self.orientation_scaled = not bool((self.wpqr_scale == 1).all())
+
+    @torch.no_grad()
+    def set_orientation_scale(self, scale: Tensor) -> None:
+        """Set ``wpqr_scale`` (4 values; ones: the plain linear layer)."""
+        self.wpqr_scale.copy_(scale)
+        self.orientation_scaled = not bool((self.wpqr_scale == 1).all())
 
     def reset_parameters(self) -> None:
         nn.init.normal_(self.xyz.weight, std=0.01)
@@ -91,10 +101,10 @@ class PoseRegressor(nn.Module):
             self.wpqr.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
     def forward(self, x: Tensor) -> Tensor:
-        if bool((self.wpqr_scale == 1).all()):  # the plain layer, to the last bit (standardize_orientation off)
-            wpqr = self.wpqr(x)
-        else:
+        if self.orientation_scaled:
             wpqr = nn.functional.linear(x, self.wpqr.weight) * self.wpqr_scale + self.wpqr.bias
+        else:  # the plain layer, to the last bit (standardize_orientation off)
+            wpqr = self.wpqr(x)
         return torch.cat([self.xyz(x) * self.xyz_scale + self.xyz_mean, wpqr], dim=-1)
 
 
@@ -125,7 +135,7 @@ def set_pose_prior(model: nn.Module, poses: Tensor, min_scale: float = 0.05, ori
         r.xyz_mean.copy_(xyz_mean)
         r.xyz_scale.copy_(xyz_scale)
         r.wpqr.bias.copy_(mean[3:])
-        r.wpqr_scale.copy_(wpqr_scale)
+        r.set_orientation_scale(wpqr_scale)
     return {"xyz_mean": xyz_mean.tolist(), "xyz_scale": xyz_scale.tolist(), "quaternion": mean[3:].tolist(),
             "quaternion_scale": wpqr_scale.tolist()}
 
