@@ -504,7 +504,7 @@ def test_orientation_prior_standardises_the_quaternion_outputs():
     fresh = PoseRegressor(2)
     fresh.wpqr_scale.fill_(3.0)
     fresh.load_state_dict(old, strict=True)
-    assert torch.equal(fresh.wpqr_scale, torch.ones(4))
+    assert torch.equal(fresh.wpqr_scale, torch.ones(4)) and not fresh.orientation_scaled and loaded.orientation_scaled
     # off (ones), the head is the plain linear layer to the last bit, so earlier runs train to the same digits
     wide = PoseRegressor(2048)
     x = torch.randn(8, 2048, generator=torch.Generator().manual_seed(0))
