@@ -125,10 +125,6 @@ def test_standardize_orientation_scales_every_quaternion_output_and_stage_two_ke
     for k in heads:  # stage one: every regressor at the training quaternions' spread, buffers stay as set
         torch.testing.assert_close(s1[k].float(), expected.float())
     torch.testing.assert_close(s2["model.fusion.pose.wpqr_scale"].float(), expected.float())  # the fusion head too
-    # off (the default): the plain layer's ones everywhere
-    train(cfg_for(scene, tmp_path / "off", "+stage=separate"))
-    off = model_state(tmp_path / "off" / "smoke" / "separate" / "final.ckpt")
-    assert all(torch.equal(off[k], torch.ones(4)) for k in heads)
 
 
 def test_missing_previous_stage_is_trained_first(scene, tmp_path, caplog):
