@@ -42,6 +42,7 @@ SCRIPTS = [
     pytest.param("data_pipeline.py", "## Data pipeline", id="data_pipeline", marks=needs_render),
     pytest.param("pose_coverage.py", "## Pose coverage", id="pose_coverage", marks=needs_render),
     pytest.param("step_profile.py", "## Training step split", id="step_profile", marks=needs_render),
+    pytest.param("main_job_phases.py", "## Main job phases", id="main_job_phases", marks=needs_render),
 ]
 
 
@@ -68,6 +69,16 @@ def test_quick_run_writes_its_section(tmp_path, script, heading):
             med, p90 = (float(v) for v in re.fullmatch(r"([\d.]+) / ([\d.]+)", c).groups())
             assert 0 < med <= p90
         assert re.fullmatch(r"[\d.]+ \((eager|torchscript|onnx)\)", cells[6])
+    if script == "main_job_phases.py":  # every stage's phases and the baseline's, adding up to the job's wall time
+        rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in part.splitlines() if ln.startswith("| ")][1:]
+        names = [r[0] for r in rows]
+        assert names[0] == "rendering the benchmark"  # the test's own empty cache
+        for stage in ("stage 1 (separate)", "stage 2 (finetune_fc)", "stage 3 (finetune_all)", "baseline posenet_rgb"):
+            assert f"{stage}: training" in names and f"{stage}: test evaluation" in names
+        assert "stage 2 (finetune_fc): frozen stream features" in names
+        assert names[-1] == "**the job (wall time)**"
+        seconds = [float(r[1].strip("*")) for r in rows]
+        assert all(s >= 0 for s in seconds) and sum(seconds[:-1]) == pytest.approx(seconds[-1], abs=0.05 * len(rows))
     if script == "step_profile.py":  # both pipelines, each step's parts adding up to the step
         rows = [ln for ln in part.splitlines() if ln.startswith("| rendered")]
         assert [r.split("|")[2].strip() for r in rows] == ["cached (encode once)", "every batch (baseline)"]

@@ -47,6 +47,7 @@ from torch.utils.data import DataLoader, Sampler
 from reloc.data.cache import CachedFrames
 from reloc.data.encodings import EncodingSpec
 from reloc.common.paths import cache_root
+from reloc.common.timing import PhaseClock
 
 log = logging.getLogger(__name__)
 
@@ -150,15 +151,20 @@ class RelocDataModule(L.LightningDataModule):
         self.seed = int(seed)
         #: ``(epoch, batches done in it)`` where the next training loader starts (a resumed run), else ``None``
         self.resume: tuple[int, int] | None = None
+        #: seconds of the data work (:class:`~reloc.common.timing.PhaseClock`): ``render_benchmark`` (or
+        #: ``find_benchmark`` when it was rendered before), ``frame_cache`` (reading a split, decoding and resizing
+        #: it into the cache or opening the cache) and ``depth_encoding``; ``reloc.train`` times its stages on it too
+        self.clock = PhaseClock()
 
     def use_encoding(self, spec: EncodingSpec | None) -> None:
         """Samples of every split carry the precomputed ``spec`` encoding of their frame (encoded once into the
         cache, :meth:`CachedFrames.use_encoding`); ``None``: none (the preprocessor encodes on the device).
         Without the cache (``cache: false``) there is nothing to store it in: the preprocessor encodes."""
         self.encoding = spec
-        for ds in self.datasets.values():
-            if isinstance(ds, CachedFrames):
-                ds.use_encoding(spec)
+        with self.clock.phase("depth_encoding"):
+            for ds in self.datasets.values():
+                if isinstance(ds, CachedFrames):
+                    ds.use_encoding(spec)
 
     # -- datasets ---------------------------------------------------------------------------
     @property
@@ -166,12 +172,14 @@ class RelocDataModule(L.LightningDataModule):
         """The dataset folder (for the rendered benchmark: generated on first use)."""
         if self._scene_root is None:
             if self.source == "rendered" and not self.root:
-                from reloc.data.synth import ensure_benchmark
+                from reloc.data.synth import benchmark_folder, ensure_benchmark
 
                 if self.synth is None:
                     raise ValueError("data.source=rendered needs a data.synth config (see conf/synth/default.yaml)")
                 out = Path(self.render_dir).expanduser() if self.render_dir else None
-                self._scene_root = Path(ensure_benchmark(self.synth, out))
+                cached = (benchmark_folder(self.synth, out) / "benchmark.json").is_file()
+                with self.clock.phase("find_benchmark" if cached else "render_benchmark"):
+                    self._scene_root = Path(ensure_benchmark(self.synth, out))
             else:
                 if not self.root:
                     raise ValueError(f"data.root is required for data.source={self.source!r} (the dataset folder)")
@@ -259,22 +267,29 @@ class RelocDataModule(L.LightningDataModule):
     def dataset(self, stage: str):
         """The (cached) dataset of ``stage`` in ``train``, ``val``, ``test``."""
         if stage not in self.datasets:
-            from reloc.data.readers import build_dataset
-
-            root, split = self.root_and_split(stage)
-            if stage in ("train", "val") and self.val_from_train:
-                ds = self._held_out(stage)
-                split = f"{split} ({'kept' if stage == 'train' else 'held-out'} blocks of data.val_blocks)"
-            else:
-                ds = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
-            if len(ds) == 0:
-                raise ValueError(f"{root}: split {split!r} of the {self.reader_kind} reader has no frames")
-            if self.cache:
-                ds = CachedFrames(ds, self.cache_dir, self.short_side, num_workers=self.num_workers)
-                ds.use_encoding(self.encoding)
-            log.info("%s: %d frames (%s split %r of %s)", stage, len(ds), self.reader_kind, split, root)
-            self.datasets[stage] = ds
+            with self.clock.phase("frame_cache"):
+                self.datasets[stage] = self._build_dataset(stage)
         return self.datasets[stage]
+
+    def _build_dataset(self, stage: str):
+        """The dataset of ``stage``: read, and (``cache``) decoded and resized into the frame cache or opened there,
+        with its precomputed encoding."""
+        from reloc.data.readers import build_dataset
+
+        root, split = self.root_and_split(stage)
+        if stage in ("train", "val") and self.val_from_train:
+            ds = self._held_out(stage)
+            split = f"{split} ({'kept' if stage == 'train' else 'held-out'} blocks of data.val_blocks)"
+        else:
+            ds = build_dataset(self.reader_kind, root, split, **self.reader_kwargs)
+        if len(ds) == 0:
+            raise ValueError(f"{root}: split {split!r} of the {self.reader_kind} reader has no frames")
+        if self.cache:
+            ds = CachedFrames(ds, self.cache_dir, self.short_side, num_workers=self.num_workers)
+            with self.clock.phase("depth_encoding"):
+                ds.use_encoding(self.encoding)
+        log.info("%s: %d frames (%s split %r of %s)", stage, len(ds), self.reader_kind, split, root)
+        return ds
 
     @property
     def has_depth(self) -> bool:

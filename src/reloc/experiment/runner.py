@@ -7,7 +7,8 @@ dual-stream model runs ``all`` and a PoseNet model ``single``.
 Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights at the end of the
 stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run;
 removed once ``final.ckpt`` is written), ``best.ckpt`` (by ``val/median_position_m``), ``metrics.csv``
-and ``metrics.json`` (test medians per condition), and
+and ``metrics.json`` (test medians per condition; ``phases``: the seconds of the stage's phases, which :func:`train`
+prints after its results, :func:`phase_table`), and
 ``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.scoring.scorer`, the same
 core as ``python -m reloc.evaluate``).
 A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
@@ -61,7 +62,9 @@ from reloc.experiment.layout import (
     stage_dir_of,
 )
 from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_INFO, STAGE_NAMES, STAGE_TABLE
-from reloc.experiment.stages.modules import STAGES, FinetuneFCStage
+from reloc.experiment.stages.modules import STAGES, FinetuneFCStage, FrozenStreamCache
+from reloc.experiment.progress import JobPlan
+from reloc.common.timing import PhaseClock
 
 log = logging.getLogger("reloc.train")
 
@@ -132,6 +135,15 @@ class Runner:
         check_writable(self.exp_dir, "set paths.output_root=... to a writable folder")
         self.dm = instantiate(cfg.data, _recursive_=False)
         self.results: dict[str, dict] = {}
+        #: the seconds of every phase (the data module's, when it keeps them, and the stages'): ``phases`` of each
+        #: stage's metrics.json
+        self.clock: PhaseClock = getattr(self.dm, "clock", None) or PhaseClock()
+        #: stage one's and two's streams' outputs of the validation and test frames, computed once
+        self.stream_cache = FrozenStreamCache()
+        #: the stages this job trains (:meth:`job_plan`; set by :meth:`run`), and this runner's key in it when it
+        #: is not the stage's name (``baseline``)
+        self.plan: JobPlan | None = None
+        self.plan_key: str | None = None
 
     # -- chaining ---------------------------------------------------------------------------
     def init_checkpoint(self, name: str, init_from: str | None) -> Path | None:
@@ -159,7 +171,7 @@ class Runner:
         extra = {"same_init": cfg.model.get("same_init", True)} if name == "separate" else {}
         if name == "finetune_all":
             extra["freeze_bn"] = bool(cfg.stages[name].get("freeze_bn", False))
-        return STAGES[name](
+        module = STAGES[name](
             model=cfg.model,
             encoding=cfg.encoding,
             loss=cfg.loss,
@@ -175,6 +187,13 @@ class Runner:
             crop_pose=cfg.crop_pose,
             **extra,
         )
+        # stage one's last validation and test pass give stage two, whose streams are those weights frozen, their
+        # streams' outputs; stage three trains the streams, so nothing is kept for it
+        if name in ("separate", "finetune_fc"):
+            module.stream_cache = self.stream_cache
+        else:
+            self.stream_cache.clear()
+        return module
 
     def staged(self, key: str, name: str) -> dict | None:
         """The augmentation settings ``cfg[key]`` for stage ``name`` without their ``stages`` list, or None where
@@ -192,7 +211,13 @@ class Runner:
         callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
         if not cfg.trainer.get("enable_progress_bar", True):
             callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
+        key = self.plan_key or name
+        plan = self.plan if self.plan is not None and key in self.plan else JobPlan.alone(key, scfg.max_steps)
+        for c in callbacks:  # reloc.experiment.progress: the stage's place in the job, its steps, the time left
+            if isinstance(c, ProgressBar) and callable(getattr(c, "attach", None)):
+                c.attach(plan, key)
         callbacks += [
+            self.TimedValidation(self.clock),  # the validation passes inside fit: the stage's "validation" phase
             # after each validation (every val_every steps), when that step's rows of metrics.csv are written: a run
             # killed after it resumes with its history complete (keep_history)
             ModelCheckpoint(dirpath=stage_dir, filename=LAST_STEM, save_on_train_epoch_end=False,
@@ -281,6 +306,19 @@ class Runner:
             trainer.save_checkpoint(self.path)
             if trainer.is_global_zero:  # final.ckpt holds all of last.ckpt's state (and is newer): no resume needs it
                 (stage_dir_of(self.path) / LAST).unlink(missing_ok=True)
+
+    class TimedValidation(L.Callback):
+        """Counts each validation pass inside ``fit`` as the ``validation`` phase of a
+        :class:`~reloc.common.timing.PhaseClock` (the seconds are not the ``training`` phase's)."""
+
+        def __init__(self, clock: PhaseClock):
+            self.clock = clock
+
+        def on_validation_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+            self.clock.start("validation")
+
+        def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+            self.clock.stop("validation")
 
     class KeepBetterStart(L.Callback):
         """``stages.<name>.keep_better_start``: when ``fit`` ends (before :class:`FinalCheckpoint` writes), compare the
@@ -398,9 +436,11 @@ class Runner:
         if not requested and final.is_file() and self.layout.metrics_json(name).is_file():
             log.info("stage %s: reusing %s", name, final)
             self.results[name] = json.loads(self.layout.metrics_json(name).read_text())
+            self.results[name]["reused"] = True  # (not written back) its phases are not this job's
             return self.results[name]
         init = self.init_checkpoint(name, init_from)
         t0 = time.perf_counter()
+        clock_at_start = self.clock.snapshot()
         L.seed_everything(cfg.seed, workers=True, verbose=False)
         module = self.build_module(name)
         if module.inputs.get("encoding"):
@@ -432,7 +472,8 @@ class Runner:
             scfg = cfg.stages[name]
             tf = time.perf_counter()
             module.to(trainer.strategy.root_device)
-            feats, poses = module.compute_features(self.dm.train_eval_dataloader(), crops=scfg.feature_crops)
+            with self.clock.phase("stream_features"):
+                feats, poses = module.compute_features(self.dm.train_eval_dataloader(), crops=scfg.feature_crops)
             module.cpu()
             log.info("stage %s: computed %d frozen stream features (%d crops/frame) in %.1fs",
                      name, len(feats), scfg.feature_crops, time.perf_counter() - tf)
@@ -449,7 +490,8 @@ class Runner:
         self.dm.resume = resumed["position"] if resumed else None
         module.train_time_before = resumed["train_time_s"] if resumed else 0.0
         try:
-            trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
+            with self.clock.phase("training"):
+                trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
         finally:
             self.dm.resume = None
         steps = self.fitted_steps(trainer, final)
@@ -472,11 +514,14 @@ class Runner:
             if zero:
                 if cfg.evaluate_at_end:
                     # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
-                    result["test"] = evaluate_stage(module, self.dm, self.layout.eval_dir(name, "test"),
-                                                    checkpoint=final, device=trainer.strategy.root_device,
-                                                    precision=cfg.trainer.precision, loggers=eval_loggers, step=steps)
+                    with self.clock.phase("test"):
+                        result["test"] = evaluate_stage(module, self.dm, self.layout.eval_dir(name, "test"),
+                                                        checkpoint=final, device=trainer.strategy.root_device,
+                                                        precision=cfg.trainer.precision, loggers=eval_loggers,
+                                                        step=steps)
                 # the resolved config this stage was trained with (reloc.reproduce reuses a stage when it matches)
                 write_text(self.layout.config(name), OmegaConf.to_yaml(cfg, resolve=True))
+                result["phases"] = self.stage_phases(clock_at_start, t0)
                 write_json(self.layout.metrics_json(name), result)
                 # one dashboard run per stage: W&B run finished, TensorBoard closed
                 finish_loggers(trainer.loggers, result)
@@ -484,13 +529,40 @@ class Runner:
         log.info("stage %s done in %.1fs -> %s", name, time.perf_counter() - t0, stage_dir)
         return result
 
+    def stage_phases(self, clock_at_start: dict[str, float], t0: float) -> dict[str, float]:
+        """``{phase: seconds}`` of the stage that started at ``t0`` (``time.perf_counter``) with :attr:`clock` at
+        ``clock_at_start``: the data phases that ran in it (``render_benchmark`` or ``find_benchmark``,
+        ``frame_cache``, ``depth_encoding``), ``stream_features`` (stage two), ``training`` (``fit`` less its
+        validation and data work), ``validation``, ``test`` and ``other`` (the rest: building the module and the
+        trainer, loading weights, writing files). A resumed stage's are this process's."""
+        phases = self.clock.since(clock_at_start)
+        phases["other"] = max(0.0, time.perf_counter() - t0 - sum(phases.values()))
+        return {k: round(v, 3) for k, v in sorted(phases.items(), key=lambda kv: _phase_order(kv[0]))}
+
+    def job_plan(self, name: str, init_from: str | None = "auto") -> JobPlan:
+        """The stages ``run_stage(name)`` trains, in order (``all``: the pipeline; otherwise the missing stages it
+        starts from, with ``init_from`` ``auto``, then ``name``), and the same-budget baseline when the job ends
+        with stage three: what the progress shows (:mod:`reloc.experiment.progress`)."""
+        names = list(PIPELINE) if name == ALL else [name]
+        if name != ALL and init_from in (None, "auto"):
+            while names[0] in PREVIOUS and not self.layout.final(PREVIOUS[names[0]]).is_file():
+                names.insert(0, PREVIOUS[names[0]])
+        stages = [(n, n, int(self.cfg.stages[n].max_steps)) for n in names]
+        if name in (ALL, PIPELINE[-1]) and self.cfg.get("baseline"):
+            model = str(self.cfg.baseline)
+            stages.append(("baseline", model, int(self.baseline_config(model).stages.single.max_steps)))
+        return JobPlan(stages)
+
     def run(self) -> dict[str, dict]:
         name = requested_stage(self.cfg)
+        init_from = "auto"
+        if name != ALL and self.cfg.get("stage") is not None:
+            init_from = self.cfg.stage.get("init_from", "auto")
+        self.plan = self.job_plan(name, init_from)
         if name == ALL:
             for s in PIPELINE:
                 self.run_stage(s, requested=True, init_from="auto")
         else:
-            init_from = self.cfg.stage.get("init_from", "auto") if self.cfg.get("stage") is not None else "auto"
             self.run_stage(name, requested=True, init_from=init_from)
         if name in (ALL, PIPELINE[-1]) and self.cfg.get("baseline"):
             self.results["baseline"] = self.run_baseline(self.cfg.baseline)
@@ -521,6 +593,7 @@ class Runner:
                  cfg.stages.single.max_steps, cfg.paths.exp_dir)
         runner = Runner(cfg)
         runner.dm = self.dm  # the same data (and cache)
+        runner.clock, runner.plan, runner.plan_key = self.clock, self.plan, "baseline"  # timed and shown in this job
         return {**runner.run_stage("single"), "baseline": str(model)}
 
 
@@ -541,6 +614,62 @@ def keep_history(csv_path: Path, step: int) -> None:
     w.writeheader()
     w.writerows(rows)
     write_text(csv_path, buf.getvalue())
+
+
+#: the phases of a stage's metrics.json ``phases`` (:meth:`Runner.stage_phases`) in the order of
+#: :func:`phase_table`, as it names them; the first four are the data's, shown once for the job
+PHASE_LABELS = {
+    "render_benchmark": "rendering the benchmark",
+    "find_benchmark": "finding the rendered benchmark (cached)",
+    "frame_cache": "reading and caching the frames",
+    "depth_encoding": "encoding the depth (once per frame)",
+    "stream_features": "frozen stream features",
+    "training": "training",
+    "validation": "validation",
+    "test": "test evaluation",
+    "other": "set-up and files",
+}
+DATA_PHASES = ("render_benchmark", "find_benchmark", "frame_cache", "depth_encoding")
+
+
+def _phase_order(phase: str) -> int:
+    return list(PHASE_LABELS).index(phase) if phase in PHASE_LABELS else len(PHASE_LABELS)
+
+
+def phase_rows(results: dict[str, dict]) -> list[tuple[str, float]]:
+    """``(what, seconds)`` of every phase the stages of ``results`` (:meth:`Runner.run`'s, or their metrics.json
+    files by stage name, ``baseline`` for the baseline's) timed in this job: the data phases summed over the
+    stages first, then each stage's in the order it ran; stages reused from an earlier job are left out."""
+    data: dict[str, float] = {}
+    rows: list[tuple[str, float]] = []
+    for key, r in results.items():
+        phases = r.get("phases")
+        if not phases or r.get("reused"):
+            continue
+        if key == "baseline":
+            label = f"baseline {r.get('baseline', '')}".rstrip()
+        else:
+            label = f"{STAGE_INFO[key].label} ({key})" if key in STAGE_INFO else key
+        for phase, seconds in sorted(phases.items(), key=lambda kv: _phase_order(kv[0])):
+            if phase in DATA_PHASES:
+                data[phase] = data.get(phase, 0.0) + float(seconds)
+            else:
+                rows.append((f"{label}: {PHASE_LABELS.get(phase, phase)}", float(seconds)))
+    return [(PHASE_LABELS[p], data[p]) for p in DATA_PHASES if p in data] + rows
+
+
+def phase_table(results: dict[str, dict]) -> str:
+    """One line per phase of :func:`phase_rows`: its seconds and share of their total, then the total."""
+    rows = phase_rows(results)
+    if not rows:
+        return "(no phases timed)"
+    total = sum(s for _, s in rows)
+    width = max(40, *(len(w) for w, _ in rows))
+    head = f"{'phase':<{width}} {'seconds':>9} {'share':>6}"
+    lines = [head, "-" * len(head)]
+    lines += [f"{what:<{width}} {s:>9.1f} {100 * s / total if total else 0:>5.0f}%" for what, s in rows]
+    lines.append(f"{'total':<{width}} {total:>9.1f} {100 if total else 0:>5.0f}%")
+    return "\n".join(lines)
 
 
 #: the heads' names in :func:`results_table` (followed by the stage's label)
@@ -595,6 +724,7 @@ def train(cfg: DictConfig) -> float:
     if rank_zero_only.rank == 0:  # under DDP the other ranks hold no test results
         table = results_table(results)
         print(f"\nTest results ({cfg.data.source} data, experiment folder {runner.exp_dir}):\n{table}\n", flush=True)
+        print(f"Where the time went (phases of this job):\n{phase_table(results)}\n", flush=True)
     last = results[stage] if stage in results else list(results.values())[-1]
     return objective.value(last["val"], where=f"stage {stage} (its validation metrics)")
 

@@ -8,7 +8,8 @@ Table IV (``normal``, ``night``, ``fast``, ``dynamic``).
 Entry points:
 
 - :func:`ensure_benchmark` ``(cfg, root=None) -> Path``: the scene folder, rendered on first use
-  under ``reloc.common.paths.cache_root() / "rendered"``; its name holds a hash of the config;
+  under ``reloc.common.paths.cache_root() / "rendered"``; its name holds a hash of the config
+  (:func:`benchmark_folder` ``(cfg, root=None)`` names it without rendering);
 - :func:`generate` ``(cfg, out) -> Path``: render into ``out/<name>-<hash>``;
 - ``python -m reloc.data.synth [hydra overrides]``: the command line (``conf/render.yaml``).
 
@@ -24,8 +25,8 @@ import importlib
 #: public name -> the module that defines it
 _EXPORTS = {**dict.fromkeys(("CONDITIONS", "GENERATOR_VERSION", "SynthConfig"), "reloc.data.synth.config"),
             **dict.fromkeys(("Renderer", "EGL_HELP"), "reloc.data.synth.render"),
-            **dict.fromkeys(("default_root", "ensure_benchmark", "generate", "read_summary", "format_summary"),
-                            "reloc.data.synth.benchmark")}
+            **dict.fromkeys(("benchmark_folder", "default_root", "ensure_benchmark", "generate", "read_summary",
+                             "format_summary"), "reloc.data.synth.benchmark")}
 __all__ = sorted(_EXPORTS)
 
 

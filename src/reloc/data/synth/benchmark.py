@@ -360,15 +360,21 @@ def _render_benchmark(cfg: SynthConfig, folder: Path) -> dict:
         "sequences": seq_meta,
     }
 
+def benchmark_folder(cfg: Any, root: Path | None = None) -> Path:
+    """Where :func:`ensure_benchmark` keeps the benchmark of ``cfg`` (rendered or not yet)."""
+    cfg = SynthConfig.coerce(cfg)
+    return (Path(root).expanduser() if root is not None else default_root()) / cfg.folder_name()
+
+
 def ensure_benchmark(cfg: Any, root: Path | None = None) -> Path:
     """The scene folder of ``cfg`` under ``root`` (default :func:`default_root`), rendering it if absent.
 
-    The folder is ``<name>-<hash of the config>``, so a changed config renders a new benchmark
-    and an unchanged one is reused.
+    The folder is ``<name>-<hash of the config>`` (:func:`benchmark_folder`), so a changed config renders a new
+    benchmark and an unchanged one is reused.
     """
     cfg = SynthConfig.coerce(cfg)
     root = Path(root).expanduser() if root is not None else default_root()
-    dest = root / cfg.folder_name()
+    dest = benchmark_folder(cfg, root)
     if (dest / "benchmark.json").is_file():
         log.debug("rendered benchmark %s exists, reusing it", dest)
         return dest

@@ -279,8 +279,15 @@ class PoseStage(L.LightningModule):
         registry's (stage one: ``mean``, the mean of its two streams)."""
         return self.stage_info.primary_head if self.stage_info is not None else "pose"
 
+    def eval_outputs(self, b: dict) -> dict:
+        """The network's output dict for a preprocessed batch of centre crops with dropout off: what validation
+        and the deterministic prediction (:func:`reloc.experiment.stages.sampling.forward_samples`) run. Stages one
+        and two serve the streams' part of a batch seen before from a
+        :class:`~reloc.experiment.stages.modules.FrozenStreamCache`."""
+        return self.model(*self.net_inputs(b))
+
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        out = self.model(*self.net_inputs(batch))
+        out = self.eval_outputs(batch)
         gt = batch["pose"].float()
         index = self.frame_index(batch, gt.shape[0])
         for head, pose in self.head_poses(out).items():

@@ -65,12 +65,15 @@ def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> 
     ``module`` is a stage LightningModule (anything with ``preprocess``, ``net_inputs``, ``model`` and
     ``head_poses``), put in eval mode for the pass with only its dropout modules active when
     ``dropout``. Returns ``(inputs, outputs)``: the preprocessed batch (``B·samples`` rows, frame-major,
-    with ``frame_index``) and the network's output dict. No gradients are recorded.
+    with ``frame_index``) and the network's output dict. No gradients are recorded. One centre crop with dropout
+    off is the module's ``eval_outputs`` where it has one (:meth:`reloc.experiment.stages.base.PoseStage.eval_outputs`,
+    which validation runs too); random crops always run the whole network.
     """
     samples = _check_samples(samples)
     with torch.no_grad(), _eval_mode(module), dropout_active(module.model, bool(dropout)):
         b = module.preprocess(batch, train=False, n_crops=samples)
-        out = module.model(*module.net_inputs(b))
+        centre = getattr(module, "eval_outputs", None) if samples == 1 and not dropout else None
+        out = centre(b) if centre is not None else module.model(*module.net_inputs(b))
     return b, out
 
 
