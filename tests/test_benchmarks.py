@@ -11,15 +11,14 @@ import shlex
 import subprocess
 import sys
 from datetime import date
+from pathlib import Path
 
 import pytest
 import torch
 
-from reloc.common.paths import CONF_DIR
-
 pytestmark = pytest.mark.xdist_group("benchmarks")
 
-REPO = CONF_DIR.parent
+REPO = Path(__file__).resolve().parents[1]
 BENCH = REPO / "benchmarks"
 
 

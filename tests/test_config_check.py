@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -15,7 +16,7 @@ from omegaconf import OmegaConf
 from reloc.experiment.config_check import ConfigError, check_added_keys, check_config
 from reloc.common.paths import CONF_DIR
 
-REPO = CONF_DIR.parent
+REPO = Path(__file__).resolve().parents[1]
 
 
 def cfg_of(app: str, *overrides: str):

@@ -21,11 +21,10 @@ import pytest
 import torch
 
 from fakedata import write_seven_scenes
-from reloc.common.paths import CONF_DIR
 
 pytestmark = pytest.mark.xdist_group("resume")
 
-REPO = CONF_DIR.parent
+REPO = Path(__file__).resolve().parents[1]
 STAGES = ("separate", "finetune_fc", "finetune_all")
 
 

@@ -8,6 +8,8 @@ import torch
 
 #: (metres, degrees) thresholds of the "fraction within" metrics
 THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 5.0), (0.5, 5.0), (1.0, 10.0))
+#: the recalls of structure-based relocalization (fraction of frames within both thresholds), key -> (metres, degrees)
+RECALLS: dict[str, tuple[float, float]] = {"recall_5cm_5deg": (0.05, 5.0), "recall_2cm_2deg": (0.02, 2.0)}
 
 
 def error_summary(pos_err: torch.Tensor, ori_err: torch.Tensor) -> dict[str, float]:
@@ -25,6 +27,8 @@ def error_summary(pos_err: torch.Tensor, ori_err: torch.Tensor) -> dict[str, flo
     }
     for m, d in THRESHOLDS:
         out[f"within_{m:g}m_{d:g}deg"] = float(((pos_err <= m) & (ori_err <= d)).double().mean())
+    for key, (m, d) in RECALLS.items():
+        out[key] = float(((pos_err <= m) & (ori_err <= d)).double().mean())
     return out
 
 

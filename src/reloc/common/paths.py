@@ -1,15 +1,39 @@
-"""Where reloc finds its Hydra configs and where it caches generated data."""
+"""Where reloc finds its Hydra configs, sweep definitions and analysis notebook, and where it caches generated data.
+
+All three are package data (``reloc/conf``, ``reloc/sweeps``, ``reloc/notebooks/analysis.ipynb``) found through
+:mod:`importlib.resources`, so an editable install of a checkout and an installed wheel find them the same way. In a
+checkout the top-level ``conf`` and ``sweeps`` link to the package's folders, and the package's notebook links to
+``notebooks/analysis.ipynb``.
+"""
 
 from __future__ import annotations
 
 import os
+from importlib import resources
 from pathlib import Path
 
-_REPO_CONF = Path(__file__).resolve().parents[3] / "conf"
-_PKG_CONF = Path(__file__).resolve().parents[1] / "conf"
 
-#: the ``conf/`` folder (the source checkout's; a copy inside the package for wheel installs)
-CONF_DIR: Path = _REPO_CONF if _REPO_CONF.is_dir() else _PKG_CONF
+def package_data(name: str) -> Path:
+    """The file or folder ``name`` inside the installed ``reloc`` package, as a path on the file system.
+
+    Hydra reads configs from folders, so reloc must be installed as files (as pip installs it), not imported
+    from a zip archive.
+    """
+    path = resources.files("reloc").joinpath(name)
+    if not isinstance(path, Path):
+        raise ImportError(f"reloc is imported from {path!r}, not from files on disk: Hydra cannot read its "
+                          f"configs there; install it with pip")
+    return path
+
+
+#: the Hydra configs of every app (``reloc/conf``; ``conf/`` of the checkout links to it)
+CONF_DIR: Path = package_data("conf")
+#: the multirun sweep definitions (``reloc/sweeps``; ``sweeps/`` of the checkout links to it), on the search path
+#: of reloc's apps (``hydra_plugins.reloc_configs``), so ``--config-name <sweep>`` finds them from any folder
+SWEEPS_DIR: Path = package_data("sweeps")
+#: the analysis notebook that ``python -m reloc.report.runs --execute`` runs when given no path (in a checkout a
+#: link to ``notebooks/analysis.ipynb``, where Jupyter opens and saves it; in a wheel a copy of it)
+ANALYSIS_NOTEBOOK: Path = package_data("notebooks/analysis.ipynb")
 
 
 def cache_root() -> Path:

@@ -11,6 +11,7 @@ defaults:
   - trainer: default
   - logger: csv
   - callbacks: default
+  - refine: gicp         # refinement against a map of the training frames (reloc.refine); refine=none: off
   - paths: default
   - hydra: default
   - experiment: null

@@ -3,7 +3,7 @@
 A Hydra multirun of ``reloc.train`` (ad hoc, or one of the sweep definitions in ``sweeps/``)::
 
     python -m reloc.train -m model.fusion=final,regression1,regression2 experiment=smoke
-    python -m reloc.train -m --config-dir sweeps --config-name lambda_optuna +stage=separate
+    python -m reloc.train -m --config-name lambda_optuna +stage=separate
     python -m reloc.summarize outputs/sweeps/lambda_optuna/<time>      # rank the jobs (also written at the end)
 
 - Every job trains in its own folder, ``${paths.output_root}/sweeps/<sweep.name>/<time>/<job number>/``

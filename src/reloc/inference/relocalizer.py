@@ -103,6 +103,15 @@ class Prediction:
     head: str = ""
     depth_valid_fraction: np.ndarray | float | None = None
     depth_fallback: np.ndarray | bool | None = None
+    #: with a map (refinement, :mod:`reloc.refine`): whether the pose is the map-refined one (else the network's);
+    #: the network's pose; the refinement's fitness measures (``inlier_fraction``, ``rmse_m``, ``degeneracy``,
+    #: ``visual_inliers``, ``margin``: a float / ``(B,)`` each, NaN where not registered), the start it came from
+    #: and its status (``accepted``, ``rejected`` or why it did not run)
+    refined: np.ndarray | bool | None = None
+    network_pose: np.ndarray | None = None
+    fitness: dict | None = None
+    refine_start: list | str | None = None
+    refine_status: list | str | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -278,6 +287,7 @@ class Relocalizer:
         checkpoint: str | Path | None = None,
         backend: str = "auto",
         min_valid_depth: float = 0.1,
+        refiner=None,
     ):
         if not 0.0 <= float(min_valid_depth) <= 1.0:
             raise ValueError(f"min_valid_depth: expected a fraction of the frame's pixels in [0, 1], got {min_valid_depth!r}")
@@ -288,6 +298,8 @@ class Relocalizer:
         if short_side is not None and (isinstance(short_side, bool) or int(short_side) != short_side or short_side < 1):
             raise ValueError(f"short_side: expected a positive number of pixels, got {short_side!r}")
         self.module = module
+        #: a :class:`reloc.refine.Refiner` with its map: the network's pose of every frame is refined against it
+        self.refiner = refiner
         self.checkpoint = str(checkpoint) if checkpoint is not None else None
         self.short_side = None if short_side is None else int(short_side)
         self.samples = int(samples)
@@ -313,7 +325,7 @@ class Relocalizer:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", *, short_side: int | None = None,
-                        **kwargs: Any) -> Relocalizer:
+                        refine: Any = "auto", **kwargs: Any) -> Relocalizer:
         """Load a reloc checkpoint (any stage) with :func:`reloc.experiment.checkpoints.load_module`. ``path``: the checkpoint
         file, a stage folder (its ``final.ckpt``) or an experiment folder (the ``final.ckpt`` of its last trained
         stage: ``finetune_all``, else ``finetune_fc``, ``separate``, ``single``; :func:`reloc.experiment.checkpoints.resolve_checkpoint`).
@@ -321,6 +333,11 @@ class Relocalizer:
         ``short_side``: ``None`` takes the one the checkpoint records (``data.short_side`` of its
         training run); a checkpoint that records none needs it here. ``kwargs``: the other arguments of
         :class:`Relocalizer` (``samples``, ``dropout``, ``head``, ``max_rows``, ``backend``, ``min_valid_depth``).
+
+        ``refine``: ``"auto"`` (default) refines every pose against the scene map saved beside the checkpoint when
+        there is one (``map.npz`` and ``refine.json``, written when the stage trained; the settings and thresholds
+        recorded there); ``"none"`` (or ``None``) returns the network's poses; a ``refine`` config mapping (the keys
+        of ``conf/refine/gicp.yaml``) uses those settings with the saved map.
         """
         from reloc.scoring.run import load_module  # reloc.evaluate imports Hydra's app machinery
 
@@ -333,7 +350,12 @@ class Relocalizer:
                     f"{path}: the checkpoint records no short_side (the data.short_side its frames were resized to "
                     "before cropping); pass short_side= (e.g. 128 for the CPU default, 256 for experiment=paper)"
                 )
-        return cls(module, short_side, device=device, checkpoint=path, **kwargs)
+        refiner = None
+        if refine not in (None, "none", False):
+            from reloc.scoring.refinement import load_stage_refiner
+
+            refiner = load_stage_refiner(None if refine == "auto" else refine, Path(path).parent)
+        return cls(module, short_side, device=device, checkpoint=path, refiner=refiner, **kwargs)
 
     # -- what the model needs ---------------------------------------------------------------
     @property
@@ -374,6 +396,12 @@ class Relocalizer:
     # -- steps ------------------------------------------------------------------------------
     def prepare(self, color: Any, depth: Any = None, K: Any = None) -> tuple[dict[str, torch.Tensor], bool]:
         """Check and resize raw frames into a collated batch on the CPU; returns ``(batch, batched)``."""
+        c, d, k, batched = self.check_inputs(color, depth, K)
+        return self.resize(c, d, k), batched
+
+    def check_inputs(self, color: Any, depth: Any = None, K: Any = None):
+        """The raw frames checked and collated: ``(color (B, 3, H, W) uint8, depth (B, 1, H, W) or None, K (B, 3, 3)
+        or None, batched)``."""
         c, batched = _as_color(color)
         B, _, H, W = c.shape
         d = None
@@ -392,12 +420,17 @@ class Relocalizer:
                 f"K: the {self.encoding!r} depth encoding computes surface normals and needs the depth camera's 3x3 "
                 f"intrinsics at the {W}x{H} resolution of the frames given; got None"
             )
+        return c, d, k, batched
+
+    def resize(self, c: torch.Tensor, d: torch.Tensor | None, k: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """Checked frames resized to the checkpoint's short side, as a batch (see :meth:`prepare`)."""
+        B = c.shape[0]
         frames = [resize_inputs(c[i], None if d is None else d[i], None if k is None else k[i], self.short_side)
                   for i in range(B)]
         batch = {key: torch.stack([f[key] for f in frames]) for key in ("color", "depth", "K")}
         if d is None:
             batch.pop("depth")  # an RGB model: nothing to crop
-        return batch, batched
+        return batch
 
     def run(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
         """Poses of a prepared (resized, collated) batch: ``{"pose": (B, 7)[, "position_std_m": (B,),
@@ -445,15 +478,44 @@ class Relocalizer:
 
     def predict(self, color: Any, depth: Any = None, K: Any = None) -> Prediction:
         """The camera pose of one frame or a batch (see the module docstring for the inputs)."""
-        batch, batched = self.prepare(color, depth, K)
-        res = self.run(batch)
-        pose = res["pose"]
+        c, d, k, batched = self.check_inputs(color, depth, K)
+        res = self.run(self.resize(c, d, k))
+        refined = self.refine(res["pose"], c, d, k) if self.refiner is not None else {}
+        pose = refined.get("pose", res["pose"])
         matrix = pose_to_matrix(torch.from_numpy(pose)).numpy()
         extra = {k: res.get(k) for k in ("position_std_m", "orientation_std_deg", "depth_valid_fraction",
                                           "depth_fallback")}
+        ref = {k: refined.get(k) for k in ("refined", "network_pose", "fitness", "refine_start", "refine_status")}
         if not batched:  # one frame: scalars (bool for the fallback flag)
             pose, matrix = pose[0], matrix[0]
             extra = {k: None if v is None else (bool if k == "depth_fallback" else float)(v[0]) for k, v in extra.items()}
-        return Prediction(pose=pose, matrix=matrix, head=self.head, **extra)
+            if refined:
+                ref = {"refined": bool(ref["refined"][0]), "network_pose": ref["network_pose"][0],
+                       "fitness": {k: float(v[0]) for k, v in ref["fitness"].items()},
+                       "refine_start": ref["refine_start"][0], "refine_status": ref["refine_status"][0]}
+        return Prediction(pose=pose, matrix=matrix, head=self.head, **extra, **ref)
+
+    def refine(self, pose: np.ndarray, c: torch.Tensor, d: torch.Tensor | None, k: torch.Tensor | None) -> dict:
+        """The network's poses ``(B, 7)`` refined against the map (:attr:`refiner`) with the frames' own depth and
+        intrinsics at their full resolution (and their colour, for the visual start): ``{"pose", "refined",
+        "network_pose", "fitness", "refine_start", "refine_status"}``. A frame without depth or intrinsics is
+        not refined (``refine_status`` says why)."""
+        from reloc.refine.refiner import FITNESS_FIELDS
+
+        out_pose, flags, starts, status = pose.copy(), [], [], []
+        fitness = {f: np.full(len(pose), np.nan) for f in FITNESS_FIELDS}
+        for i in range(len(pose)):
+            if d is None or k is None:
+                flags.append(False), starts.append(""), status.append("no depth or intrinsics given")
+                continue
+            color = c[i].numpy() if self.refiner.matcher is not None else None
+            r = self.refiner.refine(d[i, 0].numpy(), k[i].numpy().astype(np.float64), {self.head: pose[i]},
+                                    color=color)
+            out_pose[i] = r.pose
+            flags.append(r.refined), starts.append(r.start), status.append(r.status)
+            for f in FITNESS_FIELDS:
+                fitness[f][i] = r.fitness.get(f, np.nan)
+        return {"pose": out_pose, "refined": np.array(flags, bool), "network_pose": pose, "fitness": fitness,
+                "refine_start": starts, "refine_status": status}
 
     __call__ = predict

@@ -25,11 +25,14 @@ stage's ``metrics.json``, missing keys) and a missing or malformed ``predictions
 Command line (the notebook runner uses nbclient and ipykernel, the ``dev`` extras)::
 
     python -m reloc.report.runs outputs/default                    # list the evaluations and print the summary
-    python -m reloc.report.runs --execute notebooks/analysis.ipynb --out analysis-executed.ipynb outputs/default
+    python -m reloc.report.runs --execute --out analysis-executed.ipynb outputs/default
+    python -m reloc.report.runs --execute my-analysis.ipynb --out my-analysis-executed.ipynb outputs/default
 
-``--execute`` runs the notebook in a fresh kernel of this Python (the notebook reads the runs from
-``$RELOC_RUNS``, which the paths given here set) with the current folder as its working directory, and writes
-the executed copy atomically; a failing cell still writes it (with the traceback) and exits with status 1.
+``--execute`` without a path runs the analysis notebook that comes with reloc
+(:data:`reloc.common.paths.ANALYSIS_NOTEBOOK`, the checkout's ``notebooks/analysis.ipynb``). The notebook runs in a
+fresh kernel of this Python (it reads the runs from ``$RELOC_RUNS``, which the paths given here set) with the
+current folder as its working directory, and the executed copy is written atomically; a failing cell still
+writes it (with the traceback) and exits with status 1.
 """
 
 from __future__ import annotations
@@ -56,7 +59,7 @@ from reloc.experiment.layout import EVAL_PREFIX, METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import FINAL_ORDER, STAGE_NAMES
 from reloc.scoring.scorer import HEAD_LABELS, KEEP_FRACTIONS, table_rows
 from reloc.common.errors import THRESHOLDS
-from reloc.common.paths import CONF_DIR
+from reloc.common.paths import ANALYSIS_NOTEBOOK
 from reloc.report.figures import pyplot, save_figure
 from reloc.scoring.predictions import load_predictions
 from reloc.report.tables import markdown_table, order_conditions
@@ -155,14 +158,14 @@ class Evaluation:
 
 
 def default_output_root(cwd: str | Path | None = None) -> Path:
-    """``outputs/`` of the current folder if it exists, else of the repository (the notebook's parent's parent).
+    """``outputs/`` of the current folder if it exists, else of its parent.
 
-    Training writes to ``outputs/`` of the folder it ran in; Jupyter runs a notebook in ``notebooks/``, so the
-    repository's ``outputs/`` is the second guess. When neither exists the current folder's is returned (so
-    the error names it).
+    Training writes to ``outputs/`` of the folder it ran in; Jupyter runs a notebook in its own folder
+    (``notebooks/`` of the checkout), so the parent's ``outputs/`` is the second guess. When neither exists the
+    current folder's is returned (so the error names it).
     """
     here = Path(cwd) if cwd is not None else Path.cwd()
-    candidates = [here / "outputs", CONF_DIR.parent / "outputs", here.parent / "outputs"]
+    candidates = [here / "outputs", here.parent / "outputs"]
     return next((c for c in candidates if c.is_dir()), candidates[0])
 
 
@@ -658,7 +661,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("paths", nargs="*", help=f"experiment / stage / evaluation folders or globs (default: ${RUNS_ENV}, "
                                             "else outputs/)")
-    p.add_argument("--execute", type=Path, metavar="NOTEBOOK", help="execute this notebook on the runs")
+    p.add_argument("--execute", type=Path, nargs="?", const=ANALYSIS_NOTEBOOK, metavar="NOTEBOOK",
+                   help="execute this notebook on the runs (without a path, before another option: the analysis "
+                        "notebook that comes with reloc)")
     p.add_argument("--out", type=Path, help="where the executed notebook goes (with --execute)")
     p.add_argument("--timeout", type=int, default=600, help="seconds each cell may take (default 600)")
     return p

@@ -44,6 +44,7 @@ from reloc.common.atomic import check_writable
 from reloc.experiment.checkpoints import default_out_dir, find_checkpoint, load_module
 from reloc.experiment.config_check import check_added_keys, check_config
 from reloc.data.datamodule import precomputed_encoding
+from reloc.scoring.refinement import stage_refiner
 from reloc.scoring.scorer import (
     check_ground_truth,
     evaluate_module,
@@ -84,8 +85,12 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
     log.info("evaluating %s (stage %s) on %d %s frames on %s%s", ckpt, module.stage_name, len(ds), split, device,
              f" with {samples} samples per frame" if samples > 1 else "")
+    # the stage's map and thresholds (made when it trained; made here for a checkpoint without them)
+    refiner = stage_refiner(cfg.get("refine"), module, dm, Path(ckpt).parent, device=device,
+                            precision=cfg.trainer.get("precision"))
     metrics = evaluate_module(
         module, dm, out_dir, checkpoint=ckpt, device=device, precision=cfg.trainer.get("precision"), split=split,
+        refiner=refiner,
         report=cfg.report, samples=samples, dropout=cfg.bayesian.dropout,
         max_rows=cfg.bayesian.max_rows, meta={"name": cfg.name, "data": str(dm.scene_root), "device": str(device)},
         title=f"{cfg.name} · {module.stage_name}",

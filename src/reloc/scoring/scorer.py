@@ -64,6 +64,7 @@ from reloc.experiment.layout import METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import HEAD_ORDER, primary_of
 from reloc.common.geometry import pose_errors
 from reloc.common.errors import error_summary, summarize_by_condition
+from reloc.refine.refiner import FITNESS_FIELDS
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,12 @@ __all__ = [
 
 #: the heads' names in tables and figures (their report order and the primary one: reloc.experiment.registry)
 HEAD_LABELS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream (fused)", "pose": "PoseNet"}
+
+
+def head_label(head: str) -> str:
+    """A head's name in tables and figures; ``<head>/refined`` is its label followed by ``, refined``."""
+    base, _, refined = head.partition("/")
+    return HEAD_LABELS.get(base, base) + (f", {refined}" if refined else "")
 #: fractions of the frames kept (the least uncertain) in the rejection analysis
 KEEP_FRACTIONS = (0.9, 0.75, 0.5)
 
@@ -110,6 +117,9 @@ class HeadResult:
     orientation_error_deg: np.ndarray  # (N,)
     position_std_m: np.ndarray | None = None  # (N,) with Bayesian sampling
     orientation_std_deg: np.ndarray | None = None
+    #: a refined head's per-frame refinement: "refined" (bool), "start", "status" (str), "time_s" and the fitness
+    #: measures (float, NaN where not registered)
+    refinement: dict[str, np.ndarray] | None = None
 
 
 @dataclass
@@ -276,13 +286,53 @@ def run_model(
 
 
 def head_metrics(result: EvalResult) -> dict[str, dict[str, dict]]:
-    """``{head: {"all" | condition: summary}}`` (:func:`reloc.common.errors.summarize_by_condition`)."""
-    return {
-        h: summarize_by_condition(
+    """``{head: {"all" | condition: summary}}`` (:func:`reloc.common.errors.summarize_by_condition`); a refined
+    head's summaries also hold ``refined_fraction``, the share of its frames whose refinement was accepted."""
+    out = {}
+    for h, r in result.heads.items():
+        out[h] = summarize_by_condition(
             torch.from_numpy(r.position_error_m), torch.from_numpy(r.orientation_error_deg), result.conditions
         )
-        for h, r in result.heads.items()
+        if r.refinement is not None:
+            flags, conds = np.asarray(r.refinement["refined"], bool), np.asarray(result.conditions)
+            for c, summary in out[h].items():
+                summary["refined_fraction"] = float(flags[conds == c].mean() if c != "all" else flags.mean())
+    return out
+
+
+def head_starts(result: EvalResult) -> dict[str, np.ndarray]:
+    """The start poses of refinement for each frame of ``result``: its primary head's ``(N, 7)`` poses first (the
+    pose a frame keeps when its refinement is not accepted), then the other network heads'."""
+    primary = result.primary
+    heads = {primary: result.heads[primary].pose}
+    heads.update({h: r.pose for h, r in result.heads.items() if h != primary and r.refinement is None})
+    return heads
+
+
+def refine_result(result: EvalResult, refiner, frames: Sequence) -> str:
+    """Refine the primary head of ``result`` against the refiner's map (:func:`reloc.refine.frames.refine_frames`;
+    ``frames``: the evaluated dataset's frames, in the result's order) and add it as the head ``<primary>/refined``;
+    returns that name."""
+    from reloc.refine.frames import refine_frames
+
+    if [str(f.color_path) for f in frames] != list(result.paths):
+        raise EvaluationError("refinement: the frames given are not the evaluated frames (order or paths differ)")
+    rs = refine_frames(refiner, frames, head_starts(result))
+    pose = np.stack([r.pose for r in rs])
+    pos, ori = pose_errors(torch.from_numpy(pose), torch.from_numpy(result.gt))
+    nan7 = np.full(7, np.nan)
+    refinement: dict[str, Any] = {
+        "refined": np.array([r.refined for r in rs], bool),
+        "start": [r.start for r in rs],
+        "status": [r.status for r in rs],
+        "time_s": np.array([r.time_s for r in rs]),
+        "registered": np.stack([r.registered if r.registered is not None else nan7 for r in rs]),
     }
+    refinement.update({k: np.array([r.fitness.get(k, np.nan) for r in rs], np.float64) for k in FITNESS_FIELDS})
+    name = f"{result.primary}/refined"
+    result.heads[name] = HeadResult(pose=pose, position_error_m=pos.numpy(), orientation_error_deg=ori.numpy(),
+                                    refinement=refinement)
+    return name
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -383,6 +433,15 @@ def prediction_table(result: EvalResult, head: str) -> dict[str, Any]:
     if result.samples > 1:
         table.update(position_std_m=r.position_std_m, orientation_std_deg=r.orientation_std_deg)
     table.update({c: result.activations[k] for k, c in ACTIVATION_COLUMNS.items() if k in result.activations})
+    refined = result.heads.get(f"{head}/refined")
+    if refined is not None and refined.refinement is not None:
+        rf = refined.refinement
+        table["refined"] = rf["refined"].astype(np.int64)
+        table.update({f"refined_{k}": refined.pose[:, i] for i, k in enumerate(POSE_FIELDS)})
+        table.update(refined_position_error_m=refined.position_error_m,
+                     refined_orientation_error_deg=refined.orientation_error_deg)
+        table.update({f"refine_{k}": rf[k] for k in FITNESS_FIELDS})
+        table.update(refine_start=rf["start"], refine_status=rf["status"], refine_time_s=rf["time_s"])
     return table
 
 
@@ -400,6 +459,9 @@ def _input_labels(meta: dict) -> dict[str, str]:
 
 def _architecture(head: str, meta: dict, bayes: bool) -> str:
     stage = meta.get("stage", "")
+    head, _, refined = head.partition("/")
+    if refined:
+        return f"{_architecture(head, meta, bayes)}, refined"
     if head == "pose":
         name = "PoseNet"
     elif head == "fused":
@@ -418,7 +480,7 @@ def table_rows(result: EvalResult, metrics: dict) -> list[dict]:
             s = per_cond[cond]
             rows.append({
                 "architecture": _architecture(h, metrics, result.samples > 1),
-                "input": labels.get(h, h),
+                "input": labels.get(h.partition("/")[0], h),
                 "condition": cond,
                 "median_position_m": s["median_position_m"],
                 "median_orientation_deg": s["median_orientation_deg"],
@@ -466,14 +528,14 @@ def _write_report(result: EvalResult, metrics: dict, out_dir: Path, train_xyz: n
     def errs(r: HeadResult) -> dict[str, np.ndarray]:
         return {"position_error_m": r.position_error_m, "orientation_error_deg": r.orientation_error_deg}
 
-    runs = {HEAD_LABELS.get(h, h): errs(r) for h, r in result.heads.items()}
+    runs = {head_label(h): errs(r) for h, r in result.heads.items()}
     attempt("cumulative", "cumulative.png", lambda tmp: figures.cumulative_histogram(runs, tmp, title=title))
     primary = result.heads[result.primary]
     conds = sorted(set(result.conditions))
     if len(conds) > 1:
         sel = np.asarray(result.conditions)
         by_cond = {c: {k: v[sel == c] for k, v in errs(primary).items()} for c in conds}
-        t = f"{title} — {HEAD_LABELS.get(result.primary, result.primary)}" if title else None
+        t = f"{title} — {head_label(result.primary)}" if title else None
         attempt("cumulative_conditions", "cumulative-conditions.png",
                 lambda tmp: figures.cumulative_histogram(by_cond, tmp, title=t))
     attempt("trajectory", "trajectory.png",
@@ -502,7 +564,7 @@ def write_outputs(
     metrics = build_metrics(result, meta)
     files: dict[str, Any] = {"predictions": "predictions.csv", "per_head": {}}
     write_predictions_csv(out_dir / "predictions.csv", prediction_table(result, result.primary))
-    for h in result.heads:
+    for h in [h for h, r in result.heads.items() if r.refinement is None]:  # refined: columns of their head's file
         name = f"predictions-{h}.csv"
         write_predictions_csv(out_dir / name, prediction_table(result, h))
         files["per_head"][h] = name
@@ -589,19 +651,27 @@ def evaluate_module(
     max_rows: int | None = None,
     meta: dict | None = None,
     title: str | None = None,
+    refiner=None,
 ) -> dict:
     """Predict ``split`` of the data module ``dm`` with a stage module and write ``out_dir`` (predictions,
     ``metrics.json``, and with ``report`` ``table.md`` and the figures); returns the metrics payload.
 
     ``samples`` > 1: Bayesian sampling (that many random crops per frame, dropout active when ``dropout``;
-    the crops follow the global seed). ``meta``: provenance added to :func:`module_meta`'s; ``title``: of
+    the crops follow the global seed). ``refiner``: a :class:`reloc.refine.Refiner` with its map (and thresholds):
+    the primary head is also refined, as the head ``<primary>/refined``. ``meta``: provenance added to :func:`module_meta`'s; ``title``: of
     the report (default: the stage name), followed by the split and the sampling.
     """
     result = run_model(module, split_loader(dm, split), samples=samples, dropout=dropout, device=device,
                        precision=precision, max_rows=max_rows, split=split)
+    refined = refine_result(result, refiner, dm.dataset(split).frames) if refiner is not None else None
     train_xyz = training_positions(dm) if report and split != "train" else None
     info = {**module_meta(module, checkpoint, split), **(meta or {})}
     info["bayesian"] = {"samples": result.samples, "dropout": dropout} if result.samples else {"samples": 0}
+    if refined is not None:
+        rf = result.heads[refined].refinement
+        info["refine"] = {"head": refined, "settings": refiner.settings(), "map": refiner.scene.meta,
+                          "mean_time_s": float(np.mean(rf["time_s"])),
+                          "status": {k: int(v) for k, v in zip(*np.unique(rf["status"], return_counts=True))}}
     title = f"{title or module.stage_name} · {split}" + (
         f" · Bayesian ({result.samples} samples)" if result.samples else "")
     return write_outputs(result, out_dir, info, report=report, train_xyz=train_xyz, title=title)
@@ -637,16 +707,16 @@ def format_summary(metrics: dict) -> str:
     heads = metrics["heads"]
     first = next(iter(heads.values()))
     conds = ["all"] + [c for c in first if c != "all"]
-    head = f"{'median error (m / deg)':<24}" + "".join(f"{c:>18}" for c in conds)
+    head = f"{'median error (m / deg)':<28}" + "".join(f"{c:>18}" for c in conds) + f"{'5cm/5deg':>10}"
     lines = [head, "-" * len(head)]
     for h, m in heads.items():
         cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m
                         else f"{'-':>18}" for c in conds)
-        lines.append(f"{HEAD_LABELS.get(h, h):<24}{cells}")
+        lines.append(f"{head_label(h):<28}{cells}{m['all']['recall_5cm_5deg']:>10.1%}")
     lines.append("frames: " + ", ".join(f"{c} {first[c]['n']}" for c in conds))
     for h, u in (metrics.get("uncertainty") or {}).items():
         if u:
             p, o = u["position"]["spearman"], u["orientation"]["spearman"]
-            lines.append(f"{HEAD_LABELS.get(h, h)}: Spearman(uncertainty, error) position "
+            lines.append(f"{head_label(h)}: Spearman(uncertainty, error) position "
                          f"{'n/a' if p is None else f'{p:.2f}'}, orientation {'n/a' if o is None else f'{o:.2f}'}")
     return "\n".join(lines)

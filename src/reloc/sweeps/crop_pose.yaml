@@ -2,7 +2,7 @@
 # frame's pose (crop_pose=false), or with the pose of the camera turned towards the crop's centre (crop_pose=true),
 # over three seeds (one seed's 100-frame medians move by a few centimetres and degrees). Also with the frames
 # resized to a 128 short side (data.short_side=128: the 96x128 crop then turns the camera by up to 8 degrees).
-#   python -m reloc.train -m --config-dir sweeps --config-name crop_pose
+#   python -m reloc.train -m --config-name crop_pose
 defaults:
   - train
   - override model: posenet_rgb

@@ -1,6 +1,6 @@
 # Table I: PoseNet on each depth encoding alone (single, triple, normalized, colorized (jet), MND). 5 jobs.
 # The table's RGB row is the posenet_rgb job of the `models` sweep (or python -m reloc.train model=posenet_rgb).
-#   python -m reloc.train -m --config-dir sweeps --config-name encodings [experiment=smoke]
+#   python -m reloc.train -m --config-name encodings [experiment=smoke]
 defaults:
   - train
   - _self_

@@ -1,6 +1,6 @@
 # Where the dual-stream network concatenates its streams (the paper's section V-B): after the final
 # features (the paper's choice), after Icp-3 (regression 1) or after Icp-6 (regression 2). 3 jobs.
-#   python -m reloc.train -m --config-dir sweeps --config-name fusion [experiment=smoke]
+#   python -m reloc.train -m --config-name fusion [experiment=smoke]
 defaults:
   - train
   - _self_

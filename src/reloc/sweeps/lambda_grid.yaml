@@ -1,6 +1,6 @@
 # The orientation weights λ (loss.<stream>.beta) of the two streams on a grid (Hydra's basic sweeper):
 # the paper's 250 (colour) / 300 (depth), and 1/5 and 5 times them, 3 x 3 = 9 jobs.
-#   python -m reloc.train -m --config-dir sweeps --config-name lambda_grid [+stage=separate] [experiment=smoke]
+#   python -m reloc.train -m --config-name lambda_grid [+stage=separate] [experiment=smoke]
 defaults:
   - train
   - _self_

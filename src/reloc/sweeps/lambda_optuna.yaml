@@ -1,5 +1,5 @@
 # The orientation weights λ (loss.<stream>.beta) of the two streams, searched with Optuna's TPE sampler.
-#   python -m reloc.train -m --config-dir sweeps --config-name lambda_optuna [+stage=separate] [experiment=smoke]
+#   python -m reloc.train -m --config-name lambda_optuna [+stage=separate] [experiment=smoke]
 # Each trial trains in outputs/sweeps/lambda_optuna/<time>/<trial>/ and returns the objective
 # (conf/train.yaml objective.metrics; lower is better); Optuna's best is in optimization_results.yaml there.
 defaults:

@@ -1,6 +1,6 @@
 # Table II: PoseNet on RGB, on RGB + single depth (4 channels), on RGB + MND (6 channels), and the dual-stream
 # network (all three stages; its stage-two result is in each job's finetune_fc/metrics.json). 4 jobs.
-#   python -m reloc.train -m --config-dir sweeps --config-name models [experiment=smoke]
+#   python -m reloc.train -m --config-name models [experiment=smoke]
 defaults:
   - train
   - _self_

@@ -1,7 +1,7 @@
 # Recipe search, second round (PoseNet RGB, CPU default backbone and budget): the crop window against the
 # image (a square 112 crop of 149x112 frames, or a 96x128 crop that keeps 86% of each side, so a random
 # window moves the view by a few degrees only) and the learning rate. Chosen on the validation sequence.
-#   python -m reloc.train -m --config-dir sweeps --config-name recipe_crop
+#   python -m reloc.train -m --config-name recipe_crop
 defaults:
   - train
   - override model: posenet_rgb

@@ -1,7 +1,7 @@
 # Recipe search on the colour network alone (PoseNet RGB at the CPU default's backbone and budget): the
 # paper's λ (loss.color.beta) against a smaller one, and the learning rate, with the warm-up + cosine
 # schedule. Chosen on the validation sequence (the objective); the test conditions are reported, not searched.
-#   python -m reloc.train -m --config-dir sweeps --config-name recipe_rgb
+#   python -m reloc.train -m --config-name recipe_rgb
 defaults:
   - train
   - override model: posenet_rgb

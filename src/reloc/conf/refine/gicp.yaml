@@ -1,0 +1,36 @@
+# Refinement of the network's pose against a map of the scene built from its training frames (reloc.refine):
+# every test frame's depth is aligned to the map from several starts (the network's heads, the nearest training
+# poses, a PnP pose from ORB keypoints where colour is registered to depth), the best refined by generalized ICP
+# (small_gicp). A frame whose alignment is not accepted keeps the network's pose, flagged refined=false.
+_target_: reloc.refine.Refiner
+map:                    # the scene map, built from the training frames when a run ends ($RELOC_CACHE/maps)
+  frame_step: 2         # every n-th training frame
+  stride: 4             # back-project every n-th pixel of each row and column (of a 640-pixel-wide image; scaled)
+  voxel: 0.02           # map voxel size (m)
+  max_depth: 6.0        # depth beyond this (m) is left out
+  color: auto           # ORB keypoints of the training frames for visual starts: auto = where colour is registered
+                        # to depth (the rendered benchmark, TUM; not 7-Scenes), true, false
+  keypoints: 500        # ORB keypoints per training frame
+  neighbors: 10         # neighbours of a point for its GICP covariance
+stride: 4               # query depth: every n-th pixel (of a 640-pixel-wide image; scaled)
+coarse_voxel: 0.08      # query points for scoring the starts, voxel size (m)
+fine_voxel: 0.04        # query points for the final alignment, voxel size (m)
+coarse: [0.5, 0.25]     # VGICP voxel resolutions (m) every start is aligned through before it is scored
+fine: [0.1, 0.04]       # GICP correspondence distances (m) the best start is refined through (the robust cut-off)
+iterations: 15          # Gauss-Newton iterations per level at most
+inlier_distance: 0.03   # a query point within this (m) of the map is an inlier (the fitness and the scoring)
+nearest_train: 4        # the training poses nearest to the network's pose, as more starts
+min_valid_depth: 0.1    # a frame with less valid depth (fraction of pixels) is not refined
+visual:                 # PnP starts from ORB matches (null: off); used where the map has keypoints
+  n: 500                # ORB keypoints of the query
+  frames: 8             # matched against the keypoints of the n training frames nearest to the network's pose
+  ratio: 0.8            # Lowe's ratio test
+  reprojection_px: 3.0  # RANSAC inlier threshold (pixels)
+  min_inliers: 12       # fewer PnP inliers: no visual start
+visual_tolerance: 0.05  # the visual start is chosen when its inlier fraction is within this of the best start's
+free_ratio: 0.01        # directions of the Hessian below this share of its largest eigenvalue keep the visual pose
+# When a refined pose is accepted: auto chooses the thresholds on the validation split (the most frames with at
+# least `precision` of them within 5 cm / 5 deg); or {inlier_fraction, degeneracy, visual_inliers, margin}
+accept: auto
+precision: 0.99
+threads: 1              # small_gicp threads per alignment

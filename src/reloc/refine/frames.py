@@ -1,0 +1,111 @@
+"""Refinement of dataset frames: the ``refine`` config → a :class:`~reloc.refine.refiner.Refiner`, the map of a
+data module's training frames, the refinement of an evaluated split, and the acceptance thresholds chosen on a
+validation split.
+
+The frames are :class:`reloc.data.schema.Frame` records: the depth (full resolution, from its file), its
+intrinsics and, where the map holds keypoints (colour registered to depth), the colour image are read per frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from reloc.common.geometry import pose_errors
+from reloc.refine.refiner import AcceptRule, RefineResult, Refiner, choose_thresholds
+from reloc.refine.scene_map import SceneMap, map_for_frames
+
+log = logging.getLogger(__name__)
+
+__all__ = ["build_refiner", "calibrate", "frame_inputs", "map_of", "refine_frames"]
+
+#: what a refined pose must be within to count as correct when the thresholds are chosen (m, degrees)
+CORRECT = (0.05, 5.0)
+
+
+def build_refiner(node: Any) -> Refiner | None:
+    """The :class:`Refiner` of a ``refine`` config node (``_target_`` instantiated by Hydra); ``None`` for
+    ``refine=none`` (``_target_: null``), an empty node or ``None``."""
+    if node is None:
+        return None
+    from omegaconf import DictConfig, OmegaConf
+
+    plain = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
+    if not plain or plain.get("_target_") in (None, "null", "none"):
+        return None
+    from hydra.utils import instantiate
+
+    refiner = instantiate(plain, _convert_="all")
+    if not isinstance(refiner, Refiner):
+        raise ValueError(f"refine._target_={plain['_target_']!r}: expected a reloc.refine.Refiner, got "
+                         f"{type(refiner).__name__}")
+    return refiner
+
+
+def map_of(dm, refiner: Refiner, cache_dir: str | Path | None = None) -> tuple[SceneMap, Path]:
+    """The map of a :class:`reloc.data.datamodule.RelocDataModule`'s training frames with the refiner's map
+    settings, from the cache or built (``$RELOC_CACHE/maps``)."""
+    frames = dm.dataset("train").frames
+    root, split = dm.root_and_split("train")
+    return map_for_frames(frames, refiner.map_settings, name=f"{root} ({split})", source=dm.source,
+                          cache_dir=cache_dir)
+
+
+def frame_inputs(frame, with_color: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(depth (H, W) metres, K (3, 3), colour uint8 (3, H, W) or None)`` of a frame, read from its files; the
+    colour only when asked and of the depth image's size."""
+    from reloc.data.io import load_color, load_depth
+
+    if frame.depth_path is None:
+        raise ValueError(f"{frame.color_path}: the frame has no depth image; refinement needs depth (refine=none)")
+    depth = load_depth(frame.depth_path, scale=frame.depth_scale)[0]
+    color = load_color(frame.color_path) if with_color else None
+    if color is not None and color.shape[1:] != depth.shape:
+        color = None
+    return depth, np.asarray(frame.K, np.float64), color
+
+
+def refine_frames(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.ndarray]) -> list[RefineResult]:
+    """Refine every frame: ``starts`` maps a head's name to its ``(N, 7)`` poses of the ``N`` frames, the first
+    head's pose the one a frame keeps when its refinement is not accepted."""
+    n = len(frames)
+    for k, v in starts.items():
+        if len(v) != n:
+            raise ValueError(f"refine: {len(v)} poses of head {k!r} for {n} frames")
+    with_color = refiner.matcher is not None
+    out = []
+    for i, f in enumerate(frames):
+        depth, K, color = frame_inputs(f, with_color)
+        out.append(refiner.refine(depth, K, {k: np.asarray(v[i], np.float64) for k, v in starts.items()}, color=color))
+    return out
+
+
+def correct(results: Sequence[RefineResult], gt: np.ndarray, within: tuple[float, float] = CORRECT) -> np.ndarray:
+    """Whether each result's registered pose (accepted or not) is within ``within`` of the ground truth."""
+    ok = np.zeros(len(results), bool)
+    for i, r in enumerate(results):
+        if r.registered is not None:
+            pe, oe = pose_errors(torch.from_numpy(r.registered[None]), torch.from_numpy(np.asarray(gt[i:i + 1], np.float64)))
+            ok[i] = float(pe) <= within[0] and float(oe) <= within[1]
+    return ok
+
+
+def calibrate(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.ndarray], gt: np.ndarray,
+              split: str = "val") -> tuple[AcceptRule, list[RefineResult]]:
+    """Choose the refiner's acceptance thresholds on the frames of ``split`` (their ground truth ``gt`` ``(N, 7)``):
+    the rule accepting the most frames with at least ``refiner.precision`` of them within 5 cm / 5°
+    (:func:`~reloc.refine.refiner.choose_thresholds`). Sets ``refiner.accept``; returns the rule and the results."""
+    results = refine_frames(refiner, frames, starts)
+    ok = correct(results, gt)
+    rule = choose_thresholds([r.fitness for r in results], ok, precision=refiner.precision, split=split)
+    refiner.accept = rule
+    accepted = [r.judged(rule).refined for r in results]
+    log.info("refinement thresholds chosen on %s (%d frames, %d registered within 5 cm / 5°): %s; accepts %d",
+             split, len(results), int(ok.sum()), rule.as_dict(), int(sum(accepted)))
+    return rule, [r.judged(rule) for r in results]

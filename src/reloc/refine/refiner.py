@@ -1,0 +1,446 @@
+"""Refining a network's pose against a scene map: multi-start, coarse-to-fine generalized ICP of the frame's depth.
+
+A network regresses a camera pose to a few decimetres and degrees; the frame's own depth, aligned to the scene's
+map (:mod:`reloc.refine.scene_map`), pins it to millimetres where the geometry constrains it. :class:`Refiner`
+does, for one frame:
+
+1. **Source points**: the frame's valid depth at every ``stride``-th pixel (of a 640-pixel-wide image, scaled),
+   back-projected (Kornia), voxel-downsampled to ``source_voxel`` with per-point covariances (small_gicp).
+2. **Starts**: each candidate camera pose — the network's heads (fused, colour, depth: whichever the caller
+   gives) and the ``nearest_train`` training poses nearest to the first of them (distance + ``0.01 m/°`` × angle:
+   a wrong basin is often the training view next door).
+3. **Scoring**: every start is aligned at the coarsest level (``levels[0]``, the widest correspondence distance)
+   with small_gicp's generalized ICP, and scored by its inlier fraction: the share of source points whose nearest
+   map point lies within ``inlier_distance`` after that alignment (small_gicp's k-d tree of the map).
+4. **Refinement**: the best start goes on through the finer levels (``levels[1:]``: shrinking correspondence
+   distances are the robust kernel, a truncated quadratic whose cut-off is lowered as the pose converges).
+5. **Fitness** of the result: ``inlier_fraction`` (as in 3.), ``rmse_m`` (of the inliers' distances), the
+   geometry's weakest direction, ``degeneracy``: the smallest eigenvalue of the translation block of GICP's
+   Hessian (its Schur complement, per inlier) over the largest, near 0 where the frame's surfaces leave a direction
+   of motion free (a single wall, a floor); and ``margin``: the best start's inlier fraction minus that of the
+   best start that ended elsewhere (more than 5 cm / 5° away), low where the scene offers two fits.
+6. **Acceptance**: ``refined`` is true when ``inlier_fraction >= accept.inlier_fraction``, ``degeneracy >=
+   accept.degeneracy`` and ``margin >= accept.margin``. The thresholds are chosen on the validation split by
+   :func:`choose_thresholds` (``accept: auto``); a frame not accepted keeps the network's pose, flagged
+   ``refined = false``. A frame with less than ``min_valid_depth`` of its pixels valid is not registered at all
+   (``status: "too little depth"``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from reloc.common.geometry import matrix_to_pose, pose_to_matrix
+from reloc.refine.scene_map import MapError, MapSettings, SceneMap, backproject
+
+log = logging.getLogger(__name__)
+
+__all__ = ["AcceptRule", "FITNESS_FIELDS", "RefineResult", "Refiner", "choose_thresholds"]
+
+#: the fitness measures every refinement result carries (``predictions.csv`` columns ``refine_<name>``)
+FITNESS_FIELDS = ("inlier_fraction", "rmse_m", "degeneracy", "visual_inliers", "margin")
+
+
+@dataclasses.dataclass(frozen=True)
+class AcceptRule:
+    """When a refined pose is accepted: ``inlier_fraction`` and ``margin`` at least their thresholds, and the
+    geometry constraining every direction (``degeneracy`` at least its threshold) or the visual start agreeing with
+    at least ``visual_inliers`` PnP inliers."""
+
+    inlier_fraction: float = 0.6
+    degeneracy: float = 0.0
+    visual_inliers: float = math.inf
+    margin: float = 0.0
+    chosen_on: str = "config"  # "config", or the split the thresholds were chosen on ("val")
+
+    def accepts(self, fitness: Mapping[str, float]) -> bool:
+        f = {k: fitness.get(k, math.nan) for k in FITNESS_FIELDS}
+        if not (math.isfinite(f["inlier_fraction"]) and f["inlier_fraction"] >= self.inlier_fraction
+                and f["margin"] >= self.margin):
+            return False
+        return f["degeneracy"] >= self.degeneracy or f["visual_inliers"] >= self.visual_inliers
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["visual_inliers"] = None if math.isinf(self.visual_inliers) else self.visual_inliers
+        return d
+
+
+@dataclasses.dataclass
+class RefineResult:
+    """One frame's refinement: the refined camera-to-world ``pose`` ``(7,)`` (the network's pose when
+    ``refined`` is false), its fitness measures, the start it came from and the time it took."""
+
+    pose: np.ndarray
+    refined: bool
+    fitness: dict[str, float]
+    start: str
+    status: str  # "accepted", "rejected" (registered, not accepted) or why it was not registered
+    time_s: float = 0.0
+    registered: np.ndarray | None = None  # the aligned pose (7,), accepted or not; None when not registered
+    network: np.ndarray | None = None  # the network's pose (7,) that an unaccepted frame keeps
+
+    def judged(self, rule: AcceptRule) -> RefineResult:
+        """This result under another acceptance rule (the alignment is not run again)."""
+        if self.registered is None:
+            return self
+        ok = rule.accepts(self.fitness)
+        return dataclasses.replace(self, refined=ok, pose=(self.registered if ok else self.network).copy(),
+                                   status="accepted" if ok else "rejected")
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _as_matrix(pose: np.ndarray | torch.Tensor) -> np.ndarray:
+    p = torch.from_numpy(np.array(pose, np.float64))
+    return pose_to_matrix(p).numpy()
+
+
+def _as_pose(T: np.ndarray) -> np.ndarray:
+    return matrix_to_pose(torch.from_numpy(np.ascontiguousarray(T))).numpy()
+
+
+class Refiner:
+    """Refines camera poses against a :class:`SceneMap` (``conf/refine/gicp.yaml``; ``_target_`` instantiated).
+
+    ``refine(depth, K, starts)`` with ``depth`` ``(H, W)`` metres (0 invalid), ``K`` ``(3, 3)`` of that image and
+    ``starts`` an ordered mapping ``name -> (7,)`` camera-to-world pose (the first is the network's pose that an
+    unaccepted frame keeps) returns a :class:`RefineResult`.
+    """
+
+    def __init__(self, map: Mapping | MapSettings | None = None, stride: int = 4, coarse_voxel: float = 0.08,
+                 fine_voxel: float = 0.04, coarse: Sequence[float] = (0.5, 0.25), fine: Sequence[float] = (0.1, 0.04),
+                 iterations: int = 15, inlier_distance: float = 0.03,
+                 nearest_train: int = 4, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
+                 visual: Mapping | bool | None = None, visual_tolerance: float = 0.05, free_ratio: float = 0.01,
+                 min_inliers: float = 0.2, fine_method: str = "vgicp", accept: Mapping | str | None = "auto", precision: float = 0.99):
+        problems = []
+        if not (isinstance(stride, int) and stride >= 1):
+            problems.append(f"stride={stride!r}: expected an integer >= 1")
+        for key, v in (("coarse_voxel", coarse_voxel), ("fine_voxel", fine_voxel)):
+            if not (isinstance(v, (int, float)) and v > 0):
+                problems.append(f"{key}={v!r}: expected metres > 0")
+        coarse, fine = [float(x) for x in coarse], [float(x) for x in fine]
+        for key, v in (("coarse", coarse), ("fine", fine)):
+            if not v or any(not x > 0 for x in v) or v != sorted(v, reverse=True):
+                problems.append(f"{key}={v!r}: expected a list of sizes (m) > 0, largest first")
+        if not (isinstance(iterations, int) and iterations >= 1):
+            problems.append(f"iterations={iterations!r}: expected an integer >= 1")
+        if not inlier_distance > 0:
+            problems.append(f"inlier_distance={inlier_distance!r}: expected metres > 0")
+        if not (isinstance(nearest_train, int) and nearest_train >= 0):
+            problems.append(f"nearest_train={nearest_train!r}: expected an integer >= 0")
+        if not 0 <= min_valid_depth < 1:
+            problems.append(f"min_valid_depth={min_valid_depth!r}: expected a fraction in [0, 1)")
+        if not 0 < precision <= 1:
+            problems.append(f"precision={precision!r}: expected a fraction in (0, 1]")
+        if problems:
+            raise ValueError("refine: " + "; ".join(problems))
+        self.precision = float(precision)
+        self.map_settings = MapSettings.coerce(map)
+        self.stride, self.coarse_voxel, self.fine_voxel = stride, float(coarse_voxel), float(fine_voxel)
+        self.coarse, self.fine = coarse, fine
+        self.iterations, self.inlier_distance = iterations, float(inlier_distance)
+        self.nearest_train, self.min_valid_depth = nearest_train, float(min_valid_depth)
+        self.neighbors, self.threads = int(neighbors), int(threads)
+        self.visual = None if visual in (None, False) else ({} if visual is True else dict(visual))
+        self.visual_tolerance, self.free_ratio = float(visual_tolerance), float(free_ratio)
+        self.min_inliers = float(min_inliers)
+        if fine_method not in ("vgicp", "gicp"):
+            raise ValueError(f"refine: fine_method={fine_method!r}: expected vgicp or gicp")
+        self.fine_method = fine_method
+        self.matcher = None
+        self.auto_accept = accept in ("auto", None)
+        if self.auto_accept:
+            self.accept = AcceptRule()
+        else:
+            rule = {k: (math.inf if v is None else v) for k, v in dict(accept).items() if k != "chosen_on"}
+            self.accept = AcceptRule(**rule, chosen_on=str(dict(accept).get("chosen_on", "config")))
+        self.scene: SceneMap | None = None
+        self._voxelmaps: dict[float, Any] = {}
+        self._grids: dict[tuple, torch.Tensor] = {}
+
+    # --------------------------------------------------------------------------- setup
+    def use_map(self, scene: SceneMap) -> Refiner:
+        """Register against ``scene`` (its cloud, covariances and k-d tree are built once here)."""
+        if MapSettings.coerce(scene.meta["settings"]) != self.map_settings:
+            raise MapError(f"the map {scene.meta.get('name') or scene.meta.get('dataset')} was built with "
+                           f"{scene.meta['settings']}, refine.map asks for {self.map_settings.as_dict()}")
+        import small_gicp
+
+        target, _ = scene.prepare()
+        self.scene = scene
+        self._voxelmaps = {}
+        self._occupied = self._occupancy(np.asarray(scene.points, np.float64))
+        self._offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
+        self.matcher = None
+        if self.visual is not None and scene.keypoints is not None:
+            from reloc.refine.features import FeatureMatcher
+
+            kp = scene.keypoints
+            self.matcher = FeatureMatcher(kp["xyz"], kp["desc"], kp["frame"], **self.visual)
+        for res in self.coarse + (self.fine if self.fine_method == "vgicp" else []):  # VGICP's Gaussian voxel maps
+            vm = small_gicp.GaussianVoxelMap(res)
+            vm.insert(target)
+            self._voxelmaps[res] = vm
+        return self
+
+    def settings(self) -> dict:
+        """What this refiner does, for metrics.json."""
+        return {"stride": self.stride, "coarse_voxel": self.coarse_voxel, "fine_voxel": self.fine_voxel,
+                "coarse": self.coarse, "fine": self.fine,
+                "iterations": self.iterations, "inlier_distance": self.inlier_distance,
+                "nearest_train": self.nearest_train, "min_valid_depth": self.min_valid_depth,
+                "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
+                "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
+                "min_inliers": self.min_inliers, "fine_method": self.fine_method,
+                "accept": self.accept.as_dict(), "map": self.map_settings.as_dict()}
+
+    # ---------------------------------------------------------------------------- steps
+    def source(self, depth: np.ndarray | torch.Tensor, K: np.ndarray | torch.Tensor):
+        """The frame's source clouds for registration (small_gicp ``PointCloud``s with covariances, downsampled to
+        ``coarse_voxel`` and ``fine_voxel``) and its valid-depth fraction; ``(None, None)`` for the clouds when too
+        little depth is valid."""
+        import small_gicp
+
+        d = np.asarray(depth.detach().cpu() if isinstance(depth, torch.Tensor) else depth, np.float32)
+        d = d.reshape(d.shape[-2:])
+        valid = float(np.mean((d > 0) & np.isfinite(d)))
+        if valid < max(self.min_valid_depth, 1e-9):
+            return (None, None), valid
+        stride = max(1, int(round(self.stride * d.shape[1] / 640.0)))
+        xyz, _ = backproject(d, K, stride, self.map_settings.max_depth, grids=self._grids)
+        clouds = []
+        for voxel in (self.coarse_voxel, self.fine_voxel):
+            cloud, _ = small_gicp.preprocess_points(xyz, downsampling_resolution=voxel, num_neighbors=self.neighbors,
+                                                    num_threads=self.threads)
+            clouds.append(cloud if cloud.size() >= 3 * self.neighbors else None)
+        return (tuple(clouds) if all(c is not None for c in clouds) else (None, None)), valid
+
+    def _coarse(self, cloud, T: np.ndarray):
+        """``cloud`` aligned from ``T`` through the coarse levels (VGICP on the map's Gaussian voxel maps)."""
+        import small_gicp
+
+        r = None
+        for res in self.coarse:
+            r = small_gicp.align(self._voxelmaps[res], cloud, T, max_correspondence_distance=2 * res,
+                                 num_threads=self.threads, max_iterations=self.iterations)
+            T = r.T_target_source
+        return r
+
+    def _fine(self, cloud, T: np.ndarray):
+        """``cloud`` aligned from ``T`` through the fine levels: VGICP on Gaussian voxel maps of those sizes
+        (``fine_method: vgicp``), or GICP on the map's points and k-d tree with those correspondence distances
+        (``gicp``; a k-d tree search is slow for points far from the map)."""
+        import small_gicp
+
+        r = None
+        if self.fine_method == "vgicp":
+            for res in self.fine:
+                r = small_gicp.align(self._voxelmaps[res], cloud, T, max_correspondence_distance=2 * res,
+                                     num_threads=self.threads, max_iterations=self.iterations)
+                T = r.T_target_source
+            return r
+        target, tree = self.scene.prepare()
+        for dist in self.fine:
+            r = small_gicp.align(target, cloud, tree, init_T_target_source=T, registration_type="GICP",
+                                 max_correspondence_distance=dist, num_threads=self.threads,
+                                 max_iterations=self.iterations)
+            T = r.T_target_source
+        return r
+
+    def _occupancy(self, points: np.ndarray) -> np.ndarray:
+        """Sorted keys of the ``inlier_distance``-sized voxels that hold map points."""
+        return np.unique(self._keys(np.floor(points / self.inlier_distance).astype(np.int64)))
+
+    @staticmethod
+    def _keys(ijk: np.ndarray) -> np.ndarray:
+        ijk = ijk + (1 << 20)  # 21 bits per axis: +-1e6 voxels
+        return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+    def inliers(self, cloud, T: np.ndarray, rmse: bool = False) -> tuple[float, float]:
+        """``(inlier fraction, RMSE of the inliers' distances in m or NaN)`` of ``cloud`` placed by ``T`` in the map.
+
+        A point is an inlier when one of the 27 ``inlier_distance``-sized voxels around its own holds a map point
+        (every point within ``inlier_distance`` of the map is one; a hash look-up, so a pose far off the map costs
+        no more than one on it); with ``rmse`` the inliers' distances to their nearest map point (k-d tree).
+        """
+        pts = cloud.points()[:, :3] @ T[:3, :3].T + T[:3, 3]
+        ijk = np.floor(pts / self.inlier_distance).astype(np.int64)
+        hit = np.zeros(len(pts), bool)
+        for off in self._offsets:
+            keys = self._keys(ijk + off)
+            pos = np.searchsorted(self._occupied, keys).clip(0, len(self._occupied) - 1)
+            hit |= self._occupied[pos] == keys
+        err = math.nan
+        if rmse and hit.any():
+            _, tree = self.scene.prepare()
+            _, sq = tree.batch_nearest_neighbor_search(pts[hit], num_threads=self.threads)
+            d = np.sqrt(np.asarray(sq, np.float64))
+            err = float(np.sqrt(np.mean(d[d < self.inlier_distance] ** 2))) if (d < self.inlier_distance).any() else err
+        return float(hit.mean()), err
+
+    @staticmethod
+    def degeneracy(H: np.ndarray) -> float:
+        """Smallest over largest eigenvalue of the translation block of a GICP Hessian (small_gicp orders the
+        tangent space rotation, then translation), after the rotation is marginalised (Schur complement)."""
+        H = np.asarray(H, np.float64)
+        Hrr, Hrt, Htt = H[:3, :3], H[:3, 3:], H[3:, 3:]
+        try:
+            S = Htt - Hrt.T @ np.linalg.solve(Hrr, Hrt)
+        except np.linalg.LinAlgError:
+            return 0.0
+        ev = np.linalg.eigvalsh((S + S.T) / 2)
+        return float(max(ev[0], 0.0) / ev[-1]) if ev[-1] > 0 else 0.0
+
+    def candidate_starts(self, starts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``starts`` as 4x4 matrices, plus the ``nearest_train`` training poses nearest to the first start."""
+        mats = {k: _as_matrix(v) for k, v in starts.items()}
+        if self.nearest_train and self.scene is not None and len(self.scene.train_poses):
+            for j in self.nearest_frames(next(iter(mats.values())), self.nearest_train):
+                mats[f"train-{int(j)}"] = _as_matrix(self.scene.train_poses[j])
+        return mats
+
+    # ------------------------------------------------------------------------------ all
+    def visual_start(self, color, K, first: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """The PnP pose (4x4) of ``color`` from the keypoints of the ``visual_frames`` training frames nearest to
+        ``first`` (a 4x4 start), and its inliers; ``(None, 0)`` without keypoints or an agreeing set."""
+        if self.matcher is None or color is None:
+            return None, 0
+        c = np.asarray(color.detach().cpu() if isinstance(color, torch.Tensor) else color)
+        if c.dtype != np.uint8:
+            raise ValueError(f"refine: colour must be uint8 (3, H, W) RGB, got {c.dtype} {c.shape}")
+        near = self.nearest_frames(first, self.matcher.frames)
+        pose, n = self.matcher.locate(c.reshape(3, *c.shape[-2:]), K, near)
+        return (None, n) if pose is None else (_as_matrix(pose), n)
+
+    @staticmethod
+    def hold_free_directions(T_start: np.ndarray, T_end: np.ndarray, H: np.ndarray, ratio: float,
+                             length: float = 1.0) -> np.ndarray:
+        """``T_end`` with its motion away from ``T_start`` removed along the directions GICP's Hessian ``H`` leaves
+        free, so that the start's pose stands there: a wall leaves two translations and a turn about its normal
+        free, which the alignment would otherwise fill with noise.
+
+        ``H`` is small_gicp's ``6 x 6`` Hessian in the camera frame (rotation, then translation; the pose moves as
+        ``T · exp(δ)``). Rotations are scaled by ``length`` metres (a radian counts as that much motion); the free
+        directions are the eigenvectors of the scaled Hessian whose eigenvalue is below ``ratio`` × the largest.
+        """
+        from scipy.spatial.transform import Rotation
+
+        D = np.r_[np.full(3, 1.0 / length), np.ones(3)]
+        Hs = D[:, None] * np.asarray(H, np.float64) * D[None, :]
+        ev, V = np.linalg.eigh((Hs + Hs.T) / 2)
+        free = V[:, ev < ratio * max(ev[-1], 1e-12)]
+        if not free.shape[1]:
+            return T_end
+        R0 = T_start[:3, :3]
+        rel = R0.T @ T_end[:3, :3]
+        xi = np.r_[Rotation.from_matrix(rel).as_rotvec() * length, R0.T @ (T_end[:3, 3] - T_start[:3, 3])]
+        xi = xi - free @ (free.T @ xi)
+        out = np.eye(4)
+        out[:3, :3] = R0 @ Rotation.from_rotvec(xi[:3] / length).as_matrix()
+        out[:3, 3] = T_start[:3, 3] + R0 @ xi[3:]
+        return out
+
+    def refine(self, depth, K, starts: Mapping[str, np.ndarray], color=None) -> RefineResult:
+        """Refine one frame: ``depth`` ``(H, W)`` metres, ``K`` its intrinsics, ``starts`` ``name -> (7,)`` poses
+        (the first is the network's), ``color`` uint8 ``(3, H, W)`` registered to ``depth`` (for the visual start;
+        ``None``: depth only)."""
+        if self.scene is None:
+            raise MapError("refine: no map (Refiner.use_map(SceneMap.load(...)) first)")
+        t0 = time.perf_counter()
+        if not starts:
+            raise ValueError("refine: no start pose given")
+        network = np.asarray(next(iter(starts.values())), np.float64)
+        nan = {k: math.nan for k in FITNESS_FIELDS}
+        (coarse, fine), valid = self.source(depth, K)
+        if coarse is None:
+            return RefineResult(network.copy(), False, nan, "", f"too little depth ({valid:.0%} of the pixels valid)",
+                                time.perf_counter() - t0, None, network.copy())
+        cands = self.candidate_starts(starts)
+        T_vis, n_vis = self.visual_start(color, K, next(iter(cands.values())))
+        if T_vis is not None:
+            cands["visual"] = T_vis
+        scored = []
+        for name, T0 in cands.items():
+            T = self._coarse(coarse, T0).T_target_source
+            scored.append((self.inliers(coarse, T)[0], name, T))
+        scored.sort(key=lambda s: -s[0])
+
+        def near(Ta, Tb):
+            return np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) <= 0.05 and _angle_deg(Ta[:3, :3], Tb[:3, :3]) <= 5.0
+
+        best_frac, best_name, T = scored[0]
+        # the visual start, where it explains the frame about as well, fixes what the geometry leaves free: it is
+        # refined from the PnP pose itself (the coarse levels may slide it along a wall), and keeps that pose along
+        # the directions the fine alignment leaves free
+        vis = next((s for s in scored if s[1] == "visual"), None)
+        if best_frac < self.min_inliers:  # no start explains the frame: not worth the fine levels
+            fitness = {**nan, "inlier_fraction": best_frac, "visual_inliers": 0.0, "margin": 0.0}
+            return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
+                                _as_pose(T), network.copy()).judged(self.accept)
+        if vis is not None and vis[0] >= best_frac - self.visual_tolerance:
+            best_frac, best_name = vis[0], "visual"
+            res = self._fine(fine, T_vis)
+            T = self.hold_free_directions(T_vis, res.T_target_source, res.H, self.free_ratio)
+        else:
+            res = self._fine(fine, T)
+            T = res.T_target_source
+        agrees = vis is not None and near(vis[2], T) or (T_vis is not None and near(T_vis, T))
+        # the best start that ended elsewhere: how well a different fit explains the frame
+        rival = max((f for f, _, Ti in scored if not near(Ti, T)), default=0.0)
+        frac, rmse = self.inliers(fine, T, rmse=True)
+        fitness = {"inlier_fraction": frac, "rmse_m": rmse, "degeneracy": self.degeneracy(res.H),
+                   "visual_inliers": float(n_vis if agrees else 0), "margin": float(best_frac - rival)}
+        registered = _as_pose(T)
+        return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
+                            registered, network.copy()).judged(self.accept)
+
+    def nearest_frames(self, T: np.ndarray, k: int) -> np.ndarray:
+        """Indices of the ``k`` training poses of the map nearest to the 4x4 pose ``T`` (metres + 0.01 × degrees)."""
+        train = self.scene.train_poses
+        q0 = matrix_to_pose(torch.from_numpy(np.ascontiguousarray(T))).numpy()[3:]
+        dots = np.abs(train[:, 3:] @ q0).clip(0, 1)
+        score = np.linalg.norm(train[:, :3] - T[:3, 3], axis=1) + 0.01 * np.degrees(2 * np.arccos(dots))
+        return np.argsort(score, kind="stable")[:k]
+
+
+def choose_thresholds(fitness: Sequence[Mapping[str, float]], correct: Sequence[bool], precision: float = 0.99,
+                      split: str = "val") -> AcceptRule:
+    """The acceptance rule that accepts the most frames of a validation split while at least ``precision`` of the
+    accepted ones are ``correct`` (within 5 cm / 5° of the ground truth): a grid over the quantiles of each measure
+    of :class:`AcceptRule`. With no rule reaching ``precision`` (or no frame registered), a rule that accepts
+    nothing (inlier fraction above 1)."""
+    keys = ("inlier_fraction", "degeneracy", "visual_inliers", "margin")
+    F = {k: np.array([f.get(k, math.nan) for f in fitness], np.float64) for k in keys}
+    ok = np.asarray(correct, bool)
+    finite = np.isfinite(F["inlier_fraction"])
+    best, best_n = AcceptRule(inlier_fraction=1.01, chosen_on=split), 0
+    if not finite.any():
+        return best
+    grids = {k: np.unique(np.r_[0.0, np.nanquantile(np.nan_to_num(v[finite]), np.linspace(0, 1, 11))])
+             for k, v in F.items()}
+    grids["visual_inliers"] = np.unique(np.r_[grids["visual_inliers"], math.inf])
+    vals = {k: np.nan_to_num(v, nan=-math.inf) for k, v in F.items()}
+    for a in grids["inlier_fraction"]:
+        base = finite & (vals["inlier_fraction"] >= a)
+        for m in grids["margin"]:
+            base_m = base & (vals["margin"] >= m)
+            for d in grids["degeneracy"]:
+                for v in grids["visual_inliers"]:
+                    sel = base_m & ((vals["degeneracy"] >= d) | (vals["visual_inliers"] >= v))
+                    n = int(sel.sum())
+                    if n > best_n and ok[sel].mean() >= precision:
+                        best, best_n = AcceptRule(float(a), float(d), float(v), float(m), chosen_on=split), n
+    return best
