@@ -48,6 +48,7 @@ from reloc.experiment.objective import Objective, ObjectiveError
 from reloc.experiment.config_check import check_added_keys, check_config
 from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume_loader
 from reloc.experiment.provenance import config_differences, weight_config
+from reloc.scoring.refinement import stage_refiner
 from reloc.scoring.scorer import evaluate_stage
 from reloc.experiment.loggers import build_loggers, finish_loggers
 from reloc.common.paths import CONF_DIR
@@ -512,13 +513,18 @@ class Runner:
         module.accelerate(channels_last=False)
         with self.rank_zero_writes(trainer, f"stage {name}") as zero:  # DDP: rank zero evaluates and writes
             if zero:
+                # the scene map beside the checkpoint and the refinement thresholds chosen on validation, also
+                # without a test evaluation, so the checkpoint can refine (reloc.scoring.refinement)
+                with self.clock.phase("refine_setup"):
+                    refiner = stage_refiner(cfg.get("refine"), module, self.dm, stage_dir,
+                                            device=trainer.strategy.root_device, precision=cfg.trainer.precision)
                 if cfg.evaluate_at_end:
                     # the core of `python -m reloc.evaluate` (same numbers): writes stage_dir/eval-test/, logs test/...
                     with self.clock.phase("test"):
                         result["test"] = evaluate_stage(module, self.dm, self.layout.eval_dir(name, "test"),
                                                         checkpoint=final, device=trainer.strategy.root_device,
                                                         precision=cfg.trainer.precision, loggers=eval_loggers,
-                                                        step=steps)
+                                                        step=steps, refiner=refiner)
                 # the resolved config this stage was trained with (reloc.reproduce reuses a stage when it matches)
                 write_text(self.layout.config(name), OmegaConf.to_yaml(cfg, resolve=True))
                 result["phases"] = self.stage_phases(clock_at_start, t0)
@@ -682,19 +688,27 @@ def results_table(results: dict[str, dict]) -> str:
     for info in STAGE_TABLE:  # each stage's headline heads, e.g. "dual-stream (stage 2)"; the PoseNet by its label
         test = results.get(info.name, {}).get("test")
         if test is not None:
-            rows += [(f"{_TABLE_HEADS[h]} ({info.label})" if h in _TABLE_HEADS else info.label, test[h])
-                     for h in info.headline_heads]
+            for h in info.headline_heads:
+                label = f"{_TABLE_HEADS[h]} ({info.label})" if h in _TABLE_HEADS else info.label
+                rows.append((label, test[h]))
+                if f"{h}/refined" in test:  # the pose refined against the scene map (reloc.refine)
+                    rows.append(("  refined", test[f"{h}/refined"]))
     if "baseline" in results and "test" in results["baseline"]:
         name = {"posenet_rgb": "PoseNet RGB"}.get(results["baseline"].get("baseline"), results["baseline"].get("baseline"))
         rows.append((f"{name}, same budget", results["baseline"]["test"]["pose"]))
+        if "pose/refined" in results["baseline"]["test"]:
+            rows.append(("  refined", results["baseline"]["test"]["pose/refined"]))
     if not rows:
         return "(no test results)"
     conds = ["all"] + [c for c in rows[0][1] if c != "all"]
-    head = f"{'median error (m / deg)':<26}" + "".join(f"{c:>18}" for c in conds)
+    head = f"{'median error (m / deg)':<26}" + "".join(f"{c:>18}" for c in conds) + f"{'5cm/5°':>9}{'flagged':>9}"
     lines = [head, "-" * len(head)]
     for label, m in rows:
         cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m else f"{'-':>18}" for c in conds)
-        lines.append(f"{label:<26}{cells}")
+        recall = m["all"].get("recall_5cm_5deg")
+        flagged = m["all"].get("refined_fraction")
+        lines.append(f"{label:<26}{cells}{'-' if recall is None else f'{recall:.0%}':>9}"
+                     f"{'' if flagged is None else f'{flagged:.0%}':>9}")
     n = {c: rows[0][1][c]["n"] for c in conds}
     lines.append("frames: " + ", ".join(f"{c} {n[c]}" for c in conds))
     for info in STAGE_TABLE:
