@@ -77,9 +77,11 @@ def test_find_evaluations_from_experiment_stage_eval_glob_and_file(run):
     assert [e.samples for e in found] == [0, 0, 0, 3] and [e.bayesian for e in found] == [False] * 3 + [True]
     assert [e.stage for e in found] == ["separate", "finetune_fc", "finetune_all", "finetune_all"]
     assert {e.run for e in found} == {"smoke"} and {e.split for e in found} == {"test"}
-    assert found[0].heads == ("color", "depth") and found[0].primary_head == "color"
-    assert found[3].heads == ("color", "depth", "fused") and found[3].primary_head == "fused"
-    assert found[3].predictions == {h: run.bayes / f"predictions-{h}.csv" for h in ("color", "depth", "fused")}
+    # the primary head refined against the scene map: its rows are the refined_* columns of the head's file
+    assert found[0].heads == ("color", "depth", "color/refined") and found[0].primary_head == "color"
+    assert found[3].heads == ("color", "depth", "fused", "fused/refined") and found[3].primary_head == "fused"
+    assert found[3].predictions == {**{h: run.bayes / f"predictions-{h}.csv" for h in ("color", "depth", "fused")},
+                                    "fused/refined": run.bayes / "predictions-fused.csv"}
 
     assert [e.label for e in runs.find_evaluations(run.exp / "finetune_all")] == LABELS[2:]
     assert [e.folder for e in runs.find_evaluations(str(run.bayes))] == [run.bayes]
@@ -112,17 +114,19 @@ def test_loaded_numbers_are_the_files_numbers(run):
         metrics = read_json(info.folder / "metrics.json")
         assert ev.metrics == metrics
         for head in metrics["heads"]:
-            cols = read_csv(info.folder / f"predictions-{head}.csv")
+            base, _, refined = head.partition("/")
+            cols = read_csv(info.folder / f"predictions-{base}.csv")
             pred = ev.predictions[head]
             assert list(pred["path"]) == cols["path"] and list(pred["condition"]) == cols["condition"]
-            for key in ("position_error_m", "orientation_error_deg", "gt_x", "pred_qz"):
-                np.testing.assert_array_equal(pred[key], np.array(cols[key], dtype=np.float64))
+            for key in ("position_error_m", "orientation_error_deg", "gt_x", "pred_qz"):  # refined: refined_* columns
+                col = key if not refined or key == "gt_x" else ("refined_" + key.removeprefix("pred_"))
+                np.testing.assert_array_equal(pred[key], np.array(cols[col], dtype=np.float64))
             assert ("position_std_m" in pred) == info.bayesian
             # the summary's numbers are metrics.json's, and those are the CSV's medians
             rows = {r["condition"]: r for r in runs.summary_rows([ev]) if r["head"] == head}
             assert set(rows) == set(metrics["heads"][head]) == {"all", "normal", "night"}
             conds = np.array(cols["condition"])
-            err = np.array(cols["position_error_m"], dtype=np.float64)
+            err = np.array(cols["refined_position_error_m" if refined else "position_error_m"], dtype=np.float64)
             for cond, r in rows.items():
                 s = metrics["heads"][head][cond]
                 assert (r["label"], r["n"], r["median_position_m"], r["within_1m_10deg"]) == \

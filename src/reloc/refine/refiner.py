@@ -430,17 +430,23 @@ def choose_thresholds(fitness: Sequence[Mapping[str, float]], correct: Sequence[
     if not finite.any():
         return best
     grids = {k: np.unique(np.r_[0.0, np.nanquantile(np.nan_to_num(v[finite]), np.linspace(0, 1, 11))])
-             for k, v in F.items()}
+             for k, v in F.items() if k != "inlier_fraction"}
     grids["visual_inliers"] = np.unique(np.r_[grids["visual_inliers"], math.inf])
     vals = {k: np.nan_to_num(v, nan=-math.inf) for k, v in F.items()}
-    for a in grids["inlier_fraction"]:
-        base = finite & (vals["inlier_fraction"] >= a)
-        for m in grids["margin"]:
-            base_m = base & (vals["margin"] >= m)
-            for d in grids["degeneracy"]:
-                for v in grids["visual_inliers"]:
-                    sel = base_m & ((vals["degeneracy"] >= d) | (vals["visual_inliers"] >= v))
-                    n = int(sel.sum())
-                    if n > best_n and ok[sel].mean() >= precision:
-                        best, best_n = AcceptRule(float(a), float(d), float(v), float(m), chosen_on=split), n
+    order = np.argsort(-vals["inlier_fraction"], kind="stable")  # every inlier threshold at once: a prefix
+    inl_sorted = vals["inlier_fraction"][order]
+    last = np.r_[inl_sorted[1:] != inl_sorted[:-1], True]  # a threshold takes every frame of its value
+    for m in grids["margin"]:
+        base_m = finite & (vals["margin"] >= m)
+        for d in grids["degeneracy"]:
+            for v in grids["visual_inliers"]:
+                sel = (base_m & ((vals["degeneracy"] >= d) | (vals["visual_inliers"] >= v)))[order]
+                n = np.cumsum(sel)
+                good = np.cumsum(sel & ok[order])
+                feasible = last & (n > 0) & (good >= precision * n)
+                if feasible.any():
+                    i = int(np.flatnonzero(feasible)[np.argmax(n[feasible])])
+                    if n[i] > best_n:
+                        best_n = int(n[i])
+                        best = AcceptRule(float(inl_sorted[i]), float(d), float(v), float(m), chosen_on=split)
     return best

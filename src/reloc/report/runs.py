@@ -57,11 +57,11 @@ import numpy as np
 from reloc.common.atomic import atomic_open
 from reloc.experiment.layout import EVAL_PREFIX, METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import FINAL_ORDER, STAGE_NAMES
-from reloc.scoring.scorer import HEAD_LABELS, KEEP_FRACTIONS, table_rows
+from reloc.scoring.scorer import KEEP_FRACTIONS, head_label, table_rows
 from reloc.common.errors import THRESHOLDS
 from reloc.common.paths import ANALYSIS_NOTEBOOK
 from reloc.report.figures import pyplot, save_figure
-from reloc.scoring.predictions import load_predictions
+from reloc.scoring.predictions import load_predictions, refined_view
 from reloc.report.tables import markdown_table, order_conditions
 
 log = logging.getLogger(__name__)
@@ -231,7 +231,9 @@ def read_metrics(path: str | Path) -> dict[str, Any]:
 def _prediction_files(folder: Path, metrics: dict) -> dict[str, Path]:
     """head -> CSV for the heads of ``metrics`` whose file exists."""
     per_head = ((metrics.get("files") or {}).get("per_head") or {}) if isinstance(metrics.get("files"), dict) else {}
-    candidates = {h: folder / per_head.get(h, f"predictions-{h}.csv") for h in metrics["heads"]}
+    # a refined head's rows are its network head's file, in the refined_* columns (reloc.scoring.predictions)
+    candidates = {h: folder / per_head.get(h.partition("/")[0], f"predictions-{h.partition('/')[0]}.csv")
+                  for h in metrics["heads"]}
     out = {h: path for h, path in candidates.items() if path.is_file()}
     primary = metrics["primary_head"]
     if primary not in out and (folder / "predictions.csv").is_file():
@@ -375,6 +377,8 @@ def load_evaluation(folder: str | Path | EvaluationFolder) -> Evaluation:
         if csv_path is None:
             raise RunsError(f"{info.folder}: {METRICS_JSON} lists head {h!r} but there is no predictions-{h}.csv")
         cols = load_predictions(csv_path)
+        if h.endswith("/refined"):
+            cols = refined_view(cols)
         n_rows, n_expected = len(cols["position_error_m"]), int(metrics["heads"][h]["all"]["n"])
         if n_rows != n_expected:
             raise RunsError(
@@ -431,7 +435,7 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], title: str | None = None
               *(f"≤ {m:g} m, {d:g}°" for m, d in THRESHOLDS)]
     body = []
     for r in rows:
-        body.append([r["label"], HEAD_LABELS.get(r["head"], r["head"]), r["condition"], str(r["n"]),
+        body.append([r["label"], head_label(r["head"]), r["condition"], str(r["n"]),
                      _cell(r["median_position_m"], ".3f"), _cell(r["median_orientation_deg"], ".2f"),
                      *(_percent(r.get(k)) for k in _FRACTION_KEYS)])
     return markdown_table(header, body, ["l", "l", "l", "r", "r", "r", "r", "r", "r"], title)
@@ -466,7 +470,7 @@ def improvement_args(evals: Sequence[Evaluation], focus: Evaluation) -> dict[str
         "model": focus.metrics["heads"]["fused"],
         "baseline_name": name,
         "model_name": "Dual-stream",
-        "title": f"Improvement of {focus.label} (fused) over {base.label} ({HEAD_LABELS.get(head, head)})",
+        "title": f"Improvement of {focus.label} (fused) over {base.label} ({head_label(head)})",
     }
 
 
@@ -487,10 +491,10 @@ def uncertainty_markdown(ev: Evaluation) -> str:
         if not u:
             continue
         s = ev.metrics["heads"][h]["all"]
-        body.append([HEAD_LABELS.get(h, h), f"100 % ({s['n']})", f"{s['median_position_m']:.3f}",
+        body.append([head_label(h), f"100 % ({s['n']})", f"{s['median_position_m']:.3f}",
                      f"{s['median_orientation_deg']:.2f}", rho(u, "position"), rho(u, "orientation")])
         for r in u.get("rejection") or []:
-            body.append([HEAD_LABELS.get(h, h), f"{100 * r['keep']:g} % ({r['n']})",
+            body.append([head_label(h), f"{100 * r['keep']:g} % ({r['n']})",
                          f"{r['by_position_std']['median_position_m']:.3f}",
                          f"{r['by_orientation_std']['median_orientation_deg']:.2f}", "", ""])
     return markdown_table(header, body, ["l", "r", "r", "r", "r", "r"],
@@ -506,7 +510,7 @@ def cumulative_runs(evals: Iterable[Evaluation], head: str | None = None) -> dic
     out = {}
     for e in evals:
         h = head if head in e.predictions else e.info.primary_head
-        out[f"{e.label} · {HEAD_LABELS.get(h, h)}"] = e.errors(h)
+        out[f"{e.label} · {head_label(h)}"] = e.errors(h)
     if not out:
         raise RunsError("no evaluations to plot")
     return out
@@ -592,7 +596,7 @@ def uncertainty_figure(ev: Evaluation, out: str | Path, head: str | None = None,
         ax.set_ylabel(f"Median {what} error ({unit})")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"{ev.label} · {HEAD_LABELS.get(h, h)} · {ev.info.samples} samples per frame", fontsize=11)
+    fig.suptitle(f"{ev.label} · {head_label(h)} · {ev.info.samples} samples per frame", fontsize=11)
     fig.tight_layout()
     return save_figure(fig, out, dpi)
 

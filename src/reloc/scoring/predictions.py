@@ -19,7 +19,7 @@ import pandas as pd
 
 from reloc.common.atomic import write_text
 
-__all__ = ["ACTIVATION_COLUMNS", "DEPTH_COLUMNS", "OPTIONAL_PREDICTION_COLUMNS", "POSE_FIELDS", "PREDICTION_COLUMNS",
+__all__ = ["ACTIVATION_COLUMNS", "refined_view", "DEPTH_COLUMNS", "OPTIONAL_PREDICTION_COLUMNS", "POSE_FIELDS", "PREDICTION_COLUMNS",
            "PREDICT_COLUMNS", "TEXT_COLUMNS", "load_predictions", "write_predictions_csv"]
 
 #: a pose's fields, in the order of every pose array and file (position, then the quaternion w x y z)
@@ -105,3 +105,20 @@ def load_predictions(csv_path: str | Path, required: Sequence[str] = PREDICTION_
             out[f"{who}_quat"] = np.stack([out[f"{who}_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
     return out
 
+
+
+def refined_view(cols: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The columns of a head's predictions with its refined pose and errors (``refined_*``, written beside the
+    network's by an evaluation with refinement) in place of the network's: what ``<head>/refined`` predicted."""
+    missing = [c for c in ("refined_position_error_m", "refined_orientation_error_deg", "refined") if c not in cols]
+    if missing:
+        raise ValueError(f"no refined predictions: missing column(s) {', '.join(missing)}")
+    out = dict(cols)
+    for f in POSE_FIELDS:
+        out[f"pred_{f}"] = cols[f"refined_{f}"]
+    out["position_error_m"] = cols["refined_position_error_m"]
+    out["orientation_error_deg"] = cols["refined_orientation_error_deg"]
+    if "pred_xyz" in cols:
+        out["pred_xyz"] = np.stack([out[f"pred_{a}"] for a in "xyz"], axis=1).reshape(-1, 3)
+        out["pred_quat"] = np.stack([out[f"pred_q{a}"] for a in "wxyz"], axis=1).reshape(-1, 4)
+    return out

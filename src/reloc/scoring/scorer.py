@@ -413,7 +413,7 @@ def build_metrics(result: EvalResult, meta: dict | None = None) -> dict:
         "heads": head_metrics(result),
     })
     if result.samples > 1:
-        metrics["uncertainty"] = {h: uncertainty_metrics(r) for h, r in result.heads.items()}
+        metrics["uncertainty"] = {h: uncertainty_metrics(r) for h, r in result.heads.items() if r.refinement is None}
     acts = activation_stats(result)
     if acts:
         metrics["activations"] = acts

@@ -1,0 +1,191 @@
+"""Refinement against a scene map (reloc.refine): analytic rooms ray-cast by tests/refine_scenes.py."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from reloc.common.geometry import pose_errors
+from reloc.refine.refiner import AcceptRule, Refiner, choose_thresholds
+from reloc.refine.scene_map import MapError, MapSettings, SceneMap, backproject, build_map, map_for_frames
+
+from refine_scenes import BOXES, K, ROOM, matrix, perturbed, pose_of, render_depth, rotation, training_views, write_frame
+
+pytestmark = pytest.mark.xdist_group("refine")
+
+SETTINGS = {"frame_step": 1}
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """The furnished room's training frames and their map."""
+    folder = tmp_path_factory.mktemp("room")
+    frames = [write_frame(folder, i, T) for i, T in enumerate(training_views())]
+    return frames, build_map(frames, SETTINGS, name="room", source="tum")
+
+
+def errors(pose, T):
+    pe, oe = pose_errors(torch.from_numpy(np.asarray(pose, np.float64))[None], torch.from_numpy(pose_of(T))[None])
+    return float(pe), float(oe)
+
+
+def test_backproject_matches_the_pinhole_model():
+    Kc = np.array([[100.0, 0, 20], [0, 100.0, 15], [0, 0, 1]])
+    d = np.full((30, 40), 2.0)
+    d[0, 1] = 0.0  # invalid: left out
+    pts, idx = backproject(d, Kc, 1)
+    assert len(pts) == 30 * 40 - 1 and 1 not in idx
+    np.testing.assert_allclose(pts[0], [(0 - 20) / 100 * 2, (0 - 15) / 100 * 2, 2.0])
+    # every second pixel: pixel (2u, 2v) of the image
+    pts2, idx2 = backproject(np.full((30, 40), 2.0), Kc, 2)
+    assert len(pts2) == 15 * 20
+    np.testing.assert_allclose(pts2[21], [(2 - 20) / 100 * 2, (2 - 15) / 100 * 2, 2.0])
+
+
+def test_map_points_lie_on_the_room_surfaces(room):
+    frames, scene = room
+    assert scene.meta["frames"] == len(frames) and scene.meta["skipped"] == {"pose": 0, "depth": 0}
+    p = scene.points.astype(np.float64)
+    lo, hi = ROOM
+    # a point is on a wall, the floor, the ceiling or a box face (within the voxel's averaging)
+    dist = np.min(np.abs(np.concatenate([p - lo, hi - p], axis=1)), axis=1)
+    for blo, bhi in BOXES:
+        outside = np.maximum(np.maximum(blo - p, p - bhi), 0).max(axis=1)
+        inside = np.min(np.abs(np.concatenate([p - blo, bhi - p], axis=1)), axis=1)
+        dist = np.minimum(dist, np.where(outside > 0, outside, inside))
+    assert np.quantile(dist, 0.99) < 0.01
+
+
+@pytest.mark.parametrize("yaw", [60, 150, 240, 330])
+def test_known_motion_is_recovered_from_a_far_start(room, yaw):
+    """A camera seeing corners and furniture, started 0.3 m / 15 degrees off: recovered to < 1 mm / 0.05 degrees."""
+    _, scene = room
+    T = matrix(np.array([1.9, 1.4, 1.3]), rotation(yaw, -10))
+    start = perturbed(T, 0.3, 15.0, np.random.default_rng(yaw))
+    assert errors(pose_of(start), T)[1] == pytest.approx(15.0, abs=1e-6)
+    refiner = Refiner(map=SETTINGS, nearest_train=0, visual=None, accept={"inlier_fraction": 0.8}).use_map(scene)
+    r = refiner.refine(render_depth(T), K, {"network": pose_of(start)})
+    pe, oe = errors(r.pose, T)
+    assert r.refined and r.status == "accepted" and r.start == "network"
+    assert pe < 1e-3 and oe < 0.05
+    assert r.fitness["inlier_fraction"] > 0.9 and r.fitness["rmse_m"] < 0.01
+
+
+def test_a_wrong_basin_of_a_symmetric_room_is_not_accepted(tmp_path):
+    """An empty box room looks the same from a camera and from its mirror image through the room's centre: both fits
+    explain the frame fully, so the margin between them is nil and the pose is not accepted."""
+    frames = [write_frame(tmp_path, i, T, boxes=[]) for i, T in enumerate(training_views())]
+    scene = build_map(frames, SETTINGS, source="tum")
+    T = matrix(np.array([1.2, 1.0, 1.25]), rotation(210, 0))
+    mirror = matrix(np.array([4.0, 3.0, 2.5]) - T[:3, 3], rotation(30, 0) @ np.diag([1, 1, 1]))
+    # the mirror camera (180 degrees about the vertical through the centre) sees the same depth
+    mirror[:3, :3] = np.diag([-1.0, -1.0, 1.0]) @ T[:3, :3]
+    np.testing.assert_allclose(render_depth(mirror, boxes=[]), render_depth(T, boxes=[]), atol=1e-6)
+    rng = np.random.default_rng(1)
+    refiner = Refiner(map=SETTINGS, nearest_train=0, visual=None,
+                      accept={"inlier_fraction": 0.5, "margin": 0.05}).use_map(scene)
+    starts = {"network": pose_of(perturbed(mirror, 0.05, 2.0, rng)), "other": pose_of(perturbed(T, 0.05, 2.0, rng))}
+    r = refiner.refine(render_depth(T, boxes=[]), K, starts)
+    assert not r.refined and r.status == "rejected"
+    assert r.fitness["margin"] < 0.05
+    np.testing.assert_array_equal(r.pose, starts["network"])  # the network's pose stands, flagged
+
+
+def test_a_frame_without_depth_keeps_the_network_pose(room):
+    _, scene = room
+    refiner = Refiner(map=SETTINGS, visual=None).use_map(scene)
+    T = training_views()[0]
+    start = pose_of(perturbed(T, 0.2, 5.0, np.random.default_rng(0)))
+    depth = render_depth(T)
+    depth[:, 10:] = 0.0  # 6% of the pixels valid: below min_valid_depth
+    r = refiner.refine(depth, K, {"network": start})
+    assert not r.refined and r.registered is None and "too little depth" in r.status
+    np.testing.assert_array_equal(r.pose, start)
+    assert all(math.isnan(v) for v in r.fitness.values())
+
+
+def test_map_cache_is_reused_and_rebuilt_when_settings_change(room, tmp_path):
+    frames, _ = room
+    a, path_a = map_for_frames(frames, SETTINGS, cache_dir=tmp_path)
+    mtime = path_a.stat().st_mtime_ns
+    b, path_b = map_for_frames(frames, SETTINGS, cache_dir=tmp_path)
+    assert path_b == path_a and path_a.stat().st_mtime_ns == mtime  # read, not rebuilt
+    np.testing.assert_array_equal(a.points, b.points)
+    c, path_c = map_for_frames(frames, {**SETTINGS, "voxel": 0.05}, cache_dir=tmp_path)
+    assert path_c != path_a and len(c) < len(a)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([path_a.name, path_c.name])  # no temporary left
+
+
+def test_a_map_of_other_frames_or_settings_is_refused_naming_both(room, tmp_path):
+    frames, scene = room
+    path = scene.save(tmp_path / "map.npz")
+    with pytest.raises(MapError, match=r"built from the frames of dataset \w+ \(room\), not from those of dataset abc"):
+        SceneMap.load(path, dataset="abc")
+    with pytest.raises(MapError, match=r"voxel 0.02 \(map\) vs 0.05 \(asked\)"):
+        SceneMap.load(path, settings={**SETTINGS, "voxel": 0.05})
+    with pytest.raises(MapError, match="no such map file"):
+        SceneMap.load(tmp_path / "missing.npz")
+    (tmp_path / "bad.npz").write_text("not a map")
+    with pytest.raises(MapError, match="not a reloc scene map"):
+        SceneMap.load(tmp_path / "bad.npz")
+    with pytest.raises(MapError, match="voxel=0: expected a size in metres > 0"):
+        MapSettings.coerce({"voxel": 0})
+    with pytest.raises(MapError, match="unknown key.*voxels"):
+        MapSettings.coerce({"voxels": 0.1})
+
+
+def test_invalid_poses_are_skipped_and_counted(room, caplog):
+    import dataclasses
+
+    frames, _ = room
+    bad = [dataclasses.replace(frames[0], pose=np.full(7, np.nan)), *frames[1:]]
+    scene = build_map(bad, SETTINGS, name="room")
+    assert scene.meta["skipped"] == {"pose": 1, "depth": 0} and scene.meta["frames"] == len(frames) - 1
+    assert "skipped 1 frame(s) with a non-finite pose" in caplog.text
+
+
+def test_too_few_points_names_the_cause(tmp_path):
+    T = training_views()[0]
+    f = write_frame(tmp_path, 0, T)
+    with pytest.raises(MapError, match=r"points after .* fewer than the 500 registration needs"):
+        build_map([f], {"voxel": 2.0})
+    empty = write_frame(tmp_path / "far", 0, T)
+    with pytest.raises(MapError, match="none of its 1 frames has a finite pose and valid depth"):
+        build_map([empty], {"max_depth": 0.1})
+
+
+def test_thresholds_keep_the_precision_asked_for():
+    rng = np.random.default_rng(0)
+    inl = rng.uniform(0.3, 1.0, 200)
+    correct = inl > 0.7  # the good fits are the ones explaining most of the frame
+    fitness = [{"inlier_fraction": a, "degeneracy": 0.05, "visual_inliers": 0.0, "margin": 0.5} for a in inl]
+    rule = choose_thresholds(fitness, correct, precision=0.99)
+    accepted = np.array([rule.accepts(f) for f in fitness])
+    assert rule.chosen_on == "val" and correct[accepted].all()
+    assert accepted.sum() >= 0.9 * correct.sum()
+    # nothing registered: nothing accepted
+    none = choose_thresholds([{"inlier_fraction": math.nan}] * 3, [False] * 3)
+    assert not none.accepts({"inlier_fraction": 1.0, "degeneracy": 1.0, "visual_inliers": 100.0, "margin": 1.0})
+
+
+def test_accept_rule_needs_geometry_or_a_visual_agreement():
+    rule = AcceptRule(inlier_fraction=0.6, degeneracy=0.01, visual_inliers=30, margin=0.1)
+    good = {"inlier_fraction": 0.9, "degeneracy": 0.02, "visual_inliers": 0.0, "margin": 0.5}
+    assert rule.accepts(good)
+    assert not rule.accepts({**good, "degeneracy": 0.001})  # a wall: a free direction
+    assert rule.accepts({**good, "degeneracy": 0.001, "visual_inliers": 40})  # ... that the texture fixes
+    assert not rule.accepts({**good, "margin": 0.05})
+    assert not rule.accepts({**good, "inlier_fraction": 0.5})
+
+
+def test_bad_settings_name_the_key():
+    with pytest.raises(ValueError, match=r"coarse=\[0.25, 0.5\]: expected a list of sizes \(m\) > 0, largest first"):
+        Refiner(coarse=[0.25, 0.5])
+    with pytest.raises(ValueError, match="fine_method='icp': expected vgicp or gicp"):
+        Refiner(fine_method="icp")
+    with pytest.raises(MapError, match="no map"):
+        Refiner().refine(np.ones((4, 4)), K, {"n": np.r_[0, 0, 0, 1.0, 0, 0, 0]})
