@@ -261,9 +261,33 @@ def predict_frames(reloc: Relocalizer, frames: Sequence[InputFrame], batch_size:
     for batch in loader:
         if not reloc.needs_depth:
             batch.pop("depth")
-        for k, v in reloc.run(batch).items():
+        out = reloc.run(batch)
+        if reloc.refiner is not None:  # against the map, with each frame's depth at its full resolution
+            out.update(refine_batch(reloc, out["pose"], [frames[int(i)] for i in batch["index"]]))
+        for k, v in out.items():
             parts.setdefault(k, []).append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def refine_batch(reloc: Relocalizer, pose: np.ndarray, frames: Sequence[InputFrame]) -> dict[str, np.ndarray]:
+    """The network's poses of ``frames`` refined by the Relocalizer's refiner (:meth:`Relocalizer.refine`), as the
+    columns of ``predictions.csv``: ``pose`` (refined where accepted), ``network_*``, ``refined`` and
+    ``refine_<fitness>``, ``refine_start``, ``refine_status``."""
+    from reloc.refine.refiner import FITNESS_FIELDS
+
+    rows = []
+    for f, p in zip(frames, pose):
+        color = torch.from_numpy(load_color(f.color_path))[None]
+        depth = torch.from_numpy(load_depth(f.depth_path, f.depth_scale))[None] if f.depth_path is not None else None
+        K = torch.from_numpy(np.asarray(f.K, np.float64))[None]
+        rows.append(reloc.refine(np.asarray(p, np.float64)[None], color, depth, K))
+    out = {"pose": np.concatenate([r["pose"] for r in rows]),
+           "refined": np.concatenate([r["refined"] for r in rows]),
+           **{f"network_{k}": np.concatenate([r["network_pose"] for r in rows])[:, i] for i, k in enumerate(POSE_FIELDS)},
+           **{f"refine_{k}": np.concatenate([r["fitness"][k] for r in rows]) for k in FITNESS_FIELDS},
+           "refine_start": np.array([s for r in rows for s in r["refine_start"]], dtype=object),
+           "refine_status": np.array([s for r in rows for s in r["refine_status"]], dtype=object)}
+    return out
 
 
 # --------------------------------------------------------------------------------- writing
@@ -315,6 +339,9 @@ def write_predictions(out_dir: Path, frames: Sequence[InputFrame], result: dict[
     table.update({k: result[k] for k in (*OPTIONAL_PREDICTION_COLUMNS, "depth_valid_fraction") if k in result})
     if "depth_fallback" in result:
         table["depth_fallback"] = np.asarray(result["depth_fallback"]).astype(bool).astype(int)
+    if "refined" in result:  # refinement against the scene map: the network's pose beside the refined one
+        table["refined"] = np.asarray(result["refined"]).astype(bool).astype(int)
+        table.update({k: result[k] for k in result if k.startswith(("network_", "refine_"))})
     write_predictions_csv(out_dir / "predictions.csv", table)
 
     lines = [f"# camera-to-world poses predicted by reloc.predict ({(meta or {}).get('checkpoint', '')})",
@@ -353,7 +380,9 @@ def predict(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     device = pick_device(cfg.trainer.get("accelerator", "auto"))
     reloc = Relocalizer.from_checkpoint(ckpt, device=device, samples=samples, dropout=cfg.bayesian.dropout,
                                         short_side=cfg.short_side, head=cfg.head, max_rows=cfg.bayesian.max_rows,
-                                        backend=cfg.backend, min_valid_depth=cfg.min_valid_depth)
+                                        backend=cfg.backend, min_valid_depth=cfg.min_valid_depth,
+                                        refine="none" if cfg.get("refine") is None or not cfg.refine.get("_target_")
+                                        else "auto")
     if cfg.input:
         frames, fmt = list_frames(cfg.input, cfg.input_format, need_depth=reloc.needs_depth,
                                   intrinsics=cfg.intrinsics, depth_scale=cfg.depth_scale, max_dt=cfg.max_dt)

@@ -313,15 +313,15 @@ class Refiner:
         return mats
 
     # ------------------------------------------------------------------------------ all
-    def visual_start(self, color, K, first: np.ndarray) -> tuple[np.ndarray | None, int]:
-        """The PnP pose (4x4) of ``color`` from the keypoints of the ``visual_frames`` training frames nearest to
-        ``first`` (a 4x4 start), and its inliers; ``(None, 0)`` without keypoints or an agreeing set."""
+    def visual_start(self, color, K, starts: Sequence[np.ndarray]) -> tuple[np.ndarray | None, int]:
+        """The PnP pose (4x4) of ``color`` from the keypoints of the training frames nearest to the ``starts`` (4x4
+        poses; the ``frames`` nearest to each), and its inliers; ``(None, 0)`` without keypoints or an agreeing set."""
         if self.matcher is None or color is None:
             return None, 0
         c = np.asarray(color.detach().cpu() if isinstance(color, torch.Tensor) else color)
         if c.dtype != np.uint8:
             raise ValueError(f"refine: colour must be uint8 (3, H, W) RGB, got {c.dtype} {c.shape}")
-        near = self.nearest_frames(first, self.matcher.frames)
+        near = np.unique(np.concatenate([self.nearest_frames(T, self.matcher.frames) for T in starts]))
         pose, n = self.matcher.locate(c.reshape(3, *c.shape[-2:]), K, near)
         return (None, n) if pose is None else (_as_matrix(pose), n)
 
@@ -369,7 +369,7 @@ class Refiner:
             return RefineResult(network.copy(), False, nan, "", f"too little depth ({valid:.0%} of the pixels valid)",
                                 time.perf_counter() - t0, None, network.copy())
         cands = self.candidate_starts(starts)
-        T_vis, n_vis = self.visual_start(color, K, next(iter(cands.values())))
+        T_vis, n_vis = self.visual_start(color, K, [cands[k] for k in starts])
         if T_vis is not None:
             cands["visual"] = T_vis
         scored = []
