@@ -183,7 +183,6 @@ class Refiner:
         self.scene = scene
         self._voxelmaps = {}
         self._occupied = self._occupancy(np.asarray(scene.points, np.float64))
-        self._offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
         self.matcher = None
         if self.visual is not None and scene.keypoints is not None:
             from reloc.refine.features import FeatureMatcher
@@ -261,8 +260,10 @@ class Refiner:
         return r
 
     def _occupancy(self, points: np.ndarray) -> np.ndarray:
-        """Sorted keys of the ``inlier_distance``-sized voxels that hold map points."""
-        return np.unique(self._keys(np.floor(points / self.inlier_distance).astype(np.int64)))
+        """Sorted keys of the ``inlier_distance``-sized voxels that hold map points or touch one that does."""
+        ijk = np.unique(np.floor(points / self.inlier_distance).astype(np.int64), axis=0)
+        offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
+        return np.unique(np.concatenate([self._keys(ijk + o) for o in offsets]))
 
     @staticmethod
     def _keys(ijk: np.ndarray) -> np.ndarray:
@@ -273,16 +274,14 @@ class Refiner:
         """``(inlier fraction, RMSE of the inliers' distances in m or NaN)`` of ``cloud`` placed by ``T`` in the map.
 
         A point is an inlier when one of the 27 ``inlier_distance``-sized voxels around its own holds a map point
-        (every point within ``inlier_distance`` of the map is one; a hash look-up, so a pose far off the map costs
-        no more than one on it); with ``rmse`` the inliers' distances to their nearest map point (k-d tree).
+        (every point within ``inlier_distance`` of the map is one): one look-up in the sorted keys of the map's
+        voxels dilated by one voxel, so a pose far off the map costs no more than one on it; with ``rmse`` the
+        inliers' distances to their nearest map point (k-d tree).
         """
         pts = cloud.points()[:, :3] @ T[:3, :3].T + T[:3, 3]
-        ijk = np.floor(pts / self.inlier_distance).astype(np.int64)
-        hit = np.zeros(len(pts), bool)
-        for off in self._offsets:
-            keys = self._keys(ijk + off)
-            pos = np.searchsorted(self._occupied, keys).clip(0, len(self._occupied) - 1)
-            hit |= self._occupied[pos] == keys
+        keys = self._keys(np.floor(pts / self.inlier_distance).astype(np.int64))
+        pos = np.searchsorted(self._occupied, keys).clip(0, len(self._occupied) - 1)
+        hit = self._occupied[pos] == keys
         err = math.nan
         if rmse and hit.any():
             _, tree = self.scene.prepare()
@@ -372,8 +371,12 @@ class Refiner:
         T_vis, n_vis = self.visual_start(color, K, [cands[k] for k in starts])
         if T_vis is not None:
             cands["visual"] = T_vis
-        scored = []
+        scored, seen = [], []
         for name, T0 in cands.items():
+            if any(np.linalg.norm(T0[:3, 3] - S[:3, 3]) < 0.01 and _angle_deg(T0[:3, :3], S[:3, :3]) < 0.5
+                   for S in seen):  # the same start twice (heads that agree) is aligned once
+                continue
+            seen.append(T0)
             T = self._coarse(coarse, T0).T_target_source
             scored.append((self.inliers(coarse, T)[0], name, T))
         scored.sort(key=lambda s: -s[0])

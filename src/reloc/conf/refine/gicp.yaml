@@ -17,13 +17,13 @@ coarse_voxel: 0.08      # query points for scoring the starts, voxel size (m)
 fine_voxel: 0.04        # query points for the final alignment, voxel size (m)
 coarse: [0.5, 0.25]     # VGICP voxel resolutions (m) every start is aligned through before it is scored
 fine: [0.1, 0.04]       # GICP correspondence distances (m) the best start is refined through (the robust cut-off)
-iterations: 15          # Gauss-Newton iterations per level at most
+iterations: 10          # Gauss-Newton iterations per level at most
 inlier_distance: 0.03   # a query point within this (m) of the map is an inlier (the fitness and the scoring)
 nearest_train: 4        # the training poses nearest to the network's pose, as more starts
 min_valid_depth: 0.1    # a frame with less valid depth (fraction of pixels) is not refined
 visual:                 # PnP starts from ORB matches (null: off); used where the map has keypoints
   n: 500                # ORB keypoints of the query
-  frames: 8             # matched against the keypoints of the n training frames nearest to the network's pose
+  frames: 3             # matched against the keypoints of the n training frames nearest to each head's pose
   ratio: 0.8            # Lowe's ratio test
   reprojection_px: 3.0  # RANSAC inlier threshold (pixels)
   min_inliers: 12       # fewer PnP inliers: no visual start
