@@ -155,7 +155,6 @@ def run(args) -> str:
             rows[name] = summary(errs, times)
     # the Relocalizer's rate on a 640x480 frame: the network alone, then with refinement from four starts
     from reloc.inference.relocalizer import Relocalizer
-    from reloc.models import build_model  # noqa: F401  (the stage module of benchmarks/latency.py)
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from latency import build_module
@@ -177,7 +176,7 @@ def run(args) -> str:
     refiner_visual.accept = refiner.accept
     t = time.perf_counter()
     for i in range(n):
-        p = reloc.predict(rgb, depth, K)
+        reloc.predict(rgb, depth, K)
         s = starts[0]
         refiner_visual.refine(depth, K, {"fused": s, "color": s, "depth": s}, color=color)
     both_s = (time.perf_counter() - t) / n

@@ -106,3 +106,25 @@ def perturbed(T: np.ndarray, metres: float, degrees: float, rng: np.random.Gener
     out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(axis * math.radians(degrees)).as_matrix()
     out[:3, 3] = T[:3, 3] + metres * step
     return out
+
+
+def write_room_scene(root: Path, test_yaws=(60, 150, 240, 330), scale: float = 1000.0) -> Path:
+    """The furnished room as a 7-Scenes scene folder ``root/room``: ``seq-01`` the training views (TrainSplit),
+    ``seq-02`` four test views from the room's middle (TestSplit), 16-bit depth in millimetres, textured colour
+    (a per-pixel pattern of the depth, so ORB finds corners), ``camera-intrinsics.txt``."""
+    out = Path(root) / "room"
+    for seq, views in (("seq-01", training_views()),
+                       ("seq-02", [matrix(np.array([1.9, 1.4, 1.3]), rotation(y, -10)) for y in test_yaws])):
+        folder = out / seq
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, T in enumerate(views):
+            depth = render_depth(T)
+            Image.fromarray(np.clip(np.round(depth * scale), 0, 65535).astype(np.uint16)).save(
+                folder / f"frame-{i:06d}.depth.png")
+            g = (127 + 120 * np.sin(depth * 40.0)).astype(np.uint8)
+            Image.fromarray(np.stack([g, g, g], -1)).save(folder / f"frame-{i:06d}.color.png")
+            (folder / f"frame-{i:06d}.pose.txt").write_text("\n".join(" ".join(f"{v:.9f}" for v in row) for row in T))
+    (out / "TrainSplit.txt").write_text("sequence1\n")
+    (out / "TestSplit.txt").write_text("sequence2\n")
+    (out / "camera-intrinsics.txt").write_text("\n".join(" ".join(f"{v:.6f}" for v in row) for row in K))
+    return out

@@ -9,12 +9,13 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-APPS = ("train", "evaluate", "predict", "export", "reproduce", "summarize")
+APPS = ("train", "evaluate", "predict", "export", "reproduce", "summarize", "map")
 #: the library packages in their order (a package may import the ones before it)
-ORDER = ("common", "data", "models", "experiment", "scoring", "inference", "report")
+ORDER = ("common", "data", "refine", "models", "experiment", "scoring", "inference", "report")
 #: the imports against that order that docs/architecture.md names
 EXCEPTIONS = {
     ("reloc.experiment.runner", "reloc.scoring.scorer"),
+    ("reloc.experiment.runner", "reloc.scoring.refinement"),
     ("reloc.experiment.sweep", "reloc.report.sweep_summary"),
 }
 

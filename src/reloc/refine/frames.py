@@ -9,7 +9,6 @@ intrinsics and, where the map holds keypoints (colour registered to depth), the 
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any

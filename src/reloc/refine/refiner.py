@@ -124,7 +124,7 @@ class Refiner:
                  iterations: int = 15, inlier_distance: float = 0.03,
                  nearest_train: int = 4, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
                  visual: Mapping | bool | None = None, visual_tolerance: float = 0.05, free_ratio: float = 0.01,
-                 min_inliers: float = 0.2, fine_method: str = "vgicp", accept: Mapping | str | None = "auto", precision: float = 0.99):
+                 min_inliers: float = 0.2, fine_method: str = "vgicp", fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto", precision: float = 0.99):
         problems = []
         if not (isinstance(stride, int) and stride >= 1):
             problems.append(f"stride={stride!r}: expected an integer >= 1")
@@ -162,14 +162,25 @@ class Refiner:
         self.fine_method = fine_method
         self.matcher = None
         self.auto_accept = accept in ("auto", None)
+        #: the rule of ``accept: auto`` where no validation split can choose one (it is the test split)
+        self.fallback_accept = self._rule(fallback_accept or {}, "config")
         if self.auto_accept:
-            self.accept = AcceptRule()
+            self.accept = self.fallback_accept
         else:
-            rule = {k: (math.inf if v is None else v) for k, v in dict(accept).items() if k != "chosen_on"}
-            self.accept = AcceptRule(**rule, chosen_on=str(dict(accept).get("chosen_on", "config")))
+            self.accept = self._rule(accept, "config")
         self.scene: SceneMap | None = None
         self._voxelmaps: dict[float, Any] = {}
         self._grids: dict[tuple, torch.Tensor] = {}
+
+    @staticmethod
+    def _rule(d: Mapping, chosen_on: str) -> AcceptRule:
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(AcceptRule)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"refine.accept: unknown key(s) {', '.join(unknown)}; expected {', '.join(sorted(names))}")
+        rule = {k: (math.inf if v is None else float(v)) for k, v in d.items() if k != "chosen_on"}
+        return AcceptRule(**rule, chosen_on=str(d.get("chosen_on", chosen_on)))
 
     # --------------------------------------------------------------------------- setup
     def use_map(self, scene: SceneMap) -> Refiner:
@@ -204,6 +215,7 @@ class Refiner:
                 "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
                 "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
                 "min_inliers": self.min_inliers, "fine_method": self.fine_method,
+                "fallback_accept": self.fallback_accept.as_dict(),
                 "accept": self.accept.as_dict(), "map": self.map_settings.as_dict()}
 
     # ---------------------------------------------------------------------------- steps

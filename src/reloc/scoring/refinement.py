@@ -10,6 +10,7 @@ when ``refine.accept: auto``). :func:`stage_refiner` makes both at the end of ev
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -17,11 +18,10 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from reloc.common.atomic import atomic_path, write_json
 from reloc.refine.frames import build_refiner, calibrate, map_of
-from reloc.refine.refiner import AcceptRule, Refiner
+from reloc.refine.refiner import Refiner
 from reloc.refine.scene_map import MapError, SceneMap
 from reloc.scoring.scorer import head_starts, run_model, split_loader
 
@@ -40,12 +40,6 @@ def _link(src: Path, dst: Path) -> None:
             os.link(src, tmp)
         except OSError:
             shutil.copyfile(src, tmp)
-
-
-def _rule(d: dict) -> AcceptRule:
-    d = dict(d)
-    return AcceptRule(**{k: (float("inf") if v is None else v) for k, v in d.items() if k != "chosen_on"},
-                      chosen_on=str(d.get("chosen_on", "config")))
 
 
 def stage_refiner(refine_cfg: Any, module, dm, stage_dir: str | Path, device=None, precision=None) -> Refiner | None:
@@ -69,13 +63,14 @@ def stage_refiner(refine_cfg: Any, module, dm, stage_dir: str | Path, device=Non
                                                                     if k != "accept"} == {
             k: v for k, v in settings.items() if k != "accept"}
         if same and refiner.auto_accept and old.get("checkpoint_mtime") == _mtime(stage_dir):
-            refiner.accept = _rule(old["accept"])
+            refiner.accept = Refiner._rule(old["accept"], "config")
             log.info("refinement thresholds from %s: %s", saved, old["accept"])
             return refiner
     info: dict[str, Any] = {}
     if refiner.auto_accept:
         if dm.val_is_test():
-            refiner.accept = AcceptRule(chosen_on="config (the validation frames are the test frames)")
+            refiner.accept = dataclasses.replace(refiner.fallback_accept,
+                                                 chosen_on="config (the validation frames are the test frames)")
             log.warning("refinement: the validation frames are the test frames, so the acceptance thresholds are the "
                         "configured defaults (%s), not chosen on them", refiner.accept.as_dict())
         else:
@@ -119,5 +114,5 @@ def load_stage_refiner(refine_cfg: Any, stage_dir: str | Path) -> Refiner | None
         if "accept" not in saved:
             raise MapError(f"{stage_dir / REFINE_JSON}: missing; it holds the acceptance thresholds chosen on the "
                            "validation split (train the stage again, or give refine.accept={...} explicitly)")
-        refiner.accept = _rule(saved["accept"])
+        refiner.accept = Refiner._rule(saved["accept"], "config")
     return refiner

@@ -33,4 +33,7 @@ free_ratio: 0.01        # directions of the Hessian below this share of its larg
 # least `precision` of them within 5 cm / 5 deg); or {inlier_fraction, degeneracy, visual_inliers, margin}
 accept: auto
 precision: 0.99
+# The thresholds of accept: auto where the validation frames are the test frames (a TUM time-block split), so that
+# nothing is chosen on them: what the rendered benchmark's validation split chose in the main job (docs/results.md)
+fallback_accept: {inlier_fraction: 0.8, degeneracy: 0.02, visual_inliers: 64, margin: -0.05}
 threads: 1              # small_gicp threads per alignment
