@@ -65,7 +65,8 @@ def read_csv(path):
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     cols = {k: [r[k] for r in rows] for k in rows[0]}
-    num = {k: np.array(v, dtype=np.float64) for k, v in cols.items() if k not in ("path", "sequence", "condition")}
+    num = {k: np.array(v, dtype=np.float64) for k, v in cols.items()
+           if k not in ("path", "sequence", "condition", "refine_start", "refine_status")}
     return cols, num
 
 
@@ -147,14 +148,17 @@ def test_predictions_csv_against_independent_errors(run, evaluated):
 def test_metrics_json_against_the_csv(evaluated):
     out, _ = evaluated
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["primary_head"] == "fused" and set(metrics["heads"]) == {"color", "depth", "fused"}
+    # the primary head is also refined against the scene map: "fused/refined", its rows the refined_* columns
+    assert metrics["primary_head"] == "fused" and set(metrics["heads"]) == {"color", "depth", "fused", "fused/refined"}
     for head, per_cond in metrics["heads"].items():
-        cols, num = read_csv(out / f"predictions-{head}.csv")
+        base, _, refined = head.partition("/")
+        cols, num = read_csv(out / f"predictions-{base}.csv")
         conds = np.array(cols["condition"])
         assert set(per_cond) == {"all", "normal", "night"}
+        pre = "refined_" if refined else ""
         for cond, s in per_cond.items():
             sel = np.ones(len(conds), bool) if cond == "all" else conds == cond
-            p, o = num["position_error_m"][sel], num["orientation_error_deg"][sel]
+            p, o = num[f"{pre}position_error_m"][sel], num[f"{pre}orientation_error_deg"][sel]
             assert s["n"] == sel.sum()
             assert s["median_position_m"] == pytest.approx(np.median(p), rel=1e-12)
             assert s["median_orientation_deg"] == pytest.approx(np.median(o), rel=1e-12)
@@ -238,7 +242,7 @@ def test_report_uses_the_report_interfaces(run, tmp_path, monkeypatch):
     fused_all = next(r for r in rows if r["input"] == "RGB + MND" and r["condition"] == "all")
     assert fused_all["median_position_m"] == metrics["heads"]["fused"]["all"]["median_position_m"]
     runs = calls["cumulative"][0]
-    assert len(runs) == 3
+    assert len(runs) == 4 and "dual-stream (fused), refined" in runs  # the three heads and the refined one
     for v in runs.values():
         assert set(v) == {"position_error_m", "orientation_error_deg"} and v["position_error_m"].shape == (12,)
     assert set(calls["cumulative"][1]) == {"normal", "night"}
@@ -319,11 +323,11 @@ def test_bayesian_sampling_outputs(run):
 def test_stage_choice_and_posenet(run, tmp_path):
     m = evaluate(compose_eval(run, "+stage=separate", f"out_dir={tmp_path / 's1'}"))
     assert m["checkpoint"] == str(run.exp / "separate" / "final.ckpt")
-    assert set(m["heads"]) == {"color", "depth"} and m["primary_head"] == "color"
+    assert set(m["heads"]) == {"color", "depth", "color/refined"} and m["primary_head"] == "color"
     assert set(m["activations"]["all"]) == {"colour (concat)", "depth (concat)"}  # stage one's fusion is untrained
     assert evaluate(compose_eval(run, "+stage=finetune_fc", f"out_dir={tmp_path / 's2'}"))["stage"] == "finetune_fc"
     m = evaluate(compose_eval(run, "model=posenet_rgb", "name=posenet", f"out_dir={tmp_path / 'p'}"))
-    assert m["stage"] == "single" and set(m["heads"]) == {"pose"} and "activations" not in m
+    assert m["stage"] == "single" and set(m["heads"]) == {"pose", "pose/refined"} and "activations" not in m
     cols, _ = read_csv(tmp_path / "p" / "predictions.csv")
     assert not any(c.startswith("activation_") for c in cols)
     trained = json.loads((run.out / "posenet" / "single" / "metrics.json").read_text())

@@ -132,7 +132,7 @@ def test_every_stage_records_its_phases_and_the_job_prints_them(scene, tmp_path,
     assert {"frame_cache", "depth_encoding"} <= set(stages["separate"]["phases"])
     assert "frame_cache" not in stages["finetune_fc"]["phases"]  # (depth_encoding: the cached encodings opened again)
     assert set(stages["finetune_fc"]["phases"]) - {"depth_encoding"} == {"stream_features", "training", "validation",
-                                                                         "test", "other"}
+                                                                         "refine_setup", "test", "other"}
     assert stages["separate"]["phases"]["validation"] > 0 and stages["finetune_fc"]["phases"]["validation"] > 0
     out = capsys.readouterr().out
     table = out[out.index("Where the time went (phases of this job):\n"):].split("\n\n")[0].splitlines()

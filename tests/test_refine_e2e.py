@@ -71,7 +71,7 @@ def test_metrics_json_reports_refined_heads_and_recalls_that_match_the_csv(run):
     # the analytic room is registered: the accepted frames are within millimetres
     acc = cols["refined"] == 1
     assert acc.any() and (pe[acc] < 0.005).all() and (oe[acc] < 0.5).all()
-    assert m["refine"]["head"] == "fused/refined" and m["refine"]["mean_time_s"] > 0
+    assert m["refine"]["head"] == "fused/refined" and m["refine"]["status"]["accepted"] == int(acc.sum())
 
 
 def test_the_printed_table_has_refined_rows(run):

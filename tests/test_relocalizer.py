@@ -74,7 +74,7 @@ def csv_poses(path: Path):
 
 def test_dual_stream_poses_equal_reloc_evaluate(run):
     paths, expected = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
-    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu")
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", refine="none", device="cpu")
     assert (reloc.stage, reloc.head, reloc.encoding, reloc.short_side, reloc.crop) == ("finetune_all", "fused", "mnd",
                                                                                        56, (48, 48))
     colors, depths = read_frames(paths)
@@ -97,7 +97,7 @@ def test_dual_stream_poses_equal_reloc_evaluate(run):
 
 def test_posenet_rgb_poses_equal_reloc_evaluate_without_depth_or_K(run):
     paths, expected = csv_poses(run.out / "posenet" / "single" / "eval-test" / "predictions.csv")
-    reloc = Relocalizer.from_checkpoint(run.out / "posenet" / "single" / "final.ckpt", device="cpu")
+    reloc = Relocalizer.from_checkpoint(run.out / "posenet" / "single" / "final.ckpt", refine="none", device="cpu")
     assert (reloc.head, reloc.needs_depth, reloc.needs_intrinsics) == ("pose", False, False)
     colors, _ = read_frames(paths)
     np.testing.assert_allclose(reloc.predict(colors).pose, expected, atol=1e-5, rtol=0)
@@ -113,17 +113,17 @@ def test_stage_one_reports_the_colour_stream_unless_asked_for_depth(run):
     np.testing.assert_array_equal(primary, colour)  # evaluation's primary head of stage one
     colors, depths = read_frames(paths)
     K = seven_scenes_K(SIZE)
-    default = Relocalizer.from_checkpoint(stage1 / "final.ckpt", device="cpu")
+    default = Relocalizer.from_checkpoint(stage1 / "final.ckpt", refine="none", device="cpu")
     assert default.head == "color" and default.heads == ("color", "depth")
     np.testing.assert_allclose(default.predict(colors, depths, K).pose, colour, atol=1e-5, rtol=0)
-    d = Relocalizer.from_checkpoint(stage1 / "final.ckpt", device="cpu", head="depth")
+    d = Relocalizer.from_checkpoint(stage1 / "final.ckpt", refine="none", device="cpu", head="depth")
     np.testing.assert_allclose(d.predict(colors, depths, K).pose, depth_head, atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="head='fused'.*reports color, depth"):
-        Relocalizer.from_checkpoint(stage1 / "final.ckpt", head="fused")
+        Relocalizer.from_checkpoint(stage1 / "final.ckpt", refine="none", head="fused")
 
 
 def test_pose_and_matrix_are_one_rigid_camera_to_world_transform(run):
-    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu")
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", refine="none", device="cpu")
     paths, _ = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
     colors, depths = read_frames(paths)
     p = reloc.predict(colors, depths, seven_scenes_K(SIZE))
@@ -141,7 +141,7 @@ def test_pose_and_matrix_are_one_rigid_camera_to_world_transform(run):
 
 
 def test_short_side_override_changes_the_working_resolution(run):
-    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu", short_side=64)
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", refine="none", device="cpu", short_side=64)
     colors, depths = read_frames(csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")[0][:1])
     batch, batched = reloc.prepare(colors[0], depths[0], seven_scenes_K(SIZE))
     assert not batched
@@ -160,7 +160,7 @@ def test_short_side_override_changes_the_working_resolution(run):
 def test_bayesian_mean_and_spread_of_the_sampled_poses(run):
     """samples=N: the mean pose and RMS spreads of the N dropout samples, recomputed here with numpy."""
     path = run.exp / "finetune_all" / "final.ckpt"
-    bayes = Relocalizer.from_checkpoint(path, device="cpu", samples=6)
+    bayes = Relocalizer.from_checkpoint(path, refine="none", device="cpu", samples=6)
     colors, depths = read_frames(csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")[0][:3])
     K = seven_scenes_K(SIZE)
     torch.manual_seed(7)
@@ -199,7 +199,7 @@ def test_bayesian_mean_and_spread_of_the_sampled_poses(run):
 
 @pytest.fixture(scope="module")
 def dual(run):
-    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", device="cpu")
+    reloc = Relocalizer.from_checkpoint(run.exp / "finetune_all" / "final.ckpt", refine="none", device="cpu")
     colors, depths = read_frames(csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")[0][:2])
     return SimpleNamespace(reloc=reloc, color=colors[0], depth=depths[0], colors=colors, depths=depths,
                            K=seven_scenes_K(SIZE))
@@ -260,11 +260,11 @@ def test_not_a_checkpoint_and_a_checkpoint_without_short_side(run, tmp_path):
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="junk.ckpt: not a readable PyTorch checkpoint"):
-        Relocalizer.from_checkpoint(junk)
+        Relocalizer.from_checkpoint(junk, refine="none")
     other = tmp_path / "other.ckpt"
     torch.save({"state_dict": {}}, other)
     with pytest.raises(CheckpointError, match="not a reloc checkpoint"):
-        Relocalizer.from_checkpoint(other)
+        Relocalizer.from_checkpoint(other, refine="none")
 
     ckpt = torch.load(run.out / "posenet" / "single" / "final.ckpt", map_location="cpu", weights_only=False)
     ckpt["reloc"]["short_side"] = None
@@ -272,8 +272,8 @@ def test_not_a_checkpoint_and_a_checkpoint_without_short_side(run, tmp_path):
     old = tmp_path / "old.ckpt"
     torch.save(ckpt, old)
     with pytest.raises(ValueError, match="records no short_side .* pass short_side="):
-        Relocalizer.from_checkpoint(old)
-    reloc = Relocalizer.from_checkpoint(old, short_side=56, device="cpu")
+        Relocalizer.from_checkpoint(old, refine="none")
+    reloc = Relocalizer.from_checkpoint(old, refine="none", short_side=56, device="cpu")
     paths, expected = csv_poses(run.out / "posenet" / "single" / "eval-test" / "predictions.csv")
     np.testing.assert_allclose(reloc.predict(read_frames(paths[:1])[0]).pose, expected[:1], atol=1e-5, rtol=0)
 
@@ -289,11 +289,11 @@ def test_backends_give_the_eager_poses(run, tmp_path, monkeypatch):
     paths, expected = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
     colors, depths = read_frames(paths)
     K = seven_scenes_K(SIZE)
-    eager = Relocalizer.from_checkpoint(ckpt, device="cpu", backend="eager")
+    eager = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="eager")
     ref = eager.predict(colors, depths, K).pose
     np.testing.assert_allclose(ref, expected, atol=1e-6, rtol=0)
     for backend in ("torchscript", "onnx", "auto"):
-        r = Relocalizer.from_checkpoint(ckpt, device="cpu", backend=backend)
+        r = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend=backend)
         assert r.backend_name == ("onnx" if backend == "auto" else backend) == r.describe()["backend"]
         got = r.predict(colors, depths, K).pose
         np.testing.assert_allclose(got[:, :3], ref[:, :3], atol=1e-4, rtol=0)
@@ -303,19 +303,19 @@ def test_backends_give_the_eager_poses(run, tmp_path, monkeypatch):
     cached = list((tmp_path / "cache" / "onnx").glob("*.onnx"))
     assert len(cached) == 1  # "onnx" and "auto" share one export of this checkpoint and head
     stamp = cached[0].stat().st_mtime_ns
-    Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx")
+    Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="onnx")
     assert cached[0].stat().st_mtime_ns == stamp  # loaded, not exported again
-    Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx", head="color")
+    Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="onnx", head="color")
     assert len(list((tmp_path / "cache" / "onnx").glob("*.onnx"))) == 2  # another head: its own export
 
 
 def test_backend_choices_are_checked(run):
     ckpt = run.exp / "finetune_all" / "final.ckpt"
     with pytest.raises(ValueError, match=r"backend='tensorrt': expected one of auto, eager, torchscript, onnx"):
-        Relocalizer.from_checkpoint(ckpt, device="cpu", backend="tensorrt")
+        Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="tensorrt")
     with pytest.raises(ValueError, match=r"backend='onnx': Bayesian sampling \(samples=5\) runs dropout"):
-        Relocalizer.from_checkpoint(ckpt, device="cpu", backend="onnx", samples=5)
-    assert Relocalizer.from_checkpoint(ckpt, device="cpu", samples=5).backend_name == "eager"  # auto while sampling
+        Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="onnx", samples=5)
+    assert Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", samples=5).backend_name == "eager"  # auto while sampling
 
 
 # ------------------------------------------------------------------------- frames without usable depth
@@ -328,8 +328,8 @@ def test_frame_without_depth_gets_the_colour_streams_pose_flagged(run):
     paths, _ = csv_poses(run.exp / "finetune_all" / "eval-test" / "predictions.csv")
     colors, depths = read_frames(paths[:3])
     K = seven_scenes_K(SIZE)
-    fused = Relocalizer.from_checkpoint(ckpt, device="cpu", backend="eager")
-    colour = Relocalizer.from_checkpoint(ckpt, device="cpu", backend="eager", head="color")
+    fused = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="eager")
+    colour = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend="eager", head="color")
     ref, ref_colour = fused.predict(colors, depths, K), colour.predict(colors, depths, K)
     assert not ref.depth_fallback.any() and (ref.depth_valid_fraction > 0.8).all()
     assert np.abs(ref.pose - ref_colour.pose).max() > 1e-3  # the heads differ: the test can tell them apart
@@ -338,38 +338,38 @@ def test_frame_without_depth_gets_the_colour_streams_pose_flagged(run):
     broken[2] = np.nan         # NaN everywhere
     broken[2, :3, :4] = 1.5    # but 12 valid pixels (0.4%: below the default 10%)
     for backend in ("eager", "onnx"):
-        r = Relocalizer.from_checkpoint(ckpt, device="cpu", backend=backend)
+        r = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", backend=backend)
         got = r.predict(colors, broken, K)
         assert got.depth_fallback.tolist() == [False, True, True] and got.head == "fused"
         np.testing.assert_allclose(got.depth_valid_fraction[1:], [0.0, 12 / (48 * 64)], atol=2e-3)
         np.testing.assert_allclose(got.pose[0], ref.pose[0], atol=1e-4)
         # the colour stream alone does not read the depth: its pose is that of the intact frame
         np.testing.assert_allclose(got.pose[1:], ref_colour.pose[1:], atol=1e-5)
-    one = Relocalizer.from_checkpoint(ckpt, device="cpu", min_valid_depth=0.0).predict(colors[1], broken[1], K)
+    one = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", min_valid_depth=0.0).predict(colors[1], broken[1], K)
     assert one.depth_fallback is False and one.depth_valid_fraction == 0.0  # check turned off: the fused head
     with pytest.raises(ValueError, match=r"min_valid_depth: expected a fraction"):
-        Relocalizer.from_checkpoint(ckpt, device="cpu", min_valid_depth=1.5)
+        Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", min_valid_depth=1.5)
     with pytest.raises(ValueError, match=r"frame\(s\) 1 \(0.0%\), 2 \(0.4%\) .* the 'depth' head .* cannot do without it"):
-        Relocalizer.from_checkpoint(ckpt, device="cpu", head="depth").predict(colors, broken, K)
-    bayes = Relocalizer.from_checkpoint(ckpt, device="cpu", samples=4).predict(colors, broken, K)
+        Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", head="depth").predict(colors, broken, K)
+    bayes = Relocalizer.from_checkpoint(ckpt, refine="none", device="cpu", samples=4).predict(colors, broken, K)
     assert bayes.depth_fallback.tolist() == [False, True, True] and bayes.position_std_m.shape == (3,)
 
 
 def test_from_checkpoint_takes_a_stage_or_run_folder(run, tmp_path):
     from reloc.experiment.checkpoints import CheckpointError as Err
 
-    assert Relocalizer.from_checkpoint(run.exp, device="cpu").checkpoint == str(run.exp / "finetune_all" / "final.ckpt")
-    assert Relocalizer.from_checkpoint(run.exp / "separate", device="cpu").stage == "separate"
-    assert Relocalizer.from_checkpoint(run.out / "posenet", device="cpu").stage == "single"
+    assert Relocalizer.from_checkpoint(run.exp, refine="none", device="cpu").checkpoint == str(run.exp / "finetune_all" / "final.ckpt")
+    assert Relocalizer.from_checkpoint(run.exp / "separate", refine="none", device="cpu").stage == "separate"
+    assert Relocalizer.from_checkpoint(run.out / "posenet", refine="none", device="cpu").stage == "single"
     with pytest.raises(Err, match=r"a folder without a trained checkpoint \(looked for final.ckpt in it and in its "
                                   r"finetune_all, finetune_fc, separate, single stage folders\)"):
-        Relocalizer.from_checkpoint(tmp_path, device="cpu")
+        Relocalizer.from_checkpoint(tmp_path, refine="none", device="cpu")
     with pytest.raises(Err, match=r"no such checkpoint file or run folder"):
-        Relocalizer.from_checkpoint(tmp_path / "nope", device="cpu")
+        Relocalizer.from_checkpoint(tmp_path / "nope", refine="none", device="cpu")
     bad = tmp_path / "final.ckpt"
     bad.write_bytes((run.exp / "finetune_all" / "final.ckpt").read_bytes()[:5000])  # truncated
     with pytest.raises(Err, match=r"final.ckpt: not a readable PyTorch checkpoint .* damaged or truncated"):
-        Relocalizer.from_checkpoint(bad, device="cpu")
+        Relocalizer.from_checkpoint(bad, refine="none", device="cpu")
 
 
 def test_reloc_data_exports_the_readers():

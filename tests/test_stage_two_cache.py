@@ -65,7 +65,7 @@ def test_stage_two_scores_exactly_as_the_full_pass(scene, tmp_path, cached_run, 
     assert full_runner.stream_cache.hits == 0
     full = stage_two_files(tmp_path / "smoke")
     val, test, val_rows, preds = cached
-    assert val and set(test) == {"color", "depth", "fused"} and set(preds) == {
+    assert val and set(test) == {"color", "depth", "fused", "fused/refined"} and set(preds) == {
         "predictions.csv", "predictions-color.csv", "predictions-depth.csv", "predictions-fused.csv"}
     assert val == full[0]  # float equality of every validation median
     assert test == full[1]

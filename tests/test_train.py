@@ -52,7 +52,7 @@ def test_stages_chain_across_invocations(scene, tmp_path):
     s3 = ckpt["state_dict"]
     assert any(not torch.equal(s2[k], s3[k]) for k in streams), "stage three must train the streams again"
     metrics = json.loads((exp / "finetune_all" / "metrics.json").read_text())
-    assert set(metrics["test"]) == {"color", "depth", "fused"}
+    assert set(metrics["test"]) == {"color", "depth", "fused", "fused/refined"}  # the fused pose refined on the map
     assert set(metrics["test"]["fused"]) == {"all", "normal", "night"}
     assert metrics["test"]["fused"]["all"]["n"] == 12
 
@@ -301,7 +301,7 @@ def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
     train(cfg)
     base = tmp_path / "smoke" / "baseline-posenet_rgb" / "single"
     metrics = json.loads((base / "metrics.json").read_text())
-    assert metrics["steps"] == 4 + 2 and set(metrics["test"]) == {"pose"}
+    assert metrics["steps"] == 4 + 2 and set(metrics["test"]) == {"pose", "pose/refined"}
     ckpt = torch.load(base / "final.ckpt", map_location="cpu", weights_only=False)
     assert ckpt["reloc"]["model"]["backbone"] == cfg.model.backbone and ckpt["reloc"]["model"]["input"] == "rgb"
     out = capsys.readouterr().out

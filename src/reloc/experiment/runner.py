@@ -632,6 +632,7 @@ PHASE_LABELS = {
     "stream_features": "frozen stream features",
     "training": "training",
     "validation": "validation",
+    "refine_setup": "scene map and refinement thresholds (validation pass)",
     "test": "test evaluation",
     "other": "set-up and files",
 }

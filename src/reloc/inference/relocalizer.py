@@ -48,6 +48,14 @@ Which head: the one ``predictions.csv`` of ``reloc.evaluate`` reports (:data:`re
 (or ``"color"``) picks a stream of a dual-stream checkpoint instead. Both streams always run:
 a dual-stream checkpoint needs depth whichever head is reported.
 
+**Refinement** (:mod:`reloc.refine`): a checkpoint whose folder holds the scene map of its training frames
+(``map.npz``, with ``refine.json``: what every training stage writes) is loaded with a
+:class:`~reloc.refine.refiner.Refiner`; :meth:`Relocalizer.predict` then aligns each frame's own depth (at the
+resolution given, with ``K``) to the map from the network's pose, and returns the refined pose where the alignment
+is accepted (``Prediction.refined``; the network's pose in ``Prediction.network_pose``, the fitness measures in
+``Prediction.fitness``). ``from_checkpoint(path, refine="none")`` returns the network's poses only; the
+TorchScript / ONNX exports are the network alone.
+
 Bad input raises ``ValueError`` / ``TypeError`` naming the argument and what was expected; a file that
 is not a reloc checkpoint raises :class:`reloc.experiment.checkpoints.CheckpointError`.
 """

@@ -4,20 +4,22 @@ Every training frame of an RGB-D dataset carries a depth image, intrinsics and a
 together they are a point map of the place, against which a network's pose is refined
 (:mod:`reloc.refine.refiner`). :func:`build_map` takes the frames of a reader
 (:class:`reloc.data.schema.Frame`): every ``frame_step``-th frame's depth at a ``stride``-pixel grid is
-back-projected on tensors with Kornia (``kornia.geometry.depth.depth_to_3d_v2``), moved into the world frame by its
-pose (camera-to-world), and the union is voxel-downsampled (``small_gicp.voxelgrid_sampling``, ``voxel`` metres);
-the per-point covariances and the k-d tree of generalized ICP are computed by small_gicp when the map is loaded.
-Frames whose pose is not finite or whose depth has no valid pixel are skipped and counted (``skipped`` in the
-metadata, logged). With ``color`` the map also holds the ORB keypoints of the frames as world points with their
-descriptors (:mod:`reloc.refine.features`), the refiner's visual starts; that needs colour registered to depth (the rendered benchmark, TUM RGB-D; not 7-Scenes, whose colour camera is
-another camera), so ``color: auto`` keeps it for those sources only (:func:`color_registered`).
+back-projected along Kornia's pixel rays (``kornia.geometry.depth.unproject_meshgrid``), moved into the world
+frame by its pose (camera-to-world), and the union is voxel-downsampled (``small_gicp.voxelgrid_sampling``,
+``voxel`` metres); the per-point covariances and the k-d tree of generalized ICP are computed by small_gicp when
+the map is loaded. Frames whose pose is not finite or whose depth has no valid pixel are skipped and counted
+(``skipped`` in the metadata, logged). With ``color`` the map also holds the ORB keypoints of the frames as world
+points with their descriptors (:mod:`reloc.refine.features`), the refiner's visual starts; that needs colour
+registered to depth (the rendered benchmark, TUM RGB-D; not 7-Scenes, whose colour camera is another camera), so
+``color: auto`` keeps them for those sources only (:func:`color_registered`).
 
-A map is saved as one ``.npz`` (points ``(N, 3)`` float32 metres in the world frame, optional keypoints, the training camera poses ``(M, 7)`` ``(x, y, z, qw, qx, qy, qz)`` of the frames used, and a JSON
-``meta``: the dataset's identity, the settings, frames used and skipped, the depth scales) written atomically.
-:func:`map_for_frames` keeps maps in ``$RELOC_CACHE/maps/<key>.npz``, ``key`` hashing the frames (paths, sizes,
-modification times, poses, intrinsics, depth scale) and the settings, so other frames or settings build a new map
-and the same ones reuse it. :meth:`SceneMap.load` refuses a map built for another dataset or with other settings
-naming both.
+A map is saved as one ``.npz`` (points ``(N, 3)`` float32 metres in the world frame, the keypoints, the training
+camera poses ``(M, 7)`` ``(x, y, z, qw, qx, qy, qz)`` of the frames used, and a JSON ``meta``: the dataset's
+identity, the settings, frames used and skipped, the depth scales), written atomically. :func:`map_for_frames`
+keeps maps in ``$RELOC_CACHE/maps/map-<dataset>-<settings>.npz``, the key hashing the frames (depth paths, sizes,
+modification times, poses, intrinsics, depth scales) and the settings, so other frames or settings build a new
+map and the same ones reuse it. :meth:`SceneMap.load` refuses a map built for another dataset or with other
+settings, naming both.
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ from typing import Any
 
 
 from reloc.common.atomic import atomic_path, write_json
+from reloc.experiment.layout import FINAL
 from reloc.refine.frames import build_refiner, calibrate, map_of
 from reloc.refine.refiner import Refiner
 from reloc.refine.scene_map import MapError, SceneMap
@@ -86,7 +87,7 @@ def stage_refiner(refine_cfg: Any, module, dm, stage_dir: str | Path, device=Non
 
 
 def _mtime(stage_dir: Path) -> int | None:
-    final = stage_dir / "final.ckpt"
+    final = stage_dir / FINAL
     return final.stat().st_mtime_ns if final.is_file() else None
 
 

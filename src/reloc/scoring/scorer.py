@@ -441,7 +441,7 @@ def prediction_table(result: EvalResult, head: str) -> dict[str, Any]:
         table.update(refined_position_error_m=refined.position_error_m,
                      refined_orientation_error_deg=refined.orientation_error_deg)
         table.update({f"refine_{k}": rf[k] for k in FITNESS_FIELDS})
-        table.update(refine_start=rf["start"], refine_status=rf["status"], refine_time_s=rf["time_s"])
+        table.update(refine_start=rf["start"], refine_status=rf["status"])
     return table
 
 
@@ -669,8 +669,10 @@ def evaluate_module(
     info["bayesian"] = {"samples": result.samples, "dropout": dropout} if result.samples else {"samples": 0}
     if refined is not None:
         rf = result.heads[refined].refinement
+        # (the time it took is logged, not written: an evaluation's files are the same for the same inputs)
+        log.info("refined %d frames of split %r in %.1f ms each on average", len(result), split,
+                 1000 * float(np.mean(rf["time_s"])))
         info["refine"] = {"head": refined, "settings": refiner.settings(), "map": refiner.scene.meta,
-                          "mean_time_s": float(np.mean(rf["time_s"])),
                           "status": {k: int(v) for k, v in zip(*np.unique(rf["status"], return_counts=True))}}
     title = f"{title or module.stage_name} · {split}" + (
         f" · Bayesian ({result.samples} samples)" if result.samples else "")
