@@ -307,7 +307,8 @@ def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
     out = capsys.readouterr().out
     lines = out.splitlines()
     frames = max(i for i, line in enumerate(lines) if line.startswith("frames:"))
-    assert "PoseNet RGB, same budget" in lines[frames - 1]  # the last row, above the frame counts
+    # the last network row, followed by its pose refined against the scene map, above the frame counts
+    assert "PoseNet RGB, same budget" in lines[frames - 2] and lines[frames - 1].startswith("  refined")
 
 
 @pytest.mark.parametrize("val_blocks", [None, "{size:3,period:2,gap:0}"])
