@@ -25,6 +25,11 @@ Files written into an output folder (each atomically: a temporary file, then ``o
   ``activation_colour_concat, activation_depth_concat[, activation_fused]`` (the frame's mean
   activation of the colour and depth halves of the concatenated stream features and of the fused
   features after the fusion FC; ``fused`` only from stages that trained the fusion layers).
+- with a refiner (:mod:`reloc.refine`): the primary head refined against the scene map is the head
+  ``<primary>/refined`` (``fused/refined``, ``color/refined``, ``pose/refined``); its rows are the primary head's
+  file's columns ``refined`` (accepted: 1), ``refined_x .. refined_qz``, ``refined_position_error_m``,
+  ``refined_orientation_error_deg``, ``refine_<fitness>``, ``refine_start``, ``refine_status``, and its summaries
+  hold ``refined_fraction``; every summary holds ``recall_5cm_5deg`` and ``recall_2cm_2deg``.
 - ``metrics.json``: ``heads`` = ``{head: {"all" | condition: summary}}`` with the summaries of
   :func:`reloc.common.errors.summarize_by_condition` (``n``, median/mean position and orientation errors,
   fractions within (0.25 m, 5°), (0.5 m, 5°), (1 m, 10°)); ``primary_head``; with sampling
@@ -658,7 +663,8 @@ def evaluate_module(
 
     ``samples`` > 1: Bayesian sampling (that many random crops per frame, dropout active when ``dropout``;
     the crops follow the global seed). ``refiner``: a :class:`reloc.refine.Refiner` with its map (and thresholds):
-    the primary head is also refined, as the head ``<primary>/refined``. ``meta``: provenance added to :func:`module_meta`'s; ``title``: of
+    the primary head is also refined, as the head ``<primary>/refined``. ``meta``: provenance added to
+    :func:`module_meta`'s; ``title``: of
     the report (default: the stage name), followed by the split and the sampling.
     """
     result = run_model(module, split_loader(dm, split), samples=samples, dropout=dropout, device=device,
