@@ -136,3 +136,23 @@ def test_refine_none_builds_no_map(module_dir, run):
     assert not (folder / "map.npz").exists() and not (folder / "refine.json").exists()
     m = json.loads((folder / "eval-test" / "metrics.json").read_text())
     assert list(m["heads"]) == ["color", "depth"] and "refine" not in m
+
+
+def test_evaluating_other_data_leaves_the_stage_map(run, module_dir):
+    """reloc.evaluate on another dataset refines against that dataset's map and leaves the stage's own."""
+    from hydra.utils import instantiate
+
+    from reloc.experiment.checkpoints import load_module
+    from reloc.scoring.refinement import stage_refiner
+
+    other = write_room_scene(module_dir / "other", test_yaws=(90,))  # other files: another dataset
+    stage = run["stage"]
+    before = {n: (stage / n).read_bytes() for n in ("map.npz", "refine.json")}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RELOC_CACHE", str(run["cache"]))
+        cfg = compose_train(["data=sevenscenes", f"data.root={other}", *BUDGET], run["out"])
+        dm = instantiate(cfg.data, _recursive_=False)
+        refiner = stage_refiner(cfg.refine, load_module(stage / "final.ckpt"), dm, stage)
+    assert refiner.scene.meta["dataset"] != json.loads(before["refine.json"])["map_dataset"]
+    assert refiner.accept.chosen_on == "config (another dataset)"
+    assert {n: (stage / n).read_bytes() for n in ("map.npz", "refine.json")} == before

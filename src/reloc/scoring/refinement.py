@@ -54,8 +54,17 @@ def stage_refiner(refine_cfg: Any, module, dm, stage_dir: str | Path, device=Non
         return None
     stage_dir = Path(stage_dir)
     scene, path = map_of(dm, refiner)
-    _link(path, stage_dir / MAP_FILE)
     refiner.use_map(scene)
+    own = stage_dir / MAP_FILE
+    if own.is_file() and SceneMap.load(own).meta.get("dataset") != scene.meta["dataset"]:
+        # evaluating on other data than the stage trained on: refine against that data's map, leave the stage's
+        log.warning("refinement: %s is the map of the frames this stage trained on, not of %s; refining against the "
+                    "latter's map (%s) and leaving the stage's map and refine.json as they are", own,
+                    scene.meta.get("name"), path)
+        if refiner.auto_accept:
+            refiner.accept = dataclasses.replace(refiner.fallback_accept, chosen_on="config (another dataset)")
+        return refiner
+    _link(path, own)
     saved = stage_dir / REFINE_JSON
     settings = refiner.settings()
     if saved.is_file():
