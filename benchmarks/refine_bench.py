@@ -120,6 +120,7 @@ def run(args) -> str:
 
     from reloc.common.paths import CONF_DIR
     from reloc.refine.frames import build_refiner, frame_inputs
+    from reloc.refine.refiner import AcceptRule
     from reloc.refine.scene_map import build_map
 
     torch.set_num_threads(2)
@@ -132,7 +133,7 @@ def run(args) -> str:
                       source=source)
     build_s = time.perf_counter() - t0
     refiner = build_refiner({**cfg.refine, "map": scene.meta["settings"]})
-    refiner.accept = refiner.accept.__class__(inlier_fraction=0.0, margin=-1.0)  # registration only: accept all
+    refiner.accept = AcceptRule(inlier_fraction=0.0, margin=-1.0)  # registration only: every alignment accepted
     refiner.use_map(scene)
     rng = np.random.default_rng(0)
     starts = [perturbed(f.pose, 0.25, 12.0, rng) for f in test]

@@ -86,12 +86,14 @@ def refine_frames(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.nd
 
 
 def correct(results: Sequence[RefineResult], gt: np.ndarray, within: tuple[float, float] = CORRECT) -> np.ndarray:
-    """Whether each result's registered pose (accepted or not) is within ``within`` of the ground truth."""
+    """Whether each result's registered pose (accepted or not) is within ``within`` of the ground truth (one batched
+    :func:`~reloc.common.geometry.pose_errors`; a frame that was not registered is not correct)."""
+    reg = np.array([r.registered is not None for r in results], bool)
     ok = np.zeros(len(results), bool)
-    for i, r in enumerate(results):
-        if r.registered is not None:
-            pe, oe = pose_errors(torch.from_numpy(r.registered[None]), torch.from_numpy(np.asarray(gt[i:i + 1], np.float64)))
-            ok[i] = float(pe) <= within[0] and float(oe) <= within[1]
+    if reg.any():
+        pose = np.stack([r.registered for r in results if r.registered is not None])
+        pe, oe = pose_errors(torch.from_numpy(pose), torch.from_numpy(np.asarray(gt, np.float64)[reg]))
+        ok[reg] = ((pe <= within[0]) & (oe <= within[1])).numpy()
     return ok
 
 

@@ -325,13 +325,11 @@ def refine_result(result: EvalResult, refiner, frames: Sequence) -> str:
     rs = refine_frames(refiner, frames, head_starts(result))
     pose = np.stack([r.pose for r in rs])
     pos, ori = pose_errors(torch.from_numpy(pose), torch.from_numpy(result.gt))
-    nan7 = np.full(7, np.nan)
     refinement: dict[str, Any] = {
         "refined": np.array([r.refined for r in rs], bool),
         "start": [r.start for r in rs],
         "status": [r.status for r in rs],
         "time_s": np.array([r.time_s for r in rs]),
-        "registered": np.stack([r.registered if r.registered is not None else nan7 for r in rs]),
     }
     refinement.update({k: np.array([r.fitness.get(k, np.nan) for r in rs], np.float64) for k in FITNESS_FIELDS})
     name = f"{result.primary}/refined"
