@@ -188,3 +188,54 @@ def test_bad_settings_name_the_key():
         Refiner(fine_method="icp")
     with pytest.raises(MapError, match="no map"):
         Refiner().refine(np.ones((4, 4)), K, {"n": np.r_[0, 0, 0, 1.0, 0, 0, 0]})
+
+
+def test_free_space_violation_is_nil_at_the_right_pose_and_counts_the_furniture_a_slid_pose_misplaces(room):
+    """A camera facing a box in front of a wall: at its true pose no map point lies in front of what it sees; slid
+    0.3 m sideways (the wall behind still fits the depth), the box's map points land where the frame sees the wall
+    far behind, in front of the observed surface."""
+    _, scene = room
+    T = matrix(np.array([1.9, 1.4, 1.3]), rotation(60, -10))
+    depth = render_depth(T)
+    refiner = Refiner(map=SETTINGS, visual=None).use_map(scene)
+    assert refiner.free_space_violation(depth, K, T) < 0.005
+    slid = T.copy()
+    slid[:3, 3] += 0.3 * T[:3, 0]  # along the camera's x axis
+    assert refiner.free_space_violation(depth, K, slid) > 0.05
+    # nothing in view (the camera looks out of the map): no verdict
+    away = T.copy()
+    away[:3, 3] += 100.0
+    assert math.isnan(refiner.free_space_violation(depth, K, away))
+    # the rule: above its threshold, not accepted; a rule of 1.0 does not check it
+    good = {"inlier_fraction": 0.9, "degeneracy": 0.02, "visual_inliers": 0.0, "margin": 0.5}
+    assert not AcceptRule(inlier_fraction=0.6, free_space_violation=0.01).accepts({**good, "free_space_violation": 0.2})
+    assert AcceptRule(inlier_fraction=0.6, free_space_violation=0.01).accepts({**good, "free_space_violation": 0.0})
+    assert AcceptRule(inlier_fraction=0.6).accepts(good)
+
+
+def test_a_frame_registered_again_from_the_same_starts_reuses_its_registration(room, monkeypatch):
+    from reloc.refine import frames as frames_mod
+
+    frames, scene = room
+    refiner = Refiner(map=SETTINGS, nearest_train=0, visual=None, accept={"inlier_fraction": 0.8}).use_map(scene)
+    starts = {"network": np.stack([perturbed_pose(f.pose, i) for i, f in enumerate(frames[:3])])}
+    first = frames_mod.refine_frames(refiner, frames[:3], starts)
+    assert all(r.refined for r in first)
+    calls = []
+    monkeypatch.setattr(refiner, "refine", lambda *a, **k: calls.append(a) or first[0])
+    again = frames_mod.refine_frames(refiner, frames[:3], starts)
+    assert not calls and [r.pose.tolist() for r in again] == [r.pose.tolist() for r in first]
+    # judged by the refiner's current rule
+    refiner.accept = AcceptRule(inlier_fraction=1.01)
+    assert not any(r.refined for r in frames_mod.refine_frames(refiner, frames[:3], starts))
+    # other starts are registered
+    moved = {"network": starts["network"] + np.r_[0.01, 0, 0, 0, 0, 0, 0]}
+    frames_mod.refine_frames(refiner, frames[:3], moved)
+    assert len(calls) == 3
+
+
+def perturbed_pose(pose, seed):
+    from reloc.common.geometry import pose_to_matrix
+
+    T = pose_to_matrix(torch.from_numpy(np.asarray(pose, np.float64))).numpy()
+    return pose_of(perturbed(T, 0.1, 5.0, np.random.default_rng(seed)))

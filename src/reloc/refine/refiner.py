@@ -46,25 +46,27 @@ log = logging.getLogger(__name__)
 __all__ = ["AcceptRule", "FITNESS_FIELDS", "RefineResult", "Refiner", "choose_thresholds"]
 
 #: the fitness measures every refinement result carries (``predictions.csv`` columns ``refine_<name>``)
-FITNESS_FIELDS = ("inlier_fraction", "rmse_m", "degeneracy", "visual_inliers", "margin")
+FITNESS_FIELDS = ("inlier_fraction", "rmse_m", "degeneracy", "visual_inliers", "margin", "free_space_violation")
 
 
 @dataclasses.dataclass(frozen=True)
 class AcceptRule:
-    """When a refined pose is accepted: ``inlier_fraction`` and ``margin`` at least their thresholds, and the
-    geometry constraining every direction (``degeneracy`` at least its threshold) or the visual start agreeing with
-    at least ``visual_inliers`` PnP inliers."""
+    """When a refined pose is accepted: ``inlier_fraction`` and ``margin`` at least their thresholds,
+    ``free_space_violation`` at most its threshold, and the geometry constraining every direction (``degeneracy``
+    at least its threshold) or the visual start agreeing with at least ``visual_inliers`` PnP inliers."""
 
     inlier_fraction: float = 0.6
     degeneracy: float = 0.0
     visual_inliers: float = math.inf
     margin: float = 0.0
+    free_space_violation: float = 1.0
     chosen_on: str = "config"  # "config", or the split the thresholds were chosen on ("val")
 
     def accepts(self, fitness: Mapping[str, float]) -> bool:
         f = {k: fitness.get(k, math.nan) for k in FITNESS_FIELDS}
         if not (math.isfinite(f["inlier_fraction"]) and f["inlier_fraction"] >= self.inlier_fraction
-                and f["margin"] >= self.margin):
+                and f["margin"] >= self.margin
+                and (self.free_space_violation >= 1.0 or f["free_space_violation"] <= self.free_space_violation)):
             return False
         return f["degeneracy"] >= self.degeneracy or f["visual_inliers"] >= self.visual_inliers
 
@@ -124,7 +126,8 @@ class Refiner:
                  iterations: int = 15, inlier_distance: float = 0.03,
                  nearest_train: int = 4, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
                  visual: Mapping | bool | None = None, visual_tolerance: float = 0.05, free_ratio: float = 0.01,
-                 min_inliers: float = 0.2, fine_method: str = "vgicp", fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto", precision: float = 0.99):
+                 min_inliers: float = 0.2, fine_method: str = "vgicp", free_space: float = 0.05,
+                 free_space_voxel: float = 0.04, score_free_space: bool = False, fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto", precision: float = 0.99):
         problems = []
         if not (isinstance(stride, int) and stride >= 1):
             problems.append(f"stride={stride!r}: expected an integer >= 1")
@@ -137,6 +140,9 @@ class Refiner:
                 problems.append(f"{key}={v!r}: expected a list of sizes (m) > 0, largest first")
         if not (isinstance(iterations, int) and iterations >= 1):
             problems.append(f"iterations={iterations!r}: expected an integer >= 1")
+        for key, v in (("free_space", free_space), ("free_space_voxel", free_space_voxel)):
+            if not (isinstance(v, (int, float)) and v > 0):
+                problems.append(f"{key}={v!r}: expected metres > 0")
         if not inlier_distance > 0:
             problems.append(f"inlier_distance={inlier_distance!r}: expected metres > 0")
         if not (isinstance(nearest_train, int) and nearest_train >= 0):
@@ -157,6 +163,8 @@ class Refiner:
         self.visual = None if visual in (None, False) else ({} if visual is True else dict(visual))
         self.visual_tolerance, self.free_ratio = float(visual_tolerance), float(free_ratio)
         self.min_inliers = float(min_inliers)
+        self.free_space, self.free_space_voxel = float(free_space), float(free_space_voxel)
+        self.score_free_space = bool(score_free_space)
         if fine_method not in ("vgicp", "gicp"):
             raise ValueError(f"refine: fine_method={fine_method!r}: expected vgicp or gicp")
         self.fine_method = fine_method
@@ -194,6 +202,8 @@ class Refiner:
         self.scene = scene
         self._voxelmaps = {}
         self._occupied = self._occupancy(np.asarray(scene.points, np.float64))
+        self._check_points = small_gicp.voxelgrid_sampling(np.asarray(scene.points, np.float64),
+                                                           self.free_space_voxel).points()[:, :3].astype(np.float32)
         self.matcher = None
         if self.visual is not None and scene.keypoints is not None:
             from reloc.refine.features import FeatureMatcher
@@ -214,7 +224,8 @@ class Refiner:
                 "nearest_train": self.nearest_train, "min_valid_depth": self.min_valid_depth,
                 "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
                 "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
-                "min_inliers": self.min_inliers, "fine_method": self.fine_method,
+                "min_inliers": self.min_inliers, "fine_method": self.fine_method, "free_space": self.free_space,
+                "free_space_voxel": self.free_space_voxel, "score_free_space": self.score_free_space,
                 "fallback_accept": self.fallback_accept.as_dict(),
                 "accept": self.accept.as_dict(), "map": self.map_settings.as_dict()}
 
@@ -225,8 +236,7 @@ class Refiner:
         little depth is valid."""
         import small_gicp
 
-        d = np.asarray(depth.detach().cpu() if isinstance(depth, torch.Tensor) else depth, np.float32)
-        d = d.reshape(d.shape[-2:])
+        d = self._depth_array(depth)
         valid = float(np.mean((d > 0) & np.isfinite(d)))
         if valid < max(self.min_valid_depth, 1e-9):
             return (None, None), valid
@@ -238,6 +248,11 @@ class Refiner:
                                                     num_threads=self.threads)
             clouds.append(cloud if cloud.size() >= 3 * self.neighbors else None)
         return (tuple(clouds) if all(c is not None for c in clouds) else (None, None)), valid
+
+    @staticmethod
+    def _depth_array(depth) -> np.ndarray:
+        d = np.asarray(depth.detach().cpu() if isinstance(depth, torch.Tensor) else depth, np.float32)
+        return d.reshape(d.shape[-2:])
 
     def _coarse(self, cloud, T: np.ndarray):
         """``cloud`` aligned from ``T`` through the coarse levels (VGICP on the map's Gaussian voxel maps)."""
@@ -301,6 +316,28 @@ class Refiner:
             d = np.sqrt(np.asarray(sq, np.float64))
             err = float(np.sqrt(np.mean(d[d < self.inlier_distance] ** 2))) if (d < self.inlier_distance).any() else err
         return float(hit.mean()), err
+
+    def free_space_violation(self, depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> float:
+        """The share of the map's points in view of the camera at ``T`` that lie more than ``free_space`` metres in
+        front of the surface the frame's ``depth`` ``(H, W)`` sees at their pixel (``K`` its intrinsics), among
+        those that lie on it or in front of it: the frame looks through where the map has a surface. Near 0 for a
+        right pose; a pose slid along a wall or in the wrong room corner puts the map's furniture where the frame
+        sees free space. Points behind the observed surface (occluded, e.g. by a person) do not count. NaN when
+        no map point projects onto valid depth."""
+        R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+        pc = (self._check_points - t) @ R
+        z = pc[:, 2]
+        front = z > 0.1
+        pc, z = pc[front], z[front]
+        u = np.rint(K[0, 0] * pc[:, 0] / z + K[0, 2]).astype(np.int32)
+        v = np.rint(K[1, 1] * pc[:, 1] / z + K[1, 2]).astype(np.int32)
+        h, w = depth.shape
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        seen = depth[v[inside], u[inside]]
+        diff = z[inside][seen > 0] - seen[seen > 0]
+        violate = int(np.count_nonzero(diff < -self.free_space))
+        counted = violate + int(np.count_nonzero(np.abs(diff) <= self.free_space))
+        return violate / counted if counted else math.nan
 
     @staticmethod
     def degeneracy(H: np.ndarray) -> float:
@@ -376,6 +413,7 @@ class Refiner:
         network = np.asarray(next(iter(starts.values())), np.float64)
         nan = {k: math.nan for k in FITNESS_FIELDS}
         (coarse, fine), valid = self.source(depth, K)
+        d, K = self._depth_array(depth), np.asarray(K, np.float64)
         if coarse is None:
             return RefineResult(network.copy(), False, nan, "", f"too little depth ({valid:.0%} of the pixels valid)",
                                 time.perf_counter() - t0, None, network.copy())
@@ -390,7 +428,10 @@ class Refiner:
                 continue
             seen.append(T0)
             T = self._coarse(coarse, T0).T_target_source
-            scored.append((self.inliers(coarse, T)[0], name, T))
+            score = self.inliers(coarse, T)[0]
+            if self.score_free_space and score >= self.min_inliers:
+                score -= np.nan_to_num(self.free_space_violation(d, K, T), nan=1.0)
+            scored.append((score, name, T))
         scored.sort(key=lambda s: -s[0])
 
         def near(Ta, Tb):
@@ -417,7 +458,8 @@ class Refiner:
         rival = max((f for f, _, Ti in scored if not near(Ti, T)), default=0.0)
         frac, rmse = self.inliers(fine, T, rmse=True)
         fitness = {"inlier_fraction": frac, "rmse_m": rmse, "degeneracy": self.degeneracy(res.H),
-                   "visual_inliers": float(n_vis if agrees else 0), "margin": float(best_frac - rival)}
+                   "visual_inliers": float(n_vis if agrees else 0), "margin": float(best_frac - rival),
+                   "free_space_violation": self.free_space_violation(d, K, T)}
         registered = _as_pose(T)
         return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
                             registered, network.copy()).judged(self.accept)
@@ -437,31 +479,39 @@ def choose_thresholds(fitness: Sequence[Mapping[str, float]], correct: Sequence[
     accepted ones are ``correct`` (within 5 cm / 5° of the ground truth): a grid over the quantiles of each measure
     of :class:`AcceptRule`. With no rule reaching ``precision`` (or no frame registered), a rule that accepts
     nothing (inlier fraction above 1)."""
-    keys = ("inlier_fraction", "degeneracy", "visual_inliers", "margin")
+    keys = ("inlier_fraction", "degeneracy", "visual_inliers", "margin", "free_space_violation")
     F = {k: np.array([f.get(k, math.nan) for f in fitness], np.float64) for k in keys}
     ok = np.asarray(correct, bool)
     finite = np.isfinite(F["inlier_fraction"])
     best, best_n = AcceptRule(inlier_fraction=1.01, chosen_on=split), 0
     if not finite.any():
         return best
-    grids = {k: np.unique(np.r_[0.0, np.nanquantile(np.nan_to_num(v[finite]), np.linspace(0, 1, 11))])
-             for k, v in F.items() if k != "inlier_fraction"}
+    q = np.linspace(0, 1, 11)
+    grids = {k: np.unique(np.r_[0.0, np.nanquantile(np.nan_to_num(v[finite]), q)])
+             for k, v in F.items() if k not in ("inlier_fraction", "free_space_violation")}
     grids["visual_inliers"] = np.unique(np.r_[grids["visual_inliers"], math.inf])
+    viol = F["free_space_violation"][finite & np.isfinite(F["free_space_violation"])]
+    grids["free_space_violation"] = np.unique(np.r_[1.0, np.quantile(viol, np.linspace(0, 1, 21))] if len(viol)
+                                              else [1.0])
     vals = {k: np.nan_to_num(v, nan=-math.inf) for k, v in F.items()}
+    vals["free_space_violation"] = np.nan_to_num(F["free_space_violation"], nan=math.inf)
     order = np.argsort(-vals["inlier_fraction"], kind="stable")  # every inlier threshold at once: a prefix
     inl_sorted = vals["inlier_fraction"][order]
     last = np.r_[inl_sorted[1:] != inl_sorted[:-1], True]  # a threshold takes every frame of its value
-    for m in grids["margin"]:
-        base_m = finite & (vals["margin"] >= m)
-        for d in grids["degeneracy"]:
-            for v in grids["visual_inliers"]:
-                sel = (base_m & ((vals["degeneracy"] >= d) | (vals["visual_inliers"] >= v)))[order]
-                n = np.cumsum(sel)
-                good = np.cumsum(sel & ok[order])
-                feasible = last & (n > 0) & (good >= precision * n)
-                if feasible.any():
-                    i = int(np.flatnonzero(feasible)[np.argmax(n[feasible])])
-                    if n[i] > best_n:
-                        best_n = int(n[i])
-                        best = AcceptRule(float(inl_sorted[i]), float(d), float(v), float(m), chosen_on=split)
+    for fs in grids["free_space_violation"]:
+        base_f = finite & ((fs >= 1.0) | (vals["free_space_violation"] <= fs))  # 1.0: not checked
+        for m in grids["margin"]:
+            base_m = base_f & (vals["margin"] >= m)
+            for d in grids["degeneracy"]:
+                for v in grids["visual_inliers"]:
+                    sel = (base_m & ((vals["degeneracy"] >= d) | (vals["visual_inliers"] >= v)))[order]
+                    n = np.cumsum(sel)
+                    good = np.cumsum(sel & ok[order])
+                    feasible = last & (n > 0) & (good >= precision * n)
+                    if feasible.any():
+                        i = int(np.flatnonzero(feasible)[np.argmax(n[feasible])])
+                        if n[i] > best_n:
+                            best_n = int(n[i])
+                            best = AcceptRule(float(inl_sorted[i]), float(d), float(v), float(m), float(fs),
+                                              chosen_on=split)
     return best

@@ -29,11 +29,15 @@ visual:                 # PnP starts from ORB matches (null: off); used where th
   min_inliers: 12       # fewer PnP inliers: no visual start
 visual_tolerance: 0.05  # the visual start is chosen when its inlier fraction is within this of the best start's
 free_ratio: 0.01        # directions of the Hessian below this share of its largest eigenvalue keep the visual pose
+free_space: 0.05        # a map point this much (m) in front of the surface the frame sees there is a free-space violation
+free_space_voxel: 0.08  # the map's points checked for violations, voxel size (m)
+score_free_space: false # also rank the starts by inlier fraction minus violations (measured: no better, 2x the time)
 # When a refined pose is accepted: auto chooses the thresholds on the validation split (the most frames with at
-# least `precision` of them within 5 cm / 5 deg); or {inlier_fraction, degeneracy, visual_inliers, margin}
+# least `precision` of them within 5 cm / 5 deg); or {inlier_fraction, degeneracy, visual_inliers, margin,
+# free_space_violation}
 accept: auto
 precision: 0.99
 # The thresholds of accept: auto where the validation frames are the test frames (a TUM time-block split), so that
 # nothing is chosen on them: what the rendered benchmark's validation split chose in the main job (docs/results.md)
-fallback_accept: {inlier_fraction: 0.8, degeneracy: 0.02, visual_inliers: 64, margin: -0.05}
+fallback_accept: {inlier_fraction: 0.8, degeneracy: 0.01, visual_inliers: 55, margin: -0.05, free_space_violation: 0.01}
 threads: 1              # small_gicp threads per alignment
