@@ -98,7 +98,8 @@ def test_relocalizer_refines_with_the_stage_map(run):
     assert p.refined == bool(cols["refined"][0]) and p.refine_status in ("accepted", "rejected")
     np.testing.assert_allclose(p.pose, [cols[f"refined_{k}"][0] for k in ("x", "y", "z", "qw", "qx", "qy", "qz")],
                                atol=1e-6)
-    assert set(p.fitness) == {"inlier_fraction", "rmse_m", "degeneracy", "visual_inliers", "margin"}
+    assert set(p.fitness) == {"inlier_fraction", "rmse_m", "degeneracy", "visual_inliers", "margin",
+                             "free_space_violation"}
     # without depth the frame cannot be refined, and says so
     q = reloc.predict(color, np.zeros_like(depth), K)
     assert q.refined is False and "too little depth" in q.refine_status
