@@ -239,3 +239,19 @@ def perturbed_pose(pose, seed):
 
     T = pose_to_matrix(torch.from_numpy(np.asarray(pose, np.float64))).numpy()
     return pose_of(perturbed(T, 0.1, 5.0, np.random.default_rng(seed)))
+
+
+def test_global_starts_recover_a_frame_whose_network_pose_is_in_another_part_of_the_room(room):
+    """The network's pose 1.5 m and 120 degrees off (no local alignment reaches the frame's view): the training
+    poses at which the frame's unaligned depth best fits the map give a start that does."""
+    frames, scene = room
+    T = perturbed(training_views()[5], 0.03, 1.0, np.random.default_rng(0))  # near a training view
+    far = perturbed(T, 1.5, 120.0, np.random.default_rng(1))
+    depth = render_depth(T)
+    local = Refiner(map=SETTINGS, visual=None, global_starts=0, accept={"inlier_fraction": 0.0}).use_map(scene)
+    assert errors(local.refine(depth, K, {"network": pose_of(far)}).registered, T)[0] > 0.3
+    refiner = Refiner(map=SETTINGS, visual=None, global_starts=3, accept={"inlier_fraction": 0.0}).use_map(scene)
+    r = refiner.refine(depth, K, {"network": pose_of(far)})
+    assert r.start.startswith("train-")
+    pe, oe = errors(r.registered, T)
+    assert pe < 0.005 and oe < 0.2

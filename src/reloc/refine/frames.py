@@ -127,7 +127,8 @@ def calibrate(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.ndarra
     (:func:`~reloc.refine.refiner.choose_thresholds`). Sets ``refiner.accept``; returns the rule and the results."""
     results = refine_frames(refiner, frames, starts)
     ok = correct(results, gt)
-    rule = choose_thresholds([r.fitness for r in results], ok, precision=refiner.precision, split=split)
+    rule = choose_thresholds([r.fitness for r in results], ok, precision=refiner.precision, split=split,
+                             max_inlier_fraction=refiner.max_inlier_threshold)
     refiner.accept = rule
     accepted = [r.judged(rule).refined for r in results]
     log.info("refinement thresholds chosen on %s (%d frames, %d registered within 5 cm / 5°): %s; accepts %d",

@@ -5,25 +5,35 @@ map (:mod:`reloc.refine.scene_map`), pins it to millimetres where the geometry c
 does, for one frame:
 
 1. **Source points**: the frame's valid depth at every ``stride``-th pixel (of a 640-pixel-wide image, scaled),
-   back-projected (Kornia), voxel-downsampled to ``source_voxel`` with per-point covariances (small_gicp).
+   back-projected (Kornia), voxel-downsampled to ``coarse_voxel`` and ``fine_voxel`` with per-point covariances
+   (small_gicp).
 2. **Starts**: each candidate camera pose — the network's heads (fused, colour, depth: whichever the caller
-   gives) and the ``nearest_train`` training poses nearest to the first of them (distance + ``0.01 m/°`` × angle:
-   a wrong basin is often the training view next door).
-3. **Scoring**: every start is aligned at the coarsest level (``levels[0]``, the widest correspondence distance)
-   with small_gicp's generalized ICP, and scored by its inlier fraction: the share of source points whose nearest
-   map point lies within ``inlier_distance`` after that alignment (small_gicp's k-d tree of the map).
-4. **Refinement**: the best start goes on through the finer levels (``levels[1:]``: shrinking correspondence
-   distances are the robust kernel, a truncated quadratic whose cut-off is lowered as the pose converges).
+   gives), the ``nearest_train`` training poses nearest to the first of them (distance + ``0.01 m/°`` × angle),
+   the ``global_starts`` training poses at which the frame's depth, unaligned, has the most points within
+   ``global_voxel`` of the map (found without the network: a frame whose heads are in the wrong part of the room
+   still gets a start near its view), and, where the map holds ORB keypoints (colour registered to depth), a PnP
+   pose from the keypoints of the training frames nearest to those starts (``visual``).
+3. **Scoring**: every start is aligned through the ``coarse`` levels (VGICP on the map's Gaussian voxel maps of
+   those sizes) and scored by its inlier fraction: the share of source points within ``inlier_distance`` of a map
+   point after that alignment (one look-up in a hash of the map's dilated voxels).
+4. **Refinement**: the best start (the visual one where it scores within ``visual_tolerance`` of the best, and
+   then keeping its PnP pose along the directions the geometry leaves free) goes on through the ``fine`` levels:
+   shrinking correspondence distances are the robust kernel, a truncated quadratic whose cut-off is lowered as the
+   pose converges.
 5. **Fitness** of the result: ``inlier_fraction`` (as in 3.), ``rmse_m`` (of the inliers' distances), the
    geometry's weakest direction, ``degeneracy``: the smallest eigenvalue of the translation block of GICP's
    Hessian (its Schur complement, per inlier) over the largest, near 0 where the frame's surfaces leave a direction
-   of motion free (a single wall, a floor); and ``margin``: the best start's inlier fraction minus that of the
-   best start that ended elsewhere (more than 5 cm / 5° away), low where the scene offers two fits.
-6. **Acceptance**: ``refined`` is true when ``inlier_fraction >= accept.inlier_fraction``, ``degeneracy >=
-   accept.degeneracy`` and ``margin >= accept.margin``. The thresholds are chosen on the validation split by
-   :func:`choose_thresholds` (``accept: auto``); a frame not accepted keeps the network's pose, flagged
-   ``refined = false``. A frame with less than ``min_valid_depth`` of its pixels valid is not registered at all
-   (``status: "too little depth"``).
+   of motion free (a single wall, a floor); ``visual_inliers``: the PnP inliers of a visual start that ends at the
+   result; ``margin``: the best start's inlier fraction minus that of the best start that ended elsewhere (more
+   than 5 cm / 5° away), low where the scene offers two fits; and ``free_space_violation``: the share of the map's
+   points in view that lie in front of the surface the frame sees (the frame looks through the map's furniture:
+   a pose slid along a wall or in the wrong corner; occluders such as people do not count).
+6. **Acceptance**: ``refined`` is true when ``inlier_fraction >= accept.inlier_fraction``, ``margin >=
+   accept.margin``, ``free_space_violation <= accept.free_space_violation`` and ``degeneracy >= accept.degeneracy``
+   or ``visual_inliers >= accept.visual_inliers``. The thresholds are chosen on the validation split by
+   :func:`choose_thresholds` (``accept: auto``; the inlier threshold at most ``max_inlier_threshold``); a frame not
+   accepted keeps the network's pose, flagged ``refined = false``. A frame with less than ``min_valid_depth`` of
+   its pixels valid is not registered at all (``status: "too little depth"``).
 """
 
 from __future__ import annotations
@@ -123,11 +133,14 @@ class Refiner:
 
     def __init__(self, map: Mapping | MapSettings | None = None, stride: int = 4, coarse_voxel: float = 0.08,
                  fine_voxel: float = 0.04, coarse: Sequence[float] = (0.5, 0.25), fine: Sequence[float] = (0.1, 0.04),
-                 iterations: int = 15, inlier_distance: float = 0.03,
-                 nearest_train: int = 4, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
-                 visual: Mapping | bool | None = None, visual_tolerance: float = 0.05, free_ratio: float = 0.01,
-                 min_inliers: float = 0.2, fine_method: str = "vgicp", free_space: float = 0.05,
-                 free_space_voxel: float = 0.04, score_free_space: bool = False, fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto", precision: float = 0.99):
+                 iterations: int = 15, inlier_distance: float = 0.03, nearest_train: int = 0, global_starts: int = 3,
+                 global_voxel: float = 0.1, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
+                 visual: Mapping | bool | None = None, visual_from: int = 2, visual_tolerance: float = 0.05,
+                 free_ratio: float = 0.01, min_inliers: float = 0.2, fine_method: str = "vgicp",
+                 free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_retry: float = 0.03,
+                 retries: int = 2, max_inlier_threshold: float = 1.0,
+                 fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto",
+                 precision: float = 0.99):
         problems = []
         if not (isinstance(stride, int) and stride >= 1):
             problems.append(f"stride={stride!r}: expected an integer >= 1")
@@ -164,7 +177,14 @@ class Refiner:
         self.visual_tolerance, self.free_ratio = float(visual_tolerance), float(free_ratio)
         self.min_inliers = float(min_inliers)
         self.free_space, self.free_space_voxel = float(free_space), float(free_space_voxel)
-        self.score_free_space = bool(score_free_space)
+        self.global_starts, self.global_voxel = int(global_starts), float(global_voxel)
+        self.visual_from = int(visual_from)
+        self.free_space_retry, self.retries = float(free_space_retry), int(retries)
+        if not (isinstance(retries, int) and retries >= 0):
+            raise ValueError(f"refine: retries={retries!r}: expected an integer >= 0")
+        if not 0 < max_inlier_threshold <= 1:
+            raise ValueError(f"refine: max_inlier_threshold={max_inlier_threshold!r}: expected a fraction in (0, 1]")
+        self.max_inlier_threshold = float(max_inlier_threshold)
         if fine_method not in ("vgicp", "gicp"):
             raise ValueError(f"refine: fine_method={fine_method!r}: expected vgicp or gicp")
         self.fine_method = fine_method
@@ -202,6 +222,8 @@ class Refiner:
         self.scene = scene
         self._voxelmaps = {}
         self._occupied = self._occupancy(np.asarray(scene.points, np.float64))
+        self._occupied_global = self._occupancy(np.asarray(scene.points, np.float64), self.global_voxel)
+        self._train_T = np.stack([_as_matrix(p) for p in scene.train_poses]) if len(scene.train_poses) else None
         self._check_points = small_gicp.voxelgrid_sampling(np.asarray(scene.points, np.float64),
                                                            self.free_space_voxel).points()[:, :3].astype(np.float32)
         self.matcher = None
@@ -225,7 +247,9 @@ class Refiner:
                 "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
                 "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
                 "min_inliers": self.min_inliers, "fine_method": self.fine_method, "free_space": self.free_space,
-                "free_space_voxel": self.free_space_voxel, "score_free_space": self.score_free_space,
+                "free_space_voxel": self.free_space_voxel,
+                "global_starts": self.global_starts, "global_voxel": self.global_voxel,
+                "visual_from": self.visual_from, "free_space_retry": self.free_space_retry, "retries": self.retries, "max_inlier_threshold": self.max_inlier_threshold,
                 "fallback_accept": self.fallback_accept.as_dict(),
                 "accept": self.accept.as_dict(), "map": self.map_settings.as_dict()}
 
@@ -286,11 +310,24 @@ class Refiner:
             T = r.T_target_source
         return r
 
-    def _occupancy(self, points: np.ndarray) -> np.ndarray:
-        """Sorted keys of the ``inlier_distance``-sized voxels that hold map points or touch one that does."""
-        ijk = np.unique(np.floor(points / self.inlier_distance).astype(np.int64), axis=0)
+    def _occupancy(self, points: np.ndarray, size: float | None = None) -> np.ndarray:
+        """Sorted keys of the ``size``-sized voxels (default ``inlier_distance``) that hold map points or touch one
+        that does."""
+        ijk = np.unique(np.floor(points / (size or self.inlier_distance)).astype(np.int64), axis=0)
         offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3)
         return np.unique(np.concatenate([self._keys(ijk + o) for o in offsets]))
+
+    def global_search(self, cloud, k: int) -> np.ndarray:
+        """Indices of the ``k`` training poses of the map at which ``cloud`` (unaligned) has the most points within
+        ``global_voxel`` of the map: starts found without the network, for frames whose heads are in another
+        part of the room."""
+        pts = cloud.points()[:, :3]
+        pts = pts[:: max(1, len(pts) // 256)]
+        world = np.einsum("nij,pj->npi", self._train_T[:, :3, :3], pts) + self._train_T[:, None, :3, 3]
+        keys = self._keys(np.floor(world.reshape(-1, 3) / self.global_voxel).astype(np.int64))
+        pos = np.searchsorted(self._occupied_global, keys).clip(0, len(self._occupied_global) - 1)
+        hits = (self._occupied_global[pos] == keys).reshape(len(self._train_T), -1).mean(axis=1)
+        return np.argsort(-hits, kind="stable")[:k]
 
     @staticmethod
     def _keys(ijk: np.ndarray) -> np.ndarray:
@@ -418,20 +455,27 @@ class Refiner:
             return RefineResult(network.copy(), False, nan, "", f"too little depth ({valid:.0%} of the pixels valid)",
                                 time.perf_counter() - t0, None, network.copy())
         cands = self.candidate_starts(starts)
-        T_vis, n_vis = self.visual_start(color, K, [cands[k] for k in starts])
-        if T_vis is not None:
-            cands["visual"] = T_vis
+        if self.global_starts and self._train_T is not None:
+            for j in self.global_search(coarse, self.global_starts):
+                cands.setdefault(f"train-{int(j)}", self._train_T[j])
         scored, seen = [], []
-        for name, T0 in cands.items():
+
+        def score(name, T0):
             if any(np.linalg.norm(T0[:3, 3] - S[:3, 3]) < 0.01 and _angle_deg(T0[:3, :3], S[:3, :3]) < 0.5
                    for S in seen):  # the same start twice (heads that agree) is aligned once
-                continue
+                return
             seen.append(T0)
             T = self._coarse(coarse, T0).T_target_source
-            score = self.inliers(coarse, T)[0]
-            if self.score_free_space and score >= self.min_inliers:
-                score -= np.nan_to_num(self.free_space_violation(d, K, T), nan=1.0)
-            scored.append((score, name, T))
+            scored.append((self.inliers(coarse, T)[0], name, T))
+
+        for name, T0 in cands.items():
+            score(name, T0)
+        # the visual start: PnP on the keypoints of the training frames nearest to the heads and to the best aligned
+        # starts
+        scored.sort(key=lambda s: -s[0])
+        T_vis, n_vis = self.visual_start(color, K, [cands[k] for k in starts] + [T for _, _, T in scored[:self.visual_from]])
+        if T_vis is not None:
+            score("visual", T_vis)
         scored.sort(key=lambda s: -s[0])
 
         def near(Ta, Tb):
@@ -446,23 +490,38 @@ class Refiner:
             fitness = {**nan, "inlier_fraction": best_frac, "visual_inliers": 0.0, "margin": 0.0}
             return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
                                 _as_pose(T), network.copy()).judged(self.accept)
-        if vis is not None and vis[0] >= best_frac - self.visual_tolerance:
-            best_frac, best_name = vis[0], "visual"
-            res = self._fine(fine, T_vis)
-            T = self.hold_free_directions(T_vis, res.T_target_source, res.H, self.free_ratio)
-        else:
-            res = self._fine(fine, T)
-            T = res.T_target_source
-        agrees = vis is not None and near(vis[2], T) or (T_vis is not None and near(T_vis, T))
-        # the best start that ended elsewhere: how well a different fit explains the frame
-        rival = max((f for f, _, Ti in scored if not near(Ti, T)), default=0.0)
-        frac, rmse = self.inliers(fine, T, rmse=True)
-        fitness = {"inlier_fraction": frac, "rmse_m": rmse, "degeneracy": self.degeneracy(res.H),
-                   "visual_inliers": float(n_vis if agrees else 0), "margin": float(best_frac - rival),
-                   "free_space_violation": self.free_space_violation(d, K, T)}
-        registered = _as_pose(T)
+
+        def finish(frac0, name, T0):
+            """The fine alignment of a scored start: ``(fitness, name, T)``."""
+            T = None
+            if name == "visual" or (vis is not None and name == best_name and vis[0] >= frac0 - self.visual_tolerance):
+                res = self._fine(fine, T_vis)
+                T_v = self.hold_free_directions(T_vis, res.T_target_source, res.H, self.free_ratio)
+                # kept only where the fine alignment from the PnP pose still explains the frame as its coarse one
+                # did (a rough PnP pose can leave the fine levels' reach)
+                if self.inliers(fine, T_v)[0] >= vis[0] - self.visual_tolerance:
+                    frac0, name, T = vis[0], "visual", T_v
+            if T is None:
+                res = self._fine(fine, T0)
+                T = res.T_target_source
+            agrees = vis is not None and near(vis[2], T) or (T_vis is not None and near(T_vis, T))
+            # the best start that ended elsewhere: how well a different fit explains the frame
+            rival = max((f for f, _, Ti in scored if not near(Ti, T)), default=0.0)
+            frac, rmse = self.inliers(fine, T, rmse=True)
+            return {"inlier_fraction": frac, "rmse_m": rmse, "degeneracy": self.degeneracy(res.H),
+                    "visual_inliers": float(n_vis if agrees else 0), "margin": float(frac0 - rival),
+                    "free_space_violation": self.free_space_violation(d, K, T)}, name, T
+
+        fitness, best_name, T = finish(*scored[0])
+        # a fit that puts the map's furniture where the frame sees free space: the next distinct starts that explain
+        # the frame too are refined, and the one with the fewest violations is kept
+        if not fitness["free_space_violation"] <= self.free_space_retry:
+            for other in [s for s in scored[1:] if not near(s[2], T) and s[0] >= self.min_inliers][:self.retries]:
+                alt = finish(*other)
+                if alt[0]["free_space_violation"] < np.nan_to_num(fitness["free_space_violation"], nan=1.0):
+                    fitness, best_name, T = alt
         return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
-                            registered, network.copy()).judged(self.accept)
+                            _as_pose(T), network.copy()).judged(self.accept)
 
     def nearest_frames(self, T: np.ndarray, k: int) -> np.ndarray:
         """Indices of the ``k`` training poses of the map nearest to the 4x4 pose ``T`` (metres + 0.01 × degrees)."""
@@ -474,13 +533,14 @@ class Refiner:
 
 
 def choose_thresholds(fitness: Sequence[Mapping[str, float]], correct: Sequence[bool], precision: float = 0.99,
-                      split: str = "val") -> AcceptRule:
+                      split: str = "val", max_inlier_fraction: float = 1.0) -> AcceptRule:
     """The acceptance rule that accepts the most frames of a validation split while at least ``precision`` of the
     accepted ones are ``correct`` (within 5 cm / 5° of the ground truth): a grid over the quantiles of each measure
-    of :class:`AcceptRule`. With no rule reaching ``precision`` (or no frame registered), a rule that accepts
-    nothing (inlier fraction above 1)."""
+    of :class:`AcceptRule`, with the inlier-fraction threshold at most ``max_inlier_fraction``. With no rule
+    reaching ``precision`` (or no frame registered), a rule that accepts nothing (inlier fraction above 1)."""
     keys = ("inlier_fraction", "degeneracy", "visual_inliers", "margin", "free_space_violation")
     F = {k: np.array([f.get(k, math.nan) for f in fitness], np.float64) for k in keys}
+    F["inlier_fraction"] = np.minimum(F["inlier_fraction"], max_inlier_fraction)  # NaN stays NaN
     ok = np.asarray(correct, bool)
     finite = np.isfinite(F["inlier_fraction"])
     best, best_n = AcceptRule(inlier_fraction=1.01, chosen_on=split), 0

@@ -19,7 +19,9 @@ coarse: [0.5, 0.25]     # VGICP voxel resolutions (m) every start is aligned thr
 fine: [0.1, 0.04]       # GICP correspondence distances (m) the best start is refined through (the robust cut-off)
 iterations: 10          # Gauss-Newton iterations per level at most
 inlier_distance: 0.03   # a query point within this (m) of the map is an inlier (the fitness and the scoring)
-nearest_train: 4        # the training poses nearest to the network's pose, as more starts
+nearest_train: 0        # the training poses nearest to the network's pose, as more starts
+global_starts: 3        # the training poses at which the frame's depth, unaligned, best fits the map, as more starts
+global_voxel: 0.1       # ... fitting within this (m)
 min_valid_depth: 0.1    # a frame with less valid depth (fraction of pixels) is not refined
 visual:                 # PnP starts from ORB matches (null: off); used where the map has keypoints
   n: 500                # ORB keypoints of the query
@@ -27,17 +29,21 @@ visual:                 # PnP starts from ORB matches (null: off); used where th
   ratio: 0.8            # Lowe's ratio test
   reprojection_px: 3.0  # RANSAC inlier threshold (pixels)
   min_inliers: 12       # fewer PnP inliers: no visual start
+visual_from: 2          # ... and nearest to this many of the best-scoring starts after their coarse alignment
 visual_tolerance: 0.05  # the visual start is chosen when its inlier fraction is within this of the best start's
 free_ratio: 0.01        # directions of the Hessian below this share of its largest eigenvalue keep the visual pose
 free_space: 0.05        # a map point this much (m) in front of the surface the frame sees there is a free-space violation
 free_space_voxel: 0.08  # the map's points checked for violations, voxel size (m)
-score_free_space: false # also rank the starts by inlier fraction minus violations (measured: no better, 2x the time)
+free_space_retry: 0.03  # a result with more violations: the next `retries` distinct starts are refined too, the one
+retries: 2              # with the fewest violations kept
 # When a refined pose is accepted: auto chooses the thresholds on the validation split (the most frames with at
 # least `precision` of them within 5 cm / 5 deg); or {inlier_fraction, degeneracy, visual_inliers, margin,
 # free_space_violation}
 accept: auto
 precision: 0.99
+max_inlier_threshold: 0.6  # the inlier-fraction threshold chosen is at most this: people and other occluders the
+                        # validation split may lack lower the fraction of right poses (their points are off the map)
 # The thresholds of accept: auto where the validation frames are the test frames (a TUM time-block split), so that
 # nothing is chosen on them: what the rendered benchmark's validation split chose in the main job (docs/results.md)
-fallback_accept: {inlier_fraction: 0.8, degeneracy: 0.01, visual_inliers: 55, margin: -0.05, free_space_violation: 0.01}
+fallback_accept: {inlier_fraction: 0.6, degeneracy: 0.03, visual_inliers: 15, margin: -0.04, free_space_violation: 0.009}
 threads: 1              # small_gicp threads per alignment
