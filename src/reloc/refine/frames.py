@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from reloc.common.geometry import pose_errors
+from reloc.common.geometry import pose_errors, pose_to_matrix
 from reloc.refine.refiner import AcceptRule, RefineResult, Refiner, choose_thresholds
 from reloc.refine.scene_map import SceneMap, map_for_frames
 
 log = logging.getLogger(__name__)
 
-__all__ = ["build_refiner", "calibrate", "frame_inputs", "map_of", "refine_frames"]
+__all__ = ["build_refiner", "calibrate", "frame_inputs", "map_of", "measure_free_space_floor", "refine_frames"]
 
 #: what a refined pose must be within to count as correct when the thresholds are chosen (m, degrees)
 CORRECT = (0.05, 5.0)
@@ -59,6 +59,10 @@ def map_of(dm, refiner: Refiner, cache_dir: str | Path | None = None) -> tuple[S
                           cache_dir=cache_dir)
 
 
+def pose_matrix(pose) -> np.ndarray:
+    return pose_to_matrix(torch.from_numpy(np.asarray(pose, np.float64))).numpy()
+
+
 def frame_inputs(frame, with_color: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(depth (H, W) metres, K (3, 3), colour uint8 (3, H, W) or None)`` of a frame, read from its files; the
     colour only when asked and of the depth image's size."""
@@ -79,6 +83,26 @@ _DONE: dict[tuple, RefineResult] = {}
 _DONE_MAX = 50_000
 
 
+def measure_free_space_floor(refiner: Refiner, frames: Sequence, n: int = 20, quantile: float = 0.9) -> float:
+    """Set the refiner's ``free_space_floor``, the free-space violations a right pose shows against its map (real
+    poses and depth disagree by centimetres, more where the camera turns fast): the ``quantile`` of the violations of
+    up to ``n`` training ``frames`` that the map leaves out (all but each ``frame_step``-th), at their own poses.
+    :meth:`Refiner.free_space_violation` reports the excess over it, so that its thresholds carry over between
+    datasets. Returns it (0 when the map leaves no frame out)."""
+    step = refiner.map_settings.frame_step
+    left_out = [f for i, f in enumerate(frames) if step > 1 and i % step and f.depth_path is not None
+                and np.all(np.isfinite(np.asarray(f.pose, np.float64)))]
+    values = []
+    for f in left_out[:: max(1, len(left_out) // n)][:n]:
+        depth, K, _ = frame_inputs(f, False)
+        values.append(refiner.free_space_violation(depth, K, pose_matrix(f.pose), floor=False))
+    values = [v for v in values if np.isfinite(v)]
+    refiner.free_space_floor = float(np.quantile(values, quantile)) if values else 0.0
+    log.info("free-space violations of %d training frames left out of the map, at their own poses: %.3f (%.0f%%)",
+             len(values), refiner.free_space_floor, 100 * quantile)
+    return refiner.free_space_floor
+
+
 def refine_frames(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.ndarray]) -> list[RefineResult]:
     """Refine every frame: ``starts`` maps a head's name to its ``(N, 7)`` poses of the ``N`` frames, the first
     head's pose the one a frame keeps when its refinement is not accepted. A frame registered before in this process
@@ -95,7 +119,8 @@ def refine_frames(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.nd
     for i, f in enumerate(frames):
         st = {k: np.asarray(v[i], np.float64) for k, v in starts.items()}
         stamp = os.stat(f.depth_path).st_mtime_ns if f.depth_path is not None and os.path.exists(f.depth_path) else None
-        key = (settings, scene, str(f.depth_path), stamp, str(f.color_path), tuple((k, v.tobytes()) for k, v in st.items()))
+        key = (settings, scene, str(f.depth_path), stamp, str(f.color_path),
+               tuple((k, v.tobytes()) for k, v in st.items()))
         done = _DONE.get(key)
         if done is None:
             depth, K, color = frame_inputs(f, with_color)

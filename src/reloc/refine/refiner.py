@@ -137,8 +137,10 @@ class Refiner:
                  global_voxel: float = 0.1, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
                  visual: Mapping | bool | None = None, visual_from: int = 2, visual_tolerance: float = 0.05,
                  free_ratio: float = 0.01, min_inliers: float = 0.2, fine_method: str = "vgicp",
-                 free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_retry: float = 0.03,
-                 retries: int = 2, max_inlier_threshold: float = 1.0,
+                 free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_window: int = 7,
+                 free_space_floor: float = 0.0, free_space_retry: float = 0.03,
+                 retries: int = 2, confident: float = 0.9, confident_degeneracy: float = 0.02,
+                 max_inlier_threshold: float = 1.0,
                  fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto",
                  precision: float = 0.99):
         problems = []
@@ -177,9 +179,11 @@ class Refiner:
         self.visual_tolerance, self.free_ratio = float(visual_tolerance), float(free_ratio)
         self.min_inliers = float(min_inliers)
         self.free_space, self.free_space_voxel = float(free_space), float(free_space_voxel)
+        self.free_space_window, self.free_space_floor = int(free_space_window), float(free_space_floor)
         self.global_starts, self.global_voxel = int(global_starts), float(global_voxel)
         self.visual_from = int(visual_from)
         self.free_space_retry, self.retries = float(free_space_retry), int(retries)
+        self.confident, self.confident_degeneracy = float(confident), float(confident_degeneracy)
         if not (isinstance(retries, int) and retries >= 0):
             raise ValueError(f"refine: retries={retries!r}: expected an integer >= 0")
         if not 0 < max_inlier_threshold <= 1:
@@ -247,9 +251,12 @@ class Refiner:
                 "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
                 "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
                 "min_inliers": self.min_inliers, "fine_method": self.fine_method, "free_space": self.free_space,
-                "free_space_voxel": self.free_space_voxel,
+                "free_space_voxel": self.free_space_voxel, "free_space_window": self.free_space_window,
+                "free_space_floor": self.free_space_floor,
                 "global_starts": self.global_starts, "global_voxel": self.global_voxel,
-                "visual_from": self.visual_from, "free_space_retry": self.free_space_retry, "retries": self.retries, "max_inlier_threshold": self.max_inlier_threshold,
+                "visual_from": self.visual_from, "free_space_retry": self.free_space_retry, "retries": self.retries,
+                "confident": self.confident, "confident_degeneracy": self.confident_degeneracy,
+                "max_inlier_threshold": self.max_inlier_threshold,
                 "fallback_accept": self.fallback_accept.as_dict(),
                 "accept": self.accept.as_dict(), "map": self.map_settings.as_dict()}
 
@@ -354,13 +361,22 @@ class Refiner:
             err = float(np.sqrt(np.mean(d[d < self.inlier_distance] ** 2))) if (d < self.inlier_distance).any() else err
         return float(hit.mean()), err
 
-    def free_space_violation(self, depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> float:
+    def free_space_violation(self, depth: np.ndarray, K: np.ndarray, T: np.ndarray, floor: bool = True) -> float:
         """The share of the map's points in view of the camera at ``T`` that lie more than ``free_space`` metres in
-        front of the surface the frame's ``depth`` ``(H, W)`` sees at their pixel (``K`` its intrinsics), among
-        those that lie on it or in front of it: the frame looks through where the map has a surface. Near 0 for a
-        right pose; a pose slid along a wall or in the wrong room corner puts the map's furniture where the frame
-        sees free space. Points behind the observed surface (occluded, e.g. by a person) do not count. NaN when
-        no map point projects onto valid depth."""
+        front of every surface the frame's ``depth`` ``(H, W)`` sees within ``free_space_window`` pixels (of a
+        640-pixel-wide image, scaled) of their pixel (``K`` its intrinsics), among those that lie on or in front of
+        that nearest surface: the frame looks through where the map has a surface. Near 0 for a right pose (the
+        window forgives depth edges, the small misalignments of a map from real poses and flying pixels); a pose
+        slid along a wall or in the wrong room corner puts the map's furniture where the frame sees free space.
+        Points behind the observed surface (occluded, e.g. by a person) do not count. With ``floor``, the excess
+        over ``free_space_floor`` (:func:`reloc.refine.frames.measure_free_space_floor`). NaN when no map point projects onto valid
+        depth."""
+        import cv2
+
+        h, w = depth.shape
+        win = max(1, int(round(self.free_space_window * w / 640.0))) | 1
+        nearest = np.where(depth > 0, depth, np.float32(np.inf)).astype(np.float32)
+        nearest = cv2.erode(nearest, np.ones((win, win), np.uint8)) if win > 1 else nearest
         R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
         pc = (self._check_points - t) @ R
         z = pc[:, 2]
@@ -368,13 +384,15 @@ class Refiner:
         pc, z = pc[front], z[front]
         u = np.rint(K[0, 0] * pc[:, 0] / z + K[0, 2]).astype(np.int32)
         v = np.rint(K[1, 1] * pc[:, 1] / z + K[1, 2]).astype(np.int32)
-        h, w = depth.shape
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        seen = depth[v[inside], u[inside]]
-        diff = z[inside][seen > 0] - seen[seen > 0]
+        seen, z = nearest[v[inside], u[inside]], z[inside]
+        valid = np.isfinite(seen) & (depth[v[inside], u[inside]] > 0)
+        diff = z[valid] - seen[valid]
         violate = int(np.count_nonzero(diff < -self.free_space))
         counted = violate + int(np.count_nonzero(np.abs(diff) <= self.free_space))
-        return violate / counted if counted else math.nan
+        if not counted:
+            return math.nan
+        return max(0.0, violate / counted - (self.free_space_floor if floor else 0.0))
 
     @staticmethod
     def degeneracy(H: np.ndarray) -> float:
@@ -450,15 +468,18 @@ class Refiner:
         network = np.asarray(next(iter(starts.values())), np.float64)
         nan = {k: math.nan for k in FITNESS_FIELDS}
         (coarse, fine), valid = self.source(depth, K)
-        d, K = self._depth_array(depth), np.asarray(K, np.float64)
         if coarse is None:
             return RefineResult(network.copy(), False, nan, "", f"too little depth ({valid:.0%} of the pixels valid)",
                                 time.perf_counter() - t0, None, network.copy())
+        d, K = self._depth_array(depth), np.asarray(K, np.float64)
         cands = self.candidate_starts(starts)
-        if self.global_starts and self._train_T is not None:
-            for j in self.global_search(coarse, self.global_starts):
-                cands.setdefault(f"train-{int(j)}", self._train_T[j])
-        scored, seen = [], []
+        scored: list[tuple[float, str, np.ndarray]] = []  # (inlier fraction, start, pose) after the coarse levels
+        seen: list[np.ndarray] = []
+        visual: dict[str, Any] = {"T": None, "n": 0, "scored": None}
+
+        def result(fitness, name, T):
+            return RefineResult(network.copy(), False, fitness, name, "rejected", time.perf_counter() - t0,
+                                _as_pose(T), network.copy()).judged(self.accept)
 
         def score(name, T0):
             if any(np.linalg.norm(T0[:3, 3] - S[:3, 3]) < 0.01 and _angle_deg(T0[:3, :3], S[:3, :3]) < 0.5
@@ -467,34 +488,19 @@ class Refiner:
             seen.append(T0)
             T = self._coarse(coarse, T0).T_target_source
             scored.append((self.inliers(coarse, T)[0], name, T))
-
-        for name, T0 in cands.items():
-            score(name, T0)
-        # the visual start: PnP on the keypoints of the training frames nearest to the heads and to the best aligned
-        # starts
-        scored.sort(key=lambda s: -s[0])
-        T_vis, n_vis = self.visual_start(color, K, [cands[k] for k in starts] + [T for _, _, T in scored[:self.visual_from]])
-        if T_vis is not None:
-            score("visual", T_vis)
-        scored.sort(key=lambda s: -s[0])
+            scored.sort(key=lambda s: -s[0])
 
         def near(Ta, Tb):
             return np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) <= 0.05 and _angle_deg(Ta[:3, :3], Tb[:3, :3]) <= 5.0
 
-        best_frac, best_name, T = scored[0]
-        # the visual start, where it explains the frame about as well, fixes what the geometry leaves free: it is
-        # refined from the PnP pose itself (the coarse levels may slide it along a wall), and keeps that pose along
-        # the directions the fine alignment leaves free
-        vis = next((s for s in scored if s[1] == "visual"), None)
-        if best_frac < self.min_inliers:  # no start explains the frame: not worth the fine levels
-            fitness = {**nan, "inlier_fraction": best_frac, "visual_inliers": 0.0, "margin": 0.0}
-            return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
-                                _as_pose(T), network.copy()).judged(self.accept)
-
         def finish(frac0, name, T0):
-            """The fine alignment of a scored start: ``(fitness, name, T)``."""
-            T = None
-            if name == "visual" or (vis is not None and name == best_name and vis[0] >= frac0 - self.visual_tolerance):
+            """The fine alignment of a scored start: ``(fitness, start, pose)``. The visual start, where it explains
+            the frame about as well as the best, fixes what the geometry leaves free: it is refined from the PnP
+            pose itself (the coarse levels may slide it along a wall) and keeps that pose along the directions the
+            fine alignment leaves free."""
+            T, vis, T_vis = None, visual["scored"], visual["T"]
+            best = name == scored[0][1]
+            if name == "visual" or (vis is not None and best and vis[0] >= frac0 - self.visual_tolerance):
                 res = self._fine(fine, T_vis)
                 T_v = self.hold_free_directions(T_vis, res.T_target_source, res.H, self.free_ratio)
                 # kept only where the fine alignment from the PnP pose still explains the frame as its coarse one
@@ -509,19 +515,43 @@ class Refiner:
             rival = max((f for f, _, Ti in scored if not near(Ti, T)), default=0.0)
             frac, rmse = self.inliers(fine, T, rmse=True)
             return {"inlier_fraction": frac, "rmse_m": rmse, "degeneracy": self.degeneracy(res.H),
-                    "visual_inliers": float(n_vis if agrees else 0), "margin": float(frac0 - rival),
+                    "visual_inliers": float(visual["n"] if agrees else 0), "margin": float(frac0 - rival),
                     "free_space_violation": self.free_space_violation(d, K, T)}, name, T
 
-        fitness, best_name, T = finish(*scored[0])
+        # the network's heads first: where one already explains the frame, with every direction constrained and no
+        # violation of free space, nothing else is tried (the other heads still give the margin)
+        for name, T0 in cands.items():
+            score(name, T0)
+        if scored[0][0] >= self.confident:
+            fitness, name, T = finish(*scored[0])
+            if (fitness["free_space_violation"] <= self.free_space_retry
+                    and fitness["degeneracy"] >= self.confident_degeneracy):
+                return result(fitness, name, T)
+        if self.global_starts and self._train_T is not None:
+            for j in self.global_search(coarse, self.global_starts):
+                cands.setdefault(f"train-{int(j)}", self._train_T[j])
+        for name, T0 in cands.items():
+            score(name, T0)  # the global starts (the heads are scored)
+        # the visual start: PnP on the keypoints of the training frames nearest to the heads and to the best aligned
+        # starts
+        basis = [cands[k] for k in starts] + [T for _, _, T in scored[:self.visual_from]]
+        T_vis, n_vis = self.visual_start(color, K, basis)
+        if T_vis is not None:
+            visual.update(T=T_vis, n=n_vis)
+            score("visual", T_vis)
+            visual["scored"] = next((s for s in scored if s[1] == "visual"), None)
+        if scored[0][0] < self.min_inliers:  # no start explains the frame: not worth the fine levels
+            fitness = {**nan, "inlier_fraction": scored[0][0], "visual_inliers": 0.0, "margin": 0.0}
+            return result(fitness, scored[0][1], scored[0][2])
+        fitness, name, T = finish(*scored[0])
         # a fit that puts the map's furniture where the frame sees free space: the next distinct starts that explain
         # the frame too are refined, and the one with the fewest violations is kept
         if not fitness["free_space_violation"] <= self.free_space_retry:
             for other in [s for s in scored[1:] if not near(s[2], T) and s[0] >= self.min_inliers][:self.retries]:
                 alt = finish(*other)
                 if alt[0]["free_space_violation"] < np.nan_to_num(fitness["free_space_violation"], nan=1.0):
-                    fitness, best_name, T = alt
-        return RefineResult(network.copy(), False, fitness, best_name, "rejected", time.perf_counter() - t0,
-                            _as_pose(T), network.copy()).judged(self.accept)
+                    fitness, name, T = alt
+        return result(fitness, name, T)
 
     def nearest_frames(self, T: np.ndarray, k: int) -> np.ndarray:
         """Indices of the ``k`` training poses of the map nearest to the 4x4 pose ``T`` (metres + 0.01 × degrees)."""

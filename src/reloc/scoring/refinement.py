@@ -21,7 +21,7 @@ from typing import Any
 
 from reloc.common.atomic import atomic_path, write_json
 from reloc.experiment.layout import FINAL
-from reloc.refine.frames import build_refiner, calibrate, map_of
+from reloc.refine.frames import build_refiner, calibrate, map_of, measure_free_space_floor
 from reloc.refine.refiner import Refiner
 from reloc.refine.scene_map import MapError, SceneMap
 from reloc.scoring.scorer import head_starts, run_model, split_loader
@@ -55,6 +55,7 @@ def stage_refiner(refine_cfg: Any, module, dm, stage_dir: str | Path, device=Non
     stage_dir = Path(stage_dir)
     scene, path = map_of(dm, refiner)
     refiner.use_map(scene)
+    measure_free_space_floor(refiner, dm.dataset("train").frames)
     own = stage_dir / MAP_FILE
     if own.is_file() and SceneMap.load(own).meta.get("dataset") != scene.meta["dataset"]:
         # evaluating on other data than the stage trained on: refine against that data's map, leave the stage's
