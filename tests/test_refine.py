@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -255,3 +256,27 @@ def test_global_starts_recover_a_frame_whose_network_pose_is_in_another_part_of_
     assert r.start.startswith("train-")
     pe, oe = errors(r.registered, T)
     assert pe < 0.005 and oe < 0.2
+
+
+def test_the_free_space_floor_is_what_training_frames_left_out_of_the_map_violate_at_their_own_poses(tmp_path):
+    """A map from exact poses: frames it leaves out violate almost nothing at their poses (the voxels round the
+    box edges). Depth images taken
+    4 cm / 1.5 degrees away from their recorded poses (a real recording's sync and calibration errors): the
+    left-out frames look through the map's surfaces at their poses, and the floor says how much."""
+    from reloc.refine.frames import measure_free_space_floor
+
+    views = training_views()
+    exact = [write_frame(tmp_path / "exact", i, T) for i, T in enumerate(views)]
+    refiner = Refiner(map={"frame_step": 2}, visual=None).use_map(build_map(exact, {"frame_step": 2}, source="tum"))
+    exact_floor = measure_free_space_floor(refiner, exact)
+    assert exact_floor < 0.03
+    rng = np.random.default_rng(3)
+    noisy = [write_frame(tmp_path / "noisy", i, perturbed(T, 0.04, 1.5, rng)) for i, T in enumerate(views)]
+    noisy = [dataclasses.replace(f, pose=pose_of(T)) for f, T in zip(noisy, views)]  # the recorded poses
+    refiner = Refiner(map={"frame_step": 2}, visual=None).use_map(build_map(noisy, {"frame_step": 2}, source="tum"))
+    floor = measure_free_space_floor(refiner, noisy)
+    assert floor > exact_floor + 0.05 and refiner.free_space_floor == floor
+    # the violation of a left-out frame at its pose is reported over the floor
+    d = render_depth(perturbed(views[1], 0.0, 0.0, rng))
+    assert refiner.free_space_violation(d, K, views[1]) == pytest.approx(
+        max(0.0, refiner.free_space_violation(d, K, views[1], floor=False) - floor))

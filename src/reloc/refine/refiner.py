@@ -137,8 +137,8 @@ class Refiner:
                  global_voxel: float = 0.1, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
                  visual: Mapping | bool | None = None, visual_from: int = 2, visual_tolerance: float = 0.05,
                  free_ratio: float = 0.01, min_inliers: float = 0.2, fine_method: str = "vgicp",
-                 free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_window: int = 7,
-                 free_space_floor: float = 0.0, free_space_retry: float = 0.03,
+                 free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_floor: float = 0.0,
+                 free_space_retry: float = 0.03,
                  retries: int = 2, confident: float = 0.9, confident_degeneracy: float = 0.02,
                  max_inlier_threshold: float = 1.0,
                  fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto",
@@ -179,7 +179,7 @@ class Refiner:
         self.visual_tolerance, self.free_ratio = float(visual_tolerance), float(free_ratio)
         self.min_inliers = float(min_inliers)
         self.free_space, self.free_space_voxel = float(free_space), float(free_space_voxel)
-        self.free_space_window, self.free_space_floor = int(free_space_window), float(free_space_floor)
+        self.free_space_floor = float(free_space_floor)
         self.global_starts, self.global_voxel = int(global_starts), float(global_voxel)
         self.visual_from = int(visual_from)
         self.free_space_retry, self.retries = float(free_space_retry), int(retries)
@@ -251,8 +251,7 @@ class Refiner:
                 "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
                 "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
                 "min_inliers": self.min_inliers, "fine_method": self.fine_method, "free_space": self.free_space,
-                "free_space_voxel": self.free_space_voxel, "free_space_window": self.free_space_window,
-                "free_space_floor": self.free_space_floor,
+                "free_space_voxel": self.free_space_voxel, "free_space_floor": self.free_space_floor,
                 "global_starts": self.global_starts, "global_voxel": self.global_voxel,
                 "visual_from": self.visual_from, "free_space_retry": self.free_space_retry, "retries": self.retries,
                 "confident": self.confident, "confident_degeneracy": self.confident_degeneracy,
@@ -363,20 +362,13 @@ class Refiner:
 
     def free_space_violation(self, depth: np.ndarray, K: np.ndarray, T: np.ndarray, floor: bool = True) -> float:
         """The share of the map's points in view of the camera at ``T`` that lie more than ``free_space`` metres in
-        front of every surface the frame's ``depth`` ``(H, W)`` sees within ``free_space_window`` pixels (of a
-        640-pixel-wide image, scaled) of their pixel (``K`` its intrinsics), among those that lie on or in front of
-        that nearest surface: the frame looks through where the map has a surface. Near 0 for a right pose (the
-        window forgives depth edges, the small misalignments of a map from real poses and flying pixels); a pose
-        slid along a wall or in the wrong room corner puts the map's furniture where the frame sees free space.
-        Points behind the observed surface (occluded, e.g. by a person) do not count. With ``floor``, the excess
-        over ``free_space_floor`` (:func:`reloc.refine.frames.measure_free_space_floor`). NaN when no map point projects onto valid
-        depth."""
-        import cv2
-
+        front of the surface the frame's ``depth`` ``(H, W)`` sees at their pixel (``K`` its intrinsics), among
+        those that lie on it or in front of it: the frame looks through where the map has a surface. Near 0 for a
+        right pose; a pose slid along a wall or in the wrong room corner puts the map's furniture where the frame
+        sees free space. Points behind the observed surface (occluded, e.g. by a person) do not count. With
+        ``floor``, the excess over ``free_space_floor`` (:func:`reloc.refine.frames.measure_free_space_floor`).
+        NaN when no map point projects onto valid depth."""
         h, w = depth.shape
-        win = max(1, int(round(self.free_space_window * w / 640.0))) | 1
-        nearest = np.where(depth > 0, depth, np.float32(np.inf)).astype(np.float32)
-        nearest = cv2.erode(nearest, np.ones((win, win), np.uint8)) if win > 1 else nearest
         R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
         pc = (self._check_points - t) @ R
         z = pc[:, 2]
@@ -385,9 +377,8 @@ class Refiner:
         u = np.rint(K[0, 0] * pc[:, 0] / z + K[0, 2]).astype(np.int32)
         v = np.rint(K[1, 1] * pc[:, 1] / z + K[1, 2]).astype(np.int32)
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        seen, z = nearest[v[inside], u[inside]], z[inside]
-        valid = np.isfinite(seen) & (depth[v[inside], u[inside]] > 0)
-        diff = z[valid] - seen[valid]
+        seen, z = depth[v[inside], u[inside]], z[inside]
+        diff = z[seen > 0] - seen[seen > 0]
         violate = int(np.count_nonzero(diff < -self.free_space))
         counted = violate + int(np.count_nonzero(np.abs(diff) <= self.free_space))
         if not counted:

@@ -34,7 +34,6 @@ visual_tolerance: 0.05  # the visual start is chosen when its inlier fraction is
 free_ratio: 0.01        # directions of the Hessian below this share of its largest eigenvalue keep the visual pose
 free_space: 0.05        # a map point this much (m) in front of the surface the frame sees there is a free-space violation
 free_space_voxel: 0.08  # the map's points checked for violations, voxel size (m)
-free_space_window: 7    # ... against the nearest surface the frame sees within this many pixels (of a 640-pixel-wide image)
 free_space_floor: 0.0   # subtracted from the violations; measured when a stage sets up its refiner: the violations
                         # of training frames the map leaves out, at their own poses (real poses and depth disagree)
 free_space_retry: 0.03  # a result with more violations: the next `retries` distinct starts are refined too, the one
