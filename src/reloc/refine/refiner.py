@@ -509,32 +509,38 @@ class Refiner:
                     "visual_inliers": float(visual["n"] if agrees else 0), "margin": float(frac0 - rival),
                     "free_space_violation": self.free_space_violation(d, K, T)}, name, T
 
-        # the network's heads first: where one already explains the frame, with every direction constrained and no
-        # violation of free space, nothing else is tried (the other heads still give the margin)
+        # the network's heads and the visual start (PnP on the keypoints of the training frames nearest to the heads
+        # and to the best of them aligned) first: where one already explains the frame, with every direction
+        # constrained and no violation of free space, nothing else is tried (the other heads still give the margin)
         for name, T0 in cands.items():
             score(name, T0)
-        if scored[0][0] >= self.confident:
-            fitness, name, T = finish(*scored[0])
-            if (fitness["free_space_violation"] <= self.free_space_retry
-                    and fitness["degeneracy"] >= self.confident_degeneracy):
-                return result(fitness, name, T)
-        if self.global_starts and self._train_T is not None:
-            for j in self.global_search(coarse, self.global_starts):
-                cands.setdefault(f"train-{int(j)}", self._train_T[j])
-        for name, T0 in cands.items():
-            score(name, T0)  # the global starts (the heads are scored)
-        # the visual start: PnP on the keypoints of the training frames nearest to the heads and to the best aligned
-        # starts
         basis = [cands[k] for k in starts] + [T for _, _, T in scored[:self.visual_from]]
         T_vis, n_vis = self.visual_start(color, K, basis)
         if T_vis is not None:
             visual.update(T=T_vis, n=n_vis)
             score("visual", T_vis)
             visual["scored"] = next((s for s in scored if s[1] == "visual"), None)
+        early = None
+        if scored[0][0] >= self.confident:
+            early = scored[0][1], finish(*scored[0])
+            fitness, name, T = early[1]
+            if (fitness["free_space_violation"] <= self.free_space_retry
+                    and fitness["degeneracy"] >= self.confident_degeneracy):
+                return result(fitness, name, T)
+        if self.global_starts and self._train_T is not None:
+            for j in self.global_search(coarse, self.global_starts):
+                score(f"train-{int(j)}", self._train_T[j])
+            if self.visual_from and scored[0][1].startswith("train-"):  # the frame is elsewhere: PnP there too
+                T_vis, n_vis = self.visual_start(color, K, [T for _, _, T in scored[:self.visual_from]])
+                if T_vis is not None and n_vis > visual["n"]:
+                    scored[:] = [s for s in scored if s[1] != "visual"]
+                    visual.update(T=T_vis, n=n_vis)
+                    score("visual", T_vis)
+                    visual["scored"] = next((s for s in scored if s[1] == "visual"), None)
         if scored[0][0] < self.min_inliers:  # no start explains the frame: not worth the fine levels
             fitness = {**nan, "inlier_fraction": scored[0][0], "visual_inliers": 0.0, "margin": 0.0}
             return result(fitness, scored[0][1], scored[0][2])
-        fitness, name, T = finish(*scored[0])
+        fitness, name, T = early[1] if early and early[0] == scored[0][1] else finish(*scored[0])
         # a fit that puts the map's furniture where the frame sees free space: the next distinct starts that explain
         # the frame too are refined, and the one with the fewest violations is kept
         if not fitness["free_space_violation"] <= self.free_space_retry:
