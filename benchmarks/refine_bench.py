@@ -119,7 +119,7 @@ def run(args) -> str:
     from hydra import compose, initialize_config_dir
 
     from reloc.common.paths import CONF_DIR
-    from reloc.refine.frames import build_refiner, frame_inputs
+    from reloc.refine.frames import build_refiner, frame_inputs, measure_free_space_floor
     from reloc.refine.refiner import AcceptRule
     from reloc.refine.scene_map import build_map
 
@@ -135,6 +135,7 @@ def run(args) -> str:
     refiner = build_refiner({**cfg.refine, "map": scene.meta["settings"]})
     refiner.accept = AcceptRule(inlier_fraction=0.0, margin=-1.0)  # registration only: every alignment accepted
     refiner.use_map(scene)
+    measure_free_space_floor(refiner, train)
     rng = np.random.default_rng(0)
     starts = [perturbed(f.pose, 0.25, 12.0, rng) for f in test]
     rows = {}
@@ -174,7 +175,7 @@ def run(args) -> str:
         reloc.predict(rgb, depth, K)
     net_s = (time.perf_counter() - t) / n
     refiner_visual = build_refiner({**cfg.refine, "map": scene.meta["settings"]}).use_map(scene)
-    refiner_visual.accept = refiner.accept
+    refiner_visual.accept, refiner_visual.free_space_floor = refiner.accept, refiner.free_space_floor
     t = time.perf_counter()
     for i in range(n):
         reloc.predict(rgb, depth, K)
@@ -193,7 +194,7 @@ def run(args) -> str:
                      f"{r['ms']:.1f} |")
     lines += ["", "| Relocalizer.predict on one frame | ms | Hz |", "|---|---|---|",
               f"| network alone ({reloc.backend_name}) | {1000 * net_s:.1f} | {1 / net_s:.1f} |",
-              f"| network + refinement (three heads' starts, nearest training poses, visual start) | "
+              f"| network + refinement (three heads' starts, visual start; global starts where no head explains the frame) | "
               f"{1000 * both_s:.1f} | {1 / both_s:.1f} |", ""]
     return "\n".join(lines)
 
