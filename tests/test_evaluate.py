@@ -23,7 +23,12 @@ import reloc.report
 from conftest import compose_train
 from fakedata import quat_to_matrix, write_seven_scenes
 from reloc.experiment.checkpoints import CheckpointError
-from reloc.scoring.run import evaluate
+from functools import partial
+
+from reloc.report.evaluation import write_report
+from reloc.scoring.run import evaluate as run_evaluate
+
+evaluate = partial(run_evaluate, report=write_report)  # what the reloc.evaluate app runs
 from reloc.experiment.checkpoints import load_module
 from reloc.scoring.scorer import EvaluationError, check_ground_truth, run_model
 from reloc.common.paths import CONF_DIR

@@ -23,7 +23,12 @@ from PIL import Image
 
 from conftest import compose_train
 from fakedata import write_seven_scenes
-from reloc.scoring.run import evaluate
+from functools import partial
+
+from reloc.report.evaluation import write_report
+from reloc.scoring.run import evaluate as run_evaluate
+
+evaluate = partial(run_evaluate, report=write_report)  # what the reloc.evaluate app runs
 from reloc.common.paths import CONF_DIR
 from reloc.report import runs
 from reloc.experiment.runner import train

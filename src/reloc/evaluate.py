@@ -12,6 +12,7 @@ from omegaconf import DictConfig
 from reloc.common.cli import errors_logged, task_overrides
 from reloc.common.paths import CONF_DIR
 from reloc.experiment.checkpoints import CheckpointError
+from reloc.report.evaluation import write_report
 from reloc.scoring.run import evaluate
 from reloc.scoring.scorer import EvaluationError
 
@@ -21,7 +22,7 @@ log = logging.getLogger("reloc.evaluate")
 @hydra.main(config_path=str(CONF_DIR), config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     with errors_logged(log, CheckpointError, EvaluationError, FileNotFoundError, PermissionError, ValueError):
-        metrics = evaluate(cfg, task_overrides())
+        metrics = evaluate(cfg, task_overrides(), report=write_report)
     return float(metrics["heads"][metrics["primary_head"]]["all"]["median_position_m"])
 
 

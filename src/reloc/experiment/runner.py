@@ -50,6 +50,8 @@ from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume
 from reloc.experiment.provenance import config_differences, weight_config
 from reloc.scoring.refinement import stage_refiner
 from reloc.scoring.scorer import evaluate_stage
+from reloc.scoring.summary import describe_worse, results_table
+from reloc.report.evaluation import write_report
 from reloc.experiment.loggers import build_loggers, finish_loggers
 from reloc.common.paths import CONF_DIR
 from reloc.experiment.layout import (
@@ -62,7 +64,7 @@ from reloc.experiment.layout import (
     ExperimentLayout,
     stage_dir_of,
 )
-from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_INFO, STAGE_NAMES, STAGE_TABLE
+from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_INFO, STAGE_NAMES
 from reloc.experiment.stages.modules import STAGES, FinetuneFCStage, FrozenStreamCache
 from reloc.experiment.progress import JobPlan
 from reloc.common.timing import PhaseClock
@@ -119,11 +121,6 @@ def requested_stage(cfg: DictConfig) -> str:
     if cfg.model.name == "dual_stream" and name == "single":
         raise ValueError("+stage=single trains a PoseNet baseline; the dual-stream model uses separate/finetune_fc/finetune_all/all")
     return name
-
-
-def describe_worse(worse: dict[str, list[float]]) -> str:
-    """``val/median_orientation_deg 12.37 against 11.14, ...``: the validation metrics a stage ended worse in."""
-    return ", ".join(f"{m} {end:.3f} against {start:.3f}" for m, (end, start) in worse.items())
 
 
 class Runner:
@@ -524,7 +521,7 @@ class Runner:
                         result["test"] = evaluate_stage(module, self.dm, self.layout.eval_dir(name, "test"),
                                                         checkpoint=final, device=trainer.strategy.root_device,
                                                         precision=cfg.trainer.precision, loggers=eval_loggers,
-                                                        step=steps, refiner=refiner)
+                                                        step=steps, refiner=refiner, report=write_report)
                 # the resolved config this stage was trained with (reloc.reproduce reuses a stage when it matches)
                 write_text(self.layout.config(name), OmegaConf.to_yaml(cfg, resolve=True))
                 result["phases"] = self.stage_phases(clock_at_start, t0)
@@ -676,47 +673,6 @@ def phase_table(results: dict[str, dict]) -> str:
     lines = [head, "-" * len(head)]
     lines += [f"{what:<{width}} {s:>9.1f} {100 * s / total if total else 0:>5.0f}%" for what, s in rows]
     lines.append(f"{'total':<{width}} {total:>9.1f} {100 if total else 0:>5.0f}%")
-    return "\n".join(lines)
-
-
-#: the heads' names in :func:`results_table` (followed by the stage's label)
-_TABLE_HEADS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream"}
-
-
-def results_table(results: dict[str, dict]) -> str:
-    """The per-condition test medians of the trained heads as a text table."""
-    rows = []
-    for info in STAGE_TABLE:  # each stage's headline heads, e.g. "dual-stream (stage 2)"; the PoseNet by its label
-        test = results.get(info.name, {}).get("test")
-        if test is not None:
-            for h in info.headline_heads:
-                label = f"{_TABLE_HEADS[h]} ({info.label})" if h in _TABLE_HEADS else info.label
-                rows.append((label, test[h]))
-                if f"{h}/refined" in test:  # the pose refined against the scene map (reloc.refine)
-                    rows.append(("  refined", test[f"{h}/refined"]))
-    if "baseline" in results and "test" in results["baseline"]:
-        name = {"posenet_rgb": "PoseNet RGB"}.get(results["baseline"].get("baseline"), results["baseline"].get("baseline"))
-        rows.append((f"{name}, same budget", results["baseline"]["test"]["pose"]))
-        if "pose/refined" in results["baseline"]["test"]:
-            rows.append(("  refined", results["baseline"]["test"]["pose/refined"]))
-    if not rows:
-        return "(no test results)"
-    conds = ["all"] + [c for c in rows[0][1] if c != "all"]
-    head = f"{'median error (m / deg)':<26}" + "".join(f"{c:>18}" for c in conds) + f"{'5cm/5°':>9}{'flagged':>9}"
-    lines = [head, "-" * len(head)]
-    for label, m in rows:
-        cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m else f"{'-':>18}" for c in conds)
-        recall = m["all"].get("recall_5cm_5deg")
-        flagged = m["all"].get("refined_fraction")
-        lines.append(f"{label:<26}{cells}{'-' if recall is None else f'{recall:.0%}':>9}"
-                     f"{'' if flagged is None else f'{flagged:.0%}':>9}")
-    n = {c: rows[0][1][c]["n"] for c in conds}
-    lines.append("frames: " + ", ".join(f"{c} {n[c]}" for c in conds))
-    for info in STAGE_TABLE:
-        kept = results.get(info.name, {}).get("kept_start")
-        if kept and kept["kept"]:
-            lines.append(f"{info.label}: ended worse on validation than it started ({describe_worse(kept['worse_in'])}), "
-                         f"so it keeps the {STAGE_INFO[kept['previous']].label} weights it started from")
     return "\n".join(lines)
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .backbones import BACKBONES, Backbone, available_backbones, build_backbone, register_backbone
@@ -36,9 +37,11 @@ from .regressors import (
     AuxPoseHead,
     FinalPoseHead,
     FusionHead,
+    HEAD_LABELS,
     PoseRegressor,
     dropout_active,
     dropout_modules,
+    head_label,
     set_dropout,
     set_pose_prior,
 )
@@ -76,7 +79,22 @@ __all__ = [
     "load_state_dict_into",
     "build_model",
     "to_plain_dict",
+    "HEAD_LABELS",
+    "head_label",
+    "pick_device",
 ]
+
+
+def pick_device(accelerator: Any = "auto") -> torch.device:
+    """The device Lightning's ``accelerator`` setting would train on (single device)."""
+    acc = str(accelerator or "auto").lower()
+    if acc == "cpu":
+        return torch.device("cpu")
+    if acc in ("auto", "gpu", "cuda") and torch.cuda.is_available():
+        return torch.device("cuda")
+    if acc in ("auto", "gpu", "mps") and getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
+        return torch.device("mps")
+    return torch.device("cpu")
 
 #: model config keys that configure the stage training the network, not the network (reloc.experiment.stages)
 STAGE_KEYS = ("name", "input", "depth_encoding", "same_init", "fusion_init")

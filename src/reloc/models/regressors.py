@@ -60,7 +60,18 @@ __all__ = [
     "dropout_modules",
     "set_dropout",
     "dropout_active",
+    "HEAD_LABELS",
+    "head_label",
 ]
+
+#: the heads' names in tables and figures (their report order and the primary one: reloc.experiment.registry)
+HEAD_LABELS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream (fused)", "pose": "PoseNet"}
+
+
+def head_label(head: str) -> str:
+    """A head's name in tables and figures; ``<head>/refined`` is its label followed by ``, refined``."""
+    base, _, refined = head.partition("/")
+    return HEAD_LABELS.get(base, base) + (f", {refined}" if refined else "")
 
 
 class PoseRegressor(nn.Module):

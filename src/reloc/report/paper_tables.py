@@ -433,7 +433,8 @@ def _evaluate(plan: RunPlan, stage: str, out: Path, samples: int = 0) -> dict:
     import lightning as L
 
     from reloc.experiment.checkpoints import load_module
-    from reloc.scoring.scorer import evaluate_stage, pick_device
+    from reloc.models import pick_device
+    from reloc.scoring.scorer import evaluate_stage
 
     ckpt = plan.layout.final(stage)
     module = load_module(ckpt, plan.cfg)

@@ -57,7 +57,9 @@ import numpy as np
 from reloc.common.atomic import atomic_open
 from reloc.experiment.layout import EVAL_PREFIX, METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import FINAL_ORDER, STAGE_NAMES
-from reloc.scoring.scorer import KEEP_FRACTIONS, head_label, table_rows
+from reloc.models.regressors import head_label
+from reloc.report.evaluation import table_rows
+from reloc.scoring.metrics import KEEP_FRACTIONS
 from reloc.common.errors import THRESHOLDS
 from reloc.common.paths import ANALYSIS_NOTEBOOK
 from reloc.report.figures import pyplot, save_figure

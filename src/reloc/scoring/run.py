@@ -21,7 +21,8 @@ Keys (besides every key of ``conf/train.yaml``, composed from the same config gr
 - ``out_dir``: default ``<checkpoint folder>/eval-<split>`` (for a found checkpoint
   ``${paths.exp_dir}/<stage>/eval-<split>``), with ``-bayes<N>`` when sampling and ``-<name>`` for a
   checkpoint not called ``final.ckpt``.
-- ``report``: write ``table.md`` and the figures (default true).
+- ``report``: write ``table.md`` and the figures (default true) with the ``report`` writer the app hands in
+  (:func:`reloc.report.evaluation.write_report`).
 
 The model is rebuilt from the checkpoint's own metadata (model, encoding, crop), so ``model=`` /
 ``encoding=`` overrides matter only for finding the checkpoint. Outputs: see :mod:`reloc.scoring.scorer`.
@@ -45,20 +46,18 @@ from reloc.experiment.checkpoints import default_out_dir, find_checkpoint, load_
 from reloc.experiment.config_check import check_added_keys, check_config
 from reloc.data.datamodule import precomputed_encoding
 from reloc.scoring.refinement import stage_refiner
-from reloc.scoring.scorer import (
-    check_ground_truth,
-    evaluate_module,
-    format_summary,
-    pick_device,
-)
+from reloc.models import pick_device
+from reloc.scoring.scorer import ReportWriter, check_ground_truth, evaluate_module
+from reloc.scoring.summary import evaluation_table
 
 log = logging.getLogger("reloc.evaluate")
 
 SPLITS = ("test", "val", "train")
 
 
-def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
-    """Evaluate the configured checkpoint; writes the output folder and returns its metrics payload."""
+def evaluate(cfg: DictConfig, overrides: list[str] | None = None, report: ReportWriter | None = None) -> dict:
+    """Evaluate the configured checkpoint; writes the output folder (with ``cfg.report``, also ``report``'s table and
+    figures) and returns its metrics payload."""
     check_added_keys(overrides)
     check_config(cfg, "reloc.evaluate")
     torch.set_float32_matmul_precision("high")  # as reloc.train does (same arithmetic on GPUs)
@@ -91,10 +90,10 @@ def evaluate(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
     metrics = evaluate_module(
         module, dm, out_dir, checkpoint=ckpt, device=device, precision=cfg.trainer.get("precision"), split=split,
         refiner=refiner,
-        report=cfg.report, samples=samples, dropout=cfg.bayesian.dropout,
+        report=report if cfg.report else None, samples=samples, dropout=cfg.bayesian.dropout,
         max_rows=cfg.bayesian.max_rows, meta={"name": cfg.name, "data": str(dm.scene_root), "device": str(device)},
         title=f"{cfg.name} · {module.stage_name}",
     )
     print(f"\nEvaluation of {ckpt} on the {split} split ({cfg.data.source} data) -> {out_dir}\n"
-          f"{format_summary(metrics)}\n", flush=True)
+          f"{evaluation_table(metrics)}\n", flush=True)
     return metrics
