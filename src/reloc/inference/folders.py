@@ -90,7 +90,8 @@ from reloc.data.readers import (
     tum_intrinsics,
 )
 from reloc.scoring.predictions import OPTIONAL_PREDICTION_COLUMNS, POSE_FIELDS, write_predictions_csv
-from reloc.scoring.scorer import pick_device
+from reloc.experiment.stages.sampling import run_batches
+from reloc.models import pick_device
 from reloc.common.geometry import pose_to_matrix
 from reloc.inference.relocalizer import Relocalizer, resize_inputs
 
@@ -257,13 +258,16 @@ def predict_frames(reloc: Relocalizer, frames: Sequence[InputFrame], batch_size:
         raise DataError("no frames to predict")
     loader = DataLoader(FrameFiles(frames, reloc.short_side), batch_size=max(1, int(batch_size)), shuffle=False,
                         num_workers=int(num_workers), persistent_workers=False)
-    parts: dict[str, list[np.ndarray]] = {}
-    for batch in loader:
+
+    def step(batch: dict) -> tuple[dict[str, np.ndarray], list[int]]:
         if not reloc.needs_depth:
             batch.pop("depth")
-        out = reloc.run(batch)
+        return reloc.step(batch), batch["index"].tolist()
+
+    parts: dict[str, list[np.ndarray]] = {}
+    for out, index in run_batches(step, loader, reloc.device):
         if reloc.refiner is not None:  # against the map, with each frame's depth at its full resolution
-            out.update(refine_batch(reloc, out["pose"], [frames[int(i)] for i in batch["index"]]))
+            out.update(refine_batch(reloc, out["pose"], [frames[i] for i in index]))
         for k, v in out.items():
             parts.setdefault(k, []).append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}

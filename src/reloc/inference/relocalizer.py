@@ -73,13 +73,13 @@ import torch
 from PIL import Image
 
 from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
-from reloc.experiment.stages.sampling import predict as bayesian_predict
+from reloc.experiment.stages.sampling import predict as bayesian_predict, run_batches
 from reloc.inference.networks import choose_head, example_inputs, module_heads, placeholder_K
-from reloc.experiment.checkpoints import resolve_checkpoint
+from reloc.experiment.checkpoints import load_module, resolve_checkpoint
 from reloc.data.cache import resize_frame
 from reloc.data.io import intrinsics_problem
 from reloc.data.encodings import valid_depth_mask
-from reloc.scoring.scorer import pick_device
+from reloc.models import pick_device
 from reloc.common.geometry import pose_to_matrix
 
 log = logging.getLogger(__name__)
@@ -347,8 +347,6 @@ class Relocalizer:
         recorded there); ``"none"`` (or ``None``) returns the network's poses; a ``refine`` config mapping (the keys
         of ``conf/refine/gicp.yaml``) uses those settings with the saved map.
         """
-        from reloc.scoring.run import load_module  # reloc.evaluate imports Hydra's app machinery
-
         path = resolve_checkpoint(path)
         module = load_module(path)
         if short_side is None:
@@ -443,8 +441,13 @@ class Relocalizer:
     def run(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
         """Poses of a prepared (resized, collated) batch: ``{"pose": (B, 7)[, "position_std_m": (B,),
         "orientation_std_deg": (B,)][, "depth_valid_fraction": (B,), "depth_fallback": (B,) bool]}`` as numpy
-        arrays (float64; the fallback flags bool); the last two for models with a depth input."""
-        batch = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        arrays (float64; the fallback flags bool); the last two for models with a depth input. One batch of
+        :func:`~reloc.experiment.stages.sampling.run_batches` over :meth:`step`."""
+        return run_batches(self.step, [batch], self.device)[0]
+
+    def step(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        """:meth:`run` of a batch already on :attr:`device`, inside ``torch.inference_mode``: the sampling path
+        (:func:`~reloc.experiment.stages.sampling.predict`) or the backend, and the colour fallback."""
         fallback = None
         res: dict[str, np.ndarray] = {}
         if self.needs_depth:
@@ -462,27 +465,26 @@ class Relocalizer:
                 fallback = low if low.any() else None
             res["depth_valid_fraction"] = frac
             res["depth_fallback"] = low & (self.head != "color")
-        with torch.inference_mode():
-            if self.samples > 1:
-                heads = bayesian_predict(self.module, batch, self.samples, dropout=self.dropout, max_rows=self.max_rows)
-                pose, pos_std, ori_std = heads[self.head]
-                if fallback is not None:
-                    rows = torch.from_numpy(fallback).to(pose.device)
-                    c_pose, c_pos, c_ori = heads["color"]
-                    pose = torch.where(rows[:, None], c_pose, pose)
-                    pos_std, ori_std = torch.where(rows, c_pos, pos_std), torch.where(rows, c_ori, ori_std)
-                res.update({"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
-                            "orientation_std_deg": ori_std.cpu().numpy()})
-                return res
-            inputs = self.module.net_inputs(self.module.preprocess(batch, train=False))
-            pose = self.backend(*inputs).cpu()
-            if fallback is not None:  # the colour stream's pose for the frames without usable depth (eager)
-                rows = torch.from_numpy(np.flatnonzero(fallback))
-                color = EagerBackend(self.module, "color")(*(t.index_select(0, rows.to(t.device)) for t in inputs))
-                pose = pose.clone()
-                pose[rows] = color.cpu().to(pose.dtype)
-            res["pose"] = pose.numpy()
+        if self.samples > 1:
+            heads = bayesian_predict(self.module, batch, self.samples, dropout=self.dropout, max_rows=self.max_rows)
+            pose, pos_std, ori_std = heads[self.head]
+            if fallback is not None:
+                rows = torch.from_numpy(fallback).to(pose.device)
+                c_pose, c_pos, c_ori = heads["color"]
+                pose = torch.where(rows[:, None], c_pose, pose)
+                pos_std, ori_std = torch.where(rows, c_pos, pos_std), torch.where(rows, c_ori, ori_std)
+            res.update({"pose": pose.cpu().numpy(), "position_std_m": pos_std.cpu().numpy(),
+                        "orientation_std_deg": ori_std.cpu().numpy()})
             return res
+        inputs = self.module.net_inputs(self.module.preprocess(batch, train=False))
+        pose = self.backend(*inputs).cpu()
+        if fallback is not None:  # the colour stream's pose for the frames without usable depth (eager)
+            rows = torch.from_numpy(np.flatnonzero(fallback))
+            color = EagerBackend(self.module, "color")(*(t.index_select(0, rows.to(t.device)) for t in inputs))
+            pose = pose.clone()
+            pose[rows] = color.cpu().to(pose.dtype)
+        res["pose"] = pose.numpy()
+        return res
 
     def predict(self, color: Any, depth: Any = None, K: Any = None) -> Prediction:
         """The camera pose of one frame or a batch (see the module docstring for the inputs)."""

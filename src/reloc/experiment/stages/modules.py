@@ -25,6 +25,7 @@ from torch import nn
 from reloc.models.losses import build_dual_loss, build_loss
 from reloc.models import build_model
 from reloc.experiment.stages.base import PoseStage
+from reloc.experiment.stages.sampling import run_batches
 
 log = logging.getLogger(__name__)
 
@@ -230,17 +231,16 @@ class FinetuneFCStage(_DualStage, stage="finetune_fc"):
             feats, gt = batch
         return self.optimise({"pose": self.model.fusion_forward(feats)}, gt, batch, batch_idx)
 
-    @torch.no_grad()
     def compute_features(self, loader, crops: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Stream features of ``crops`` random crops of every frame of ``loader`` (on this module's device)."""
+        """Stream features ``(N·crops, F)`` of ``crops`` random crops (one centre crop when ``crops <= 1``) of every
+        frame of ``loader``, and their poses ``(N·crops, 7)``, on the CPU (the loop: :func:`run_batches`)."""
+        def step(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+            b = self.preprocess(batch, train=crops > 1, n_crops=crops) if crops > 1 else self.preprocess(batch, train=False)
+            return self.model.stream_features(*self.net_inputs(b)).cpu(), b["pose"].cpu()
+
         was_training = self.training
         self.eval()
-        feats, poses = [], []
-        for batch in loader:
-            batch = {k: (v.to(self.device) if torch.is_tensor(v) else v) for k, v in batch.items()}
-            b = self.preprocess(batch, train=crops > 1, n_crops=crops) if crops > 1 else self.preprocess(batch, train=False)
-            feats.append(self.model.stream_features(*self.net_inputs(b)).cpu())
-            poses.append(b["pose"].cpu())
+        feats, poses = zip(*run_batches(step, loader, self.device))
         self.train(was_training)
         return torch.cat(feats), torch.cat(poses)
 

@@ -1,4 +1,9 @@
-"""Bayesian PoseNet / Bayesian dual-stream CNN: Monte Carlo dropout over random crops at test time.
+"""The one inference loop (:func:`run_batches`) and its sampling: a centre crop, or MC dropout over random crops.
+
+:func:`run_batches` runs every network pass over frames in reloc (evaluation's :func:`reloc.scoring.scorer.run_model`,
+the :class:`~reloc.inference.relocalizer.Relocalizer` and ``reloc.predict``, stage two's feature pass): batches moved to
+a device, one step per batch under ``torch.inference_mode``; what a step runs (the stage module through
+:func:`predict_batch`, a TorchScript or ONNX backend, the streams alone) is the caller's.
 
 Kendall & Cipolla's Bayesian PoseNet, and the paper's Bayesian dual-stream CNN (section V-C): the
 dropout layers stay active at test time, every frame is cropped ``samples`` times at random (30 in
@@ -27,7 +32,7 @@ exactly the deterministic prediction. ``samples > 1`` always takes random crops.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import torch
@@ -36,10 +41,25 @@ from reloc.common.geometry import mean_pose, normalize_pose, rotate_camera
 from reloc.experiment.registry import FUSION_TRAINED_STAGES
 from reloc.models import dropout_active
 
-__all__ = ["predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
+__all__ = ["run_batches", "to_device", "predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
 
 #: one head's Bayesian prediction: (mean pose (B, 7), position_std_m (B,), orientation_std_deg (B,))
 HeadPrediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def to_device(batch: dict, device: torch.device | str | None) -> dict:
+    """A collated batch with its tensors on ``device`` (lists and other values kept; ``None``: unchanged)."""
+    if device is None:
+        return batch
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def run_batches(step: Callable[[dict], Any], batches: Iterable[dict], device: torch.device | str | None = None,
+                context: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext) -> list:
+    """``[step(batch) for batch in batches]``, each batch on ``device`` first, under ``torch.inference_mode`` and
+    ``context()`` (e.g. a precision's autocast): the inference loop every caller shares."""
+    with torch.inference_mode(), context():
+        return [step(to_device(b, device)) for b in batches]
 
 
 @contextlib.contextmanager
