@@ -16,6 +16,8 @@ ORDER = ("common", "data", "refine", "models", "experiment", "scoring", "inferen
 EXCEPTIONS = {
     ("reloc.experiment.runner", "reloc.scoring.scorer"),
     ("reloc.experiment.runner", "reloc.scoring.refinement"),
+    ("reloc.experiment.runner", "reloc.scoring.summary"),
+    ("reloc.experiment.runner", "reloc.report.evaluation"),
     ("reloc.experiment.sweep", "reloc.report.sweep_summary"),
 }
 
@@ -29,15 +31,31 @@ def module_names() -> dict[str, Path]:
     return out
 
 
-def import_graph() -> dict[str, set[str]]:
-    """Every import of every module (also those inside functions), as module names of the package. An import of a
-    module's own parent package is left out (it runs before the module anyway)."""
-    mods = module_names()
+def imported_by_name(node: ast.AST) -> list[str]:
+    """The module of an ``importlib.import_module("reloc....")`` (or ``import_module(...)``) call with a literal
+    name, else nothing."""
+    if not isinstance(node, ast.Call) or not node.args:
+        return []
+    f, arg = node.func, node.args[0]
+    name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else ""
+    literal = isinstance(arg, ast.Constant) and isinstance(arg.value, str)
+    return [arg.value] if name == "import_module" and literal and arg.value.startswith("reloc") else []
+
+
+def import_graph(sources: dict[str, str] | None = None) -> dict[str, set[str]]:
+    """Every import of every module (also those inside functions, and ``importlib.import_module`` of a literal
+    name), as module names of the package. An import of a module's own parent package is left out (it runs before
+    the module anyway). ``sources``: module name -> its text (default: the package's files)."""
+    if sources is None:
+        sources = {m: p.read_text(encoding="utf-8") for m, p in module_names().items()}
+    mods = set(sources)
     graph: dict[str, set[str]] = {m: set() for m in mods}
-    for m, p in mods.items():
-        pkg = m if p.name == "__init__.py" else m.rsplit(".", 1)[0]
-        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Import):
+    for m, text in sources.items():
+        pkg = m if any(o.startswith(m + ".") for o in mods) else m.rsplit(".", 1)[0]
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.Call):
+                targets = imported_by_name(node)
+            elif isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
                 base = node.module or ""
@@ -106,10 +124,20 @@ def test_apps_are_thin(app):
     assert len(lines) <= 40, f"reloc/{app}.py has {len(lines)} lines: its logic belongs in the library"
 
 
-def test_packages_import_only_those_before_them():
+def test_lazy_and_by_name_imports_are_read():
+    sources = {"reloc.scoring.x": 'import importlib\n\ndef f():\n    return importlib.import_module("reloc.report.y")\n',
+               "reloc.scoring.z": "def g():\n    from reloc.inference.w import v\n    return v\n",
+               "reloc.report.y": "", "reloc.inference.w": "v = 1\n"}
+    graph = import_graph(sources)
+    assert graph["reloc.scoring.x"] == {"reloc.report.y"} and graph["reloc.scoring.z"] == {"reloc.inference.w"}
+    assert later_layer_imports(graph) == {("reloc.scoring.x", "reloc.report.y"), ("reloc.scoring.z", "reloc.inference.w")}
+
+
+def later_layer_imports(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
+    """``(module, imported)`` where a library package imports a later one (:data:`ORDER`)."""
     rank = {p: i for i, p in enumerate(ORDER)}
     against = set()
-    for m, targets in import_graph().items():
+    for m, targets in graph.items():
         parts = m.split(".")
         if len(parts) < 3 or parts[1] not in rank:
             continue
@@ -117,7 +145,11 @@ def test_packages_import_only_those_before_them():
             tp = t.split(".")
             if len(tp) >= 2 and tp[1] in rank and rank[tp[1]] > rank[parts[1]]:
                 against.add((m, t))
-    assert against == EXCEPTIONS
+    return against
+
+
+def test_packages_import_only_those_before_them():
+    assert later_layer_imports(import_graph()) == EXCEPTIONS
     # only runner imports sweep inside experiment/, and nothing in the library imports runner but paper_tables
     users = {m for m, ts in import_graph().items() if "reloc.experiment.runner" in ts}
     assert users <= {"reloc.train", "reloc.report.paper_tables"}
