@@ -191,3 +191,10 @@ def test_only_the_layout_spells_final_ckpt():
                     and "final.ckpt" in node.value):
                 offenders.append(f"{rel}:{node.lineno}")
     assert not offenders, f"spell it reloc.experiment.layout.FINAL: {offenders}"
+
+
+def test_top_level_names_are_lazy():
+    code = ("import sys, reloc; assert 'torch' not in sys.modules, 'import reloc loaded torch'; "
+            "from reloc import Relocalizer, RelocDataModule, build_model, SceneMap, Refiner; "
+            "assert Relocalizer.__module__ == 'reloc.inference.relocalizer' and callable(build_model)")
+    subprocess.run([sys.executable, "-c", code], check=True)

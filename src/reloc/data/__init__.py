@@ -10,7 +10,7 @@ Names are imported on first use (``import reloc.data`` stays cheap and loads no 
 
 from __future__ import annotations
 
-import importlib
+from reloc.common.lazy import lazy_names
 
 #: public name -> the module that defines it
 _EXPORTS = {
@@ -26,13 +26,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'reloc.data' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_names(__name__, _EXPORTS)

@@ -100,6 +100,31 @@ def precomputed_encoding(module, precompute: bool = True) -> EncodingSpec | None
 
 
 class RelocDataModule(L.LightningDataModule):
+    """The train / val / test frames of one dataset, decoded and resized once, as loaders of raw batches.
+
+    A batch (collated :class:`~reloc.data.schema.FrameDataset` samples, ``B`` frames): ``color`` ``(B, 3, H, W)``
+    uint8 RGB, ``depth`` ``(B, 1, H, W)`` float32 metres (0 = invalid), ``K`` ``(B, 3, 3)`` float32 pixels at that
+    resolution, ``pose`` ``(B, 7)`` ``x y z`` metres + unit quaternion ``qw qx qy qz`` (camera-to-world), and the
+    lists ``path``, ``sequence``, ``condition``, ``index`` ``(B,)``; with a precomputed encoding also ``depth_enc``
+    ``(B, C, H, W)`` uint16 (:meth:`use_encoding`). ``H, W``: the stored size resized so that its short side is
+    ``short_side`` pixels.
+
+    Args (the keys of ``conf/data/base.yaml``):
+        source: the reader, ``rendered``, ``7scenes``, ``tum`` or ``posenet`` (:data:`reloc.data.readers.DATASET_KINDS`).
+        root, test_root, val_root: the dataset folder, and separate folders of the test and validation split (TUM).
+        synth, render_dir: ``source=rendered``: the benchmark's :class:`~reloc.data.synth.config.SynthConfig` and
+            where it is rendered (default ``$RELOC_CACHE/rendered``).
+        reader_kwargs: more arguments of the reader (``intrinsics=``, ``max_dt=`` seconds, ``time_blocks=``).
+        train_split, val_split, test_split: the reader's split names (``val_split: auto``: see the module docstring).
+        val_blocks: ``{size, period, gap}`` frames: a validation split held out of the training frames.
+        short_side: the short image side in pixels frames are resized to once (``None``: as stored).
+        batch_size, eval_batch_size: frames per training batch, and per evaluation batch (default ``batch_size``).
+        num_workers: DataLoader workers.
+        cache, cache_dir: decode once into a memory-mapped cache (default folder ``$RELOC_CACHE/frames``).
+        pin_memory: ``auto`` (when there is a CUDA GPU), ``True`` or ``False``.
+        seed: the training order of every epoch (:class:`EpochSampler`).
+    """
+
     def __init__(
         self,
         source: str = "rendered",

@@ -20,7 +20,7 @@ Entry points:
 
 from __future__ import annotations
 
-import importlib
+from reloc.common.lazy import lazy_names
 
 #: public name -> the module that defines it
 _EXPORTS = {**dict.fromkeys(("CONDITIONS", "GENERATOR_VERSION", "SynthConfig"), "reloc.data.synth.config"),
@@ -28,9 +28,4 @@ _EXPORTS = {**dict.fromkeys(("CONDITIONS", "GENERATOR_VERSION", "SynthConfig"), 
             **dict.fromkeys(("benchmark_folder", "default_root", "ensure_benchmark", "generate", "read_summary",
                              "format_summary"), "reloc.data.synth.benchmark")}
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'reloc.data.synth' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_names(__name__, _EXPORTS)
