@@ -279,19 +279,14 @@ def refine_batch(reloc: Relocalizer, pose: np.ndarray, frames: Sequence[InputFra
     ``refine_<fitness>``, ``refine_start``, ``refine_status``."""
     from reloc.refine.refiner import FITNESS_FIELDS
 
-    rows = []
-    for f, p in zip(frames, pose):
-        color = torch.from_numpy(load_color(f.color_path))[None]
-        depth = torch.from_numpy(load_depth(f.depth_path, f.depth_scale))[None] if f.depth_path is not None else None
-        K = torch.from_numpy(np.asarray(f.K, np.float64))[None]
-        rows.append(reloc.refine(np.asarray(p, np.float64)[None], color, depth, K))
-    out = {"pose": np.concatenate([r["pose"] for r in rows]),
-           "refined": np.concatenate([r["refined"] for r in rows]),
-           **{f"network_{k}": np.concatenate([r["network_pose"] for r in rows])[:, i] for i, k in enumerate(POSE_FIELDS)},
-           **{f"refine_{k}": np.concatenate([r["fitness"][k] for r in rows]) for k in FITNESS_FIELDS},
-           "refine_start": np.array([s for r in rows for s in r["refine_start"]], dtype=object),
-           "refine_status": np.array([s for r in rows for s in r["refine_status"]], dtype=object)}
-    return out
+    r = reloc.refine(np.asarray(pose, np.float64), [torch.from_numpy(load_color(f.color_path)) for f in frames],
+                     [None if f.depth_path is None else torch.from_numpy(load_depth(f.depth_path, f.depth_scale))
+                      for f in frames], [torch.from_numpy(np.asarray(f.K, np.float64)) for f in frames])
+    return {"pose": r["pose"], "refined": r["refined"],
+            **{f"network_{k}": r["network_pose"][:, i] for i, k in enumerate(POSE_FIELDS)},
+            **{f"refine_{k}": r["fitness"][k] for k in FITNESS_FIELDS},
+            "refine_start": np.array(r["refine_start"], dtype=object),
+            "refine_status": np.array(r["refine_status"], dtype=object)}
 
 
 # --------------------------------------------------------------------------------- writing

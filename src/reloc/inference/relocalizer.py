@@ -73,7 +73,7 @@ import torch
 from PIL import Image
 
 from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
-from reloc.experiment.stages.sampling import predict as bayesian_predict, run_batches
+from reloc.experiment.stages.sampling import check_samples, predict as bayesian_predict, run_batches
 from reloc.inference.networks import choose_head, example_inputs, module_heads, placeholder_K
 from reloc.experiment.checkpoints import load_module, resolve_checkpoint
 from reloc.data.cache import resize_frame
@@ -260,8 +260,8 @@ class Relocalizer:
 
     Args:
         module: a stage LightningModule (``reloc.experiment.stages``), e.g. from :func:`reloc.experiment.checkpoints.load_module`.
-        short_side: the short image side frames are resized to before the crop (the training run's
-            ``data.short_side``).
+        short_side: the short image side in pixels frames are resized to before the crop (the training run's
+            ``data.short_side``; ``None``: as given).
         samples: ``0``/``1``: deterministic (centre crop, dropout off); ``N > 1``: Bayesian sampling.
         dropout: keep dropout active while sampling (``False``: random crops only).
         head: which head's poses (default: the primary head, see the module docstring).
@@ -279,6 +279,7 @@ class Relocalizer:
             ``Prediction.depth_fallback`` (its fused and depth heads would read an empty depth image); a
             PoseNet on depth or RGB-D, which has no colour-only head, refuses the frame with ``ValueError``,
             as ``head="depth"`` does. ``0`` turns the check off.
+        refiner: a :class:`reloc.refine.Refiner` with its map: every pose is refined against it (``None``: none).
 
     The module is moved to ``device`` and put in eval mode.
     """
@@ -300,9 +301,7 @@ class Relocalizer:
         if not 0.0 <= float(min_valid_depth) <= 1.0:
             raise ValueError(f"min_valid_depth: expected a fraction of the frame's pixels in [0, 1], got {min_valid_depth!r}")
         self.min_valid_depth = float(min_valid_depth)
-        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
-            raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic, N > 1: Bayesian), "
-                             f"got {samples!r}")
+        check_samples(samples, least=0)
         if short_side is not None and (isinstance(short_side, bool) or int(short_side) != short_side or short_side < 1):
             raise ValueError(f"short_side: expected a positive number of pixels, got {short_side!r}")
         self.module = module
@@ -439,15 +438,13 @@ class Relocalizer:
         return batch
 
     def run(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        """Poses of a prepared (resized, collated) batch: ``{"pose": (B, 7)[, "position_std_m": (B,),
-        "orientation_std_deg": (B,)][, "depth_valid_fraction": (B,), "depth_fallback": (B,) bool]}`` as numpy
-        arrays (float64; the fallback flags bool); the last two for models with a depth input. One batch of
-        :func:`~reloc.experiment.stages.sampling.run_batches` over :meth:`step`."""
+        """Poses of a prepared (resized, collated) batch, :meth:`step` in the loop (``sampling.run_batches``):
+        ``{"pose": (B, 7)[, "position_std_m": (B,), "orientation_std_deg": (B,)][, "depth_valid_fraction": (B,),
+        "depth_fallback": (B,) bool]}`` numpy arrays (float64); the last two for models with a depth input."""
         return run_batches(self.step, [batch], self.device)[0]
 
     def step(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        """:meth:`run` of a batch already on :attr:`device`, inside ``torch.inference_mode``: the sampling path
-        (:func:`~reloc.experiment.stages.sampling.predict`) or the backend, and the colour fallback."""
+        """:meth:`run` of a batch on :attr:`device` in ``torch.inference_mode``: sampling or the backend."""
         fallback = None
         res: dict[str, np.ndarray] = {}
         if self.needs_depth:
@@ -487,7 +484,9 @@ class Relocalizer:
         return res
 
     def predict(self, color: Any, depth: Any = None, K: Any = None) -> Prediction:
-        """The camera pose of one frame or a batch (see the module docstring for the inputs)."""
+        """The camera pose of one frame or a batch: ``color`` uint8 RGB ``(H, W, 3)`` / ``(B, H, W, 3)`` (numpy) or
+        ``(3, H, W)`` / ``(B, 3, H, W)`` (torch), ``depth`` metres ``(H, W)`` / ``(B, H, W)``, ``K`` ``(3, 3)`` or
+        ``(B, 3, 3)`` pixels (see the module docstring); a :class:`Prediction` (``pose`` ``(7,)`` / ``(B, 7)``)."""
         c, d, k, batched = self.check_inputs(color, depth, K)
         res = self.run(self.resize(c, d, k))
         refined = self.refine(res["pose"], c, d, k) if self.refiner is not None else {}
@@ -505,21 +504,22 @@ class Relocalizer:
                        "refine_start": ref["refine_start"][0], "refine_status": ref["refine_status"][0]}
         return Prediction(pose=pose, matrix=matrix, head=self.head, **extra, **ref)
 
-    def refine(self, pose: np.ndarray, c: torch.Tensor, d: torch.Tensor | None, k: torch.Tensor | None) -> dict:
+    def refine(self, pose: np.ndarray, c, d, k) -> dict:
         """The network's poses ``(B, 7)`` refined against the map (:attr:`refiner`) with the frames' own depth and
-        intrinsics at their full resolution (and their colour, for the visual start): ``{"pose", "refined",
-        "network_pose", "fitness", "refine_start", "refine_status"}``. A frame without depth or intrinsics is
-        not refined (``refine_status`` says why)."""
+        intrinsics at their full resolution (and their colour, for the visual start): ``c`` ``(B, 3, H, W)`` uint8,
+        ``d`` ``(B, 1, H, W)`` metres, ``k`` ``(B, 3, 3)``, or sequences of one frame's each (of its own size; a
+        ``None`` depth); returns ``{"pose", "refined", "network_pose", "fitness", "refine_start", "refine_status"}``.
+        A frame without depth or intrinsics is not refined (``refine_status`` says why)."""
         from reloc.refine.refiner import FITNESS_FIELDS
 
         out_pose, flags, starts, status = pose.copy(), [], [], []
         fitness = {f: np.full(len(pose), np.nan) for f in FITNESS_FIELDS}
         for i in range(len(pose)):
-            if d is None or k is None:
+            if d is None or k is None or d[i] is None:
                 flags.append(False), starts.append(""), status.append("no depth or intrinsics given")
                 continue
             color = c[i].numpy() if self.refiner.matcher is not None else None
-            r = self.refiner.refine(d[i, 0].numpy(), k[i].numpy().astype(np.float64), {self.head: pose[i]},
+            r = self.refiner.refine(d[i][0].numpy(), k[i].numpy().astype(np.float64), {self.head: pose[i]},
                                     color=color)
             out_pose[i] = r.pose
             flags.append(r.refined), starts.append(r.start), status.append(r.status)

@@ -2,9 +2,9 @@
 
 ``table.md`` (:func:`reloc.report.tables.paper_table`), ``cumulative.png`` (all heads), ``cumulative-conditions.png``
 (the primary head per condition), ``trajectory.png`` (ground truth vs the primary head's positions, the training
-path dashed) and, for a dual-stream network, ``activations.png`` (:mod:`reloc.report.figures`). The callers at the
-top (``reloc.evaluate``, the training runner, ``reloc.reproduce``) hand :func:`write_report` to the scorer as its
-``report``; a failure here is logged and listed under ``report_errors``, the predictions and metrics are kept.
+path dashed), for a dual-stream network ``activations.png`` (:mod:`reloc.report.figures`). ``reloc.evaluate`` and the
+training runner hand :func:`write_report` to the scorer as its ``report``; a failure here is logged and listed under
+``report_errors``, the predictions and metrics are kept.
 """
 
 from __future__ import annotations
@@ -49,22 +49,12 @@ def _architecture(head: str, meta: dict, bayes: bool) -> str:
     return f"Bayesian {name}" if bayes else name
 
 
-def table_rows(result, metrics: dict) -> list[dict]:
+def table_rows(metrics: dict) -> list[dict]:
     """Rows for :func:`reloc.report.tables.paper_table`: one per head and condition (``all`` first)."""
-    labels = _input_labels(metrics)
-    rows = []
-    for h, per_cond in metrics["heads"].items():
-        for cond in ["all"] + [c for c in per_cond if c != "all"]:
-            s = per_cond[cond]
-            rows.append({
-                "architecture": _architecture(h, metrics, result.samples > 1),
-                "input": labels.get(h.partition("/")[0], h),
-                "condition": cond,
-                "median_position_m": s["median_position_m"],
-                "median_orientation_deg": s["median_orientation_deg"],
-                "n": s["n"],
-            })
-    return rows
+    labels, bayes = _input_labels(metrics), metrics.get("samples", 0) > 1
+    return [{"architecture": _architecture(h, metrics, bayes), "input": labels.get(h.partition("/")[0], h),
+             "condition": cond, **{k: per_cond[cond][k] for k in ("median_position_m", "median_orientation_deg", "n")}}
+            for h, per_cond in metrics["heads"].items() for cond in ["all"] + [c for c in per_cond if c != "all"]]
 
 
 def write_report(result, metrics: dict, out_dir: Path, train_xyz: np.ndarray | None = None,
@@ -77,7 +67,7 @@ def write_report(result, metrics: dict, out_dir: Path, train_xyz: np.ndarray | N
         try:
             with atomic_path(out_dir / name) as tmp:
                 written = fn(tmp)
-                if written is not None and Path(written) != tmp and Path(written).exists():
+                if isinstance(written, (str, os.PathLike)) and Path(written) != tmp and Path(written).exists():
                     os.replace(written, tmp)
             files[key] = name
         except Exception as e:  # a report problem must not lose the predictions and metrics
@@ -86,16 +76,11 @@ def write_report(result, metrics: dict, out_dir: Path, train_xyz: np.ndarray | N
 
     try:
         from reloc.report.tables import paper_table  # (read at call time: a test may stand in for the module)
-    except (ImportError, AttributeError) as e:
+    except ImportError as e:
         errors.append(f"table.md: {e}")
         log.warning("no table.md: %s", e)
     else:
-        rows = table_rows(result, metrics)
-
-        def table(tmp: Path) -> None:
-            tmp.write_text(paper_table(rows, title=title))
-
-        attempt("table", "table.md", table)
+        attempt("table", "table.md", lambda tmp: tmp.write_text(paper_table(table_rows(metrics), title=title)))
     try:
         from reloc.report import figures
     except ImportError as e:

@@ -16,7 +16,7 @@ per call (``eval-test-bayes30/`` with ``bayesian.samples=30``)::
 
 Nothing is recomputed from the network: every number comes from the files (the rejection curve of
 :func:`rejection_curve` re-sorts the per-frame uncertainties of ``predictions*.csv`` exactly as
-:func:`reloc.scoring.scorer.uncertainty_metrics` does, so it agrees with ``metrics.json`` where both exist).
+:func:`reloc.scoring.metrics.uncertainty_metrics` does, so it agrees with ``metrics.json`` where both exist).
 
 A folder without evaluation outputs, a ``metrics.json`` that is not an evaluation's (unreadable JSON, a training
 stage's ``metrics.json``, missing keys) and a missing or malformed ``predictions*.csv`` raise :class:`RunsError`
@@ -49,7 +49,6 @@ from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -445,7 +444,7 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], title: str | None = None
 
 def paper_rows(evals: Iterable[EvaluationFolder | Evaluation], heads: Sequence[str] | None = None) -> list[dict]:
     """Rows for :func:`reloc.report.tables.paper_table` over several evaluations: each (evaluation, head) is one
-    table line, its architecture and input named as :func:`reloc.scoring.scorer.table_rows` does, prefixed with the
+    table line, its architecture and input named as :func:`reloc.report.evaluation.table_rows` does, prefixed with the
     evaluation's label, plus ``head``. ``heads`` keeps only those heads (default: all)."""
     rows = []
     for e in evals:
@@ -454,7 +453,7 @@ def paper_rows(evals: Iterable[EvaluationFolder | Evaluation], heads: Sequence[s
             if heads is not None and head not in heads:
                 continue
             one = {**m, "heads": {head: m["heads"][head]}}
-            for r in table_rows(SimpleNamespace(samples=info.samples), one):
+            for r in table_rows(one):
                 rows.append({**r, "architecture": f"{info.label}: {r['architecture']}", "head": head})
     return rows
 
@@ -544,8 +543,8 @@ def pick_focus(evals: Sequence[EvaluationFolder | Evaluation], label: str | None
 def rejection_curve(std: np.ndarray, error: np.ndarray, keep: Sequence[float] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median error of the most certain frames: for each fraction ``k`` of ``keep`` (default 10 %..100 % and
-    :data:`reloc.scoring.scorer.KEEP_FRACTIONS`), the ``max(1, round(k·N))`` frames with the smallest ``std`` (stable
-    order, as :func:`reloc.scoring.scorer.uncertainty_metrics`). Returns ``(keep, n_kept, median_error)``."""
+    :data:`reloc.scoring.metrics.KEEP_FRACTIONS`), the ``max(1, round(k·N))`` frames with the smallest ``std`` (stable
+    order, as :func:`reloc.scoring.metrics.uncertainty_metrics`). Returns ``(keep, n_kept, median_error)``."""
     std, error = np.asarray(std, np.float64), np.asarray(error, np.float64)
     if std.shape != error.shape or std.ndim != 1 or std.size == 0:
         raise ValueError(

@@ -1,12 +1,10 @@
 """An evaluation's per-frame results (:class:`EvalResult`, one :class:`HeadResult` per head) and their metrics.
 
-The metrics are ``metrics.json``'s: ``heads`` = ``{head: {"all" | condition: summary}}`` with the summaries of
-:func:`reloc.common.errors.summarize_by_condition` (``n``, median/mean position and orientation errors, fractions
-within (0.25 m, 5°), (0.5 m, 5°), (1 m, 10°), ``recall_5cm_5deg``, ``recall_2cm_2deg``; a refined head's also
-``refined_fraction``); ``primary_head``; with sampling ``uncertainty`` = ``{head: {"position": {"pearson",
-"spearman"}, "orientation": {...}, "rejection": [{"keep", "n", "by_position_std": summary, "by_orientation_std":
-summary}, ...]}}`` (correlation of uncertainty with error, and the errors of the most certain 90/75/50 % of the
-frames); for a dual-stream network ``activations`` = ``{"all" | condition: {"colour (concat)", "depth (concat)",
+``metrics.json``: ``heads`` = ``{head: {"all" | condition: summary}}`` (``summarize_by_condition`` of
+:mod:`reloc.common.errors`; a refined head's with ``refined_fraction``); ``primary_head``; with sampling
+``uncertainty`` = ``{head: {"position": {"pearson", "spearman"}, "orientation": {...}, "rejection": [{"keep", "n",
+"by_position_std": summary, "by_orientation_std": summary}, ...]}}`` (the errors of the most certain 90/75/50 % of
+the frames); for a dual-stream network ``activations`` = ``{"all" | condition: {"colour (concat)", "depth (concat)",
 "fused"}}``.
 """
 
@@ -23,7 +21,7 @@ import torch
 from reloc.common.errors import error_summary, summarize_by_condition
 from reloc.experiment.registry import primary_of
 
-__all__ = ["EvaluationError", "HeadResult", "EvalResult", "KEEP_FRACTIONS", "head_metrics", "pearson", "spearman",
+__all__ = ["EvaluationError", "HeadResult", "EvalResult", "KEEP_FRACTIONS", "head_metrics", "correlations",
            "uncertainty_metrics", "activation_stats", "build_metrics"]
 
 #: fractions of the frames kept (the least uncertain) in the rejection analysis
@@ -83,30 +81,16 @@ def head_metrics(result: EvalResult) -> dict[str, dict[str, dict]]:
     return out
 
 
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _correlation(test: str, a: np.ndarray, b: np.ndarray) -> float | None:
-    """``scipy.stats.<test>(a, b)``'s coefficient; ``None`` when undefined (fewer than 2 frames, a constant or
-    non-finite input)."""
+def correlations(a: np.ndarray, b: np.ndarray) -> dict[str, float | None]:
+    """``{"pearson", "spearman"}`` (ties averaged) correlation of ``a`` with ``b`` (:mod:`scipy.stats`); ``None`` where
+    undefined (fewer than 2 frames, a constant or non-finite input)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()) or np.ptp(a) == 0 or np.ptp(b) == 0:
-        return None
+        return {"pearson": None, "spearman": None}
     from scipy import stats
 
-    return _finite_or_none(float(getattr(stats, test)(a, b).statistic))
-
-
-def pearson(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Pearson correlation (:func:`scipy.stats.pearsonr`); ``None`` when undefined (fewer than 2 frames, or a
-    constant input)."""
-    return _correlation("pearsonr", a, b)
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Spearman rank correlation (:func:`scipy.stats.spearmanr`, ties averaged); ``None`` when undefined."""
-    return _correlation("spearmanr", a, b)
+    out = {k: float(getattr(stats, f"{k}r")(a, b).statistic) for k in ("pearson", "spearman")}
+    return {k: v if math.isfinite(v) else None for k, v in out.items()}
 
 
 def uncertainty_metrics(r: HeadResult, keep: Sequence[float] = KEEP_FRACTIONS) -> dict | None:
@@ -121,22 +105,17 @@ def uncertainty_metrics(r: HeadResult, keep: Sequence[float] = KEEP_FRACTIONS) -
     n = len(r.position_error_m)
     pos, ori = torch.from_numpy(r.position_error_m), torch.from_numpy(r.orientation_error_deg)
     out: dict[str, Any] = {
-        "position": {"pearson": pearson(r.position_std_m, r.position_error_m),
-                     "spearman": spearman(r.position_std_m, r.position_error_m)},
-        "orientation": {"pearson": pearson(r.orientation_std_deg, r.orientation_error_deg),
-                        "spearman": spearman(r.orientation_std_deg, r.orientation_error_deg)},
+        "position": correlations(r.position_std_m, r.position_error_m),
+        "orientation": correlations(r.orientation_std_deg, r.orientation_error_deg),
         "rejection": [],
     }
+    by_pos = torch.from_numpy(np.argsort(r.position_std_m, kind="mergesort"))
+    by_ori = torch.from_numpy(np.argsort(r.orientation_std_deg, kind="mergesort"))
     for k in keep:
         m = max(1, int(round(k * n)))
-        by_pos = torch.from_numpy(np.argsort(r.position_std_m, kind="mergesort")[:m].copy())
-        by_ori = torch.from_numpy(np.argsort(r.orientation_std_deg, kind="mergesort")[:m].copy())
-        out["rejection"].append({
-            "keep": float(k),
-            "n": m,
-            "by_position_std": error_summary(pos[by_pos], ori[by_pos]),
-            "by_orientation_std": error_summary(pos[by_ori], ori[by_ori]),
-        })
+        out["rejection"].append({"keep": float(k), "n": m,
+                                 "by_position_std": error_summary(pos[by_pos[:m]], ori[by_pos[:m]]),
+                                 "by_orientation_std": error_summary(pos[by_ori[:m]], ori[by_ori[:m]])})
     return out
 
 

@@ -106,7 +106,6 @@ def load_predictions(csv_path: str | Path, required: Sequence[str] = PREDICTION_
     return out
 
 
-
 def refined_view(cols: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The columns of a head's predictions with its refined pose and errors (``refined_*``, written beside the
     network's by an evaluation with refinement) in place of the network's: what ``<head>/refined`` predicted."""

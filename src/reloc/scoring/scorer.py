@@ -1,4 +1,4 @@
-"""Evaluation of a stage module over a split: its predictions, their refinement, ``predictions*.csv`` and ``metrics.json``.
+"""Evaluation of a stage module over a split: its predictions, their refinement, ``predictions*.csv``, ``metrics.json``.
 
 Used by the end-of-stage evaluation of ``reloc.train`` and by the ``reloc.evaluate`` CLI, so both
 report the same numbers for the same checkpoint and data (same crops, batches, device and arithmetic)::
@@ -16,20 +16,15 @@ dropout off; ``samples > 1`` is Bayesian sampling (:mod:`reloc.experiment.stages
 frame with dropout active, averaged, their spread the uncertainty). Predicted poses are normalised
 (unit quaternion, ``qw >= 0``) and the errors computed in float64 with :func:`reloc.common.geometry.pose_errors`.
 
-Files written into an output folder (each atomically: a temporary file, then ``os.replace``):
+Files written into an output folder (each atomically), with the columns of :mod:`reloc.scoring.predictions`:
 
-- ``predictions.csv``: the primary head; ``predictions-<head>.csv``: every head (same columns).
-  One row per frame: ``path, sequence, condition, gt_x, gt_y, gt_z, gt_qw, gt_qx, gt_qy, gt_qz,
-  pred_x, ..., pred_qz, position_error_m, orientation_error_deg``; with sampling also
-  ``position_std_m, orientation_std_deg``; for a dual-stream network also
-  ``activation_colour_concat, activation_depth_concat[, activation_fused]`` (the frame's mean
-  activation of the colour and depth halves of the concatenated stream features and of the fused
-  features after the fusion FC; ``fused`` only from stages that trained the fusion layers).
+- ``predictions.csv``: the primary head; ``predictions-<head>.csv``: every head. One row per frame: its labels, the
+  ground truth and predicted pose, the errors; with sampling the uncertainties; for a dual-stream network the
+  frame's mean activations of the colour and depth halves of the concatenated stream features and of the fused
+  features (``fused`` only from stages that trained the fusion layers).
 - with a refiner (:mod:`reloc.refine`): the primary head refined against the scene map is the head
-  ``<primary>/refined`` (``fused/refined``, ``color/refined``, ``pose/refined``); its rows are the primary head's
-  file's columns ``refined`` (accepted: 1), ``refined_x .. refined_qz``, ``refined_position_error_m``,
-  ``refined_orientation_error_deg``, ``refine_<fitness>``, ``refine_start``, ``refine_status``, and its summaries
-  hold ``refined_fraction``.
+  ``<primary>/refined``; its columns (``refined`` flag, ``refined_x .. refined_qz``, its errors, ``refine_<fitness>``,
+  ``refine_start``, ``refine_status``) are in the primary head's file.
 - ``metrics.json``: the metrics of :mod:`reloc.scoring.metrics`, plus provenance (checkpoint, stage, model, inputs,
   split, samples, device, files).
 - with a ``report`` writer (:func:`reloc.report.evaluation.write_report`, handed in by the callers at the top, so
@@ -51,7 +46,7 @@ from reloc.common.atomic import write_text
 from reloc.common.geometry import pose_errors
 from reloc.experiment.layout import METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import HEAD_ORDER
-from reloc.experiment.stages.sampling import run_batches
+from reloc.experiment.stages.sampling import check_samples, run_batches
 from reloc.refine.refiner import FITNESS_FIELDS
 from reloc.scoring.metrics import EvalResult, EvaluationError, HeadResult, build_metrics
 from reloc.scoring.predictions import ACTIVATION_COLUMNS, POSE_FIELDS, write_predictions_csv
@@ -88,6 +83,7 @@ def check_ground_truth(poses: torch.Tensor | np.ndarray, paths: Sequence[str], w
             f"ground-truth pose ({kind} in the first, {first}); evaluation needs a camera pose for every frame"
         )
 
+
 def precision_plugin(precision: Any, device: torch.device):
     """Lightning's precision plugin for a ``trainer.precision`` setting: how a pass converts the module and batches and
     what it runs under (``bf16-mixed``: autocast), as ``trainer.predict`` would."""
@@ -102,18 +98,11 @@ def precision_plugin(precision: Any, device: torch.device):
     return DoublePrecision() if p == "64-true" else Precision()
 
 
-def run_model(
-    module,
-    loader: Iterable[dict],
-    samples: int = 0,
-    dropout: bool = True,
-    device: torch.device | str | None = None,
-    precision: Any = None,
-    max_rows: int | None = None,
-    split: str = "",
-) -> EvalResult:
+def run_model(module, loader: Iterable[dict], samples: int = 0, dropout: bool = True,
+              device: torch.device | str | None = None, precision: Any = None, max_rows: int | None = None,
+              split: str = "") -> EvalResult:
     """Predict every frame of ``loader`` (raw collated batches) with every head of ``module``: the stage's
-    :meth:`~reloc.experiment.stages.base.PoseStage.predict_step` over :func:`~reloc.experiment.stages.sampling.run_batches`.
+    ``predict_step`` over :func:`~reloc.experiment.stages.sampling.run_batches`.
 
     ``samples`` 0 or 1: deterministic (centre crop, dropout off); ``> 1``: Bayesian sampling with that
     many random crops per frame, dropout active when ``dropout`` (see :mod:`reloc.experiment.stages.sampling`).
@@ -121,9 +110,7 @@ def run_model(
     setting (``bf16-mixed`` autocast, ...). ``max_rows`` bounds the rows of one sampling pass.
     The module's device, train/eval mode and sampling setting are restored afterwards.
     """
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
-        raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
-    bayes = samples > 1
+    bayes = check_samples(samples, least=0) > 1
     old_device = next(module.parameters()).device
     device = torch.device(device) if device is not None else old_device
     was_training, old_sampling = module.training, module.sampling
@@ -151,13 +138,9 @@ def run_model(
     for h in [h for h in HEAD_ORDER if h in heads] + [h for h in heads if h not in HEAD_ORDER]:
         cols = [torch.cat([b["heads"][h][i] for b in batches]) for i in range(len(heads[h]))]
         pos, ori = pose_errors(cols[0], gt)
-        results[h] = HeadResult(
-            pose=cols[0].numpy(),
-            position_error_m=pos.numpy(),
-            orientation_error_deg=ori.numpy(),
-            position_std_m=cols[1].numpy() if bayes else None,
-            orientation_std_deg=cols[2].numpy() if bayes else None,
-        )
+        results[h] = HeadResult(pose=cols[0].numpy(), position_error_m=pos.numpy(), orientation_error_deg=ori.numpy(),
+                                position_std_m=cols[1].numpy() if bayes else None,
+                                orientation_std_deg=cols[2].numpy() if bayes else None)
     return EvalResult(
         paths=[p for b in batches for p in b["path"]],
         sequences=[s for b in batches for s in b["sequence"]],
@@ -188,12 +171,8 @@ def refine_result(result: EvalResult, refiner, frames: Sequence) -> str:
     rs = refine_frames(refiner, frames, head_starts(result))
     pose = np.stack([r.pose for r in rs])
     pos, ori = pose_errors(torch.from_numpy(pose), torch.from_numpy(result.gt))
-    refinement: dict[str, Any] = {
-        "refined": np.array([r.refined for r in rs], bool),
-        "start": [r.start for r in rs],
-        "status": [r.status for r in rs],
-        "time_s": np.array([r.time_s for r in rs]),
-    }
+    refinement: dict[str, Any] = {"refined": np.array([r.refined for r in rs], bool), "start": [r.start for r in rs],
+                                  "status": [r.status for r in rs], "time_s": np.array([r.time_s for r in rs])}
     refinement.update({k: np.array([r.fitness.get(k, np.nan) for r in rs], np.float64) for k in FITNESS_FIELDS})
     name = f"{result.primary}/refined"
     result.heads[name] = HeadResult(pose=pose, position_error_m=pos.numpy(), orientation_error_deg=ori.numpy(),
@@ -221,14 +200,9 @@ def prediction_table(result: EvalResult, head: str) -> dict[str, Any]:
         table.update(refine_start=rf["start"], refine_status=rf["status"])
     return table
 
-def write_outputs(
-    result: EvalResult,
-    out_dir: Path,
-    meta: dict | None = None,
-    report: ReportWriter | None = None,
-    train_xyz: np.ndarray | None = None,
-    title: str | None = None,
-) -> dict:
+
+def write_outputs(result: EvalResult, out_dir: Path, meta: dict | None = None, report: ReportWriter | None = None,
+                  train_xyz: np.ndarray | None = None, title: str | None = None) -> dict:
     """Write the predictions, the ``report`` writer's table and figures, and last ``metrics.json``.
 
     Returns the metrics payload (what ``metrics.json`` holds).
@@ -251,17 +225,13 @@ def write_outputs(
     write_text(out_dir / METRICS_JSON, json.dumps(metrics, indent=2))
     return metrics
 
+
 def module_meta(module, checkpoint: str | Path | None, split: str) -> dict:
     """Provenance of a stage module's evaluation."""
     model = module.hparams["model"]
-    meta = {
-        "checkpoint": str(checkpoint) if checkpoint is not None else None,
-        "stage": module.stage_name,
-        "model": model.get("name"),
-        "backbone": model.get("backbone"),
-        "inputs": dict(module.inputs),
-        "split": split,
-    }
+    meta = {"checkpoint": str(checkpoint) if checkpoint is not None else None, "stage": module.stage_name,
+            "model": model.get("name"), "backbone": model.get("backbone"), "inputs": dict(module.inputs),
+            "split": split}
     if model.get("name") == "posenet":
         meta["input"] = model.get("input", "rgb")
     return meta
@@ -269,11 +239,8 @@ def module_meta(module, checkpoint: str | Path | None, split: str) -> dict:
 
 def log_test_metrics(loggers: Iterable, metrics: dict[str, dict[str, dict]], step: int = 0) -> None:
     """Log ``test/<head>/<condition>/median_{position_m,orientation_deg}`` to Lightning loggers."""
-    flat = {}
-    for head, per_cond in metrics.items():
-        for cond, s in per_cond.items():
-            flat[f"test/{head}/{cond}/median_position_m"] = s["median_position_m"]
-            flat[f"test/{head}/{cond}/median_orientation_deg"] = s["median_orientation_deg"]
+    flat = {f"test/{head}/{cond}/{k}": s[k] for head, per_cond in metrics.items() for cond, s in per_cond.items()
+            for k in ("median_position_m", "median_orientation_deg")}
     for lg in loggers or ():
         lg.log_metrics(flat, step=step)
         lg.finalize("success")
@@ -307,22 +274,11 @@ def training_positions(dm) -> np.ndarray | None:
         return None
 
 
-def evaluate_module(
-    module,
-    dm,
-    out_dir: Path,
-    checkpoint: str | Path | None = None,
-    device: torch.device | str | None = None,
-    precision: Any = None,
-    split: str = "test",
-    report: ReportWriter | None = None,
-    samples: int = 0,
-    dropout: bool = True,
-    max_rows: int | None = None,
-    meta: dict | None = None,
-    title: str | None = None,
-    refiner=None,
-) -> dict:
+def evaluate_module(module, dm, out_dir: Path, checkpoint: str | Path | None = None,
+                    device: torch.device | str | None = None, precision: Any = None, split: str = "test",
+                    report: ReportWriter | None = None, samples: int = 0, dropout: bool = True,
+                    max_rows: int | None = None, meta: dict | None = None, title: str | None = None,
+                    refiner=None) -> dict:
     """Predict ``split`` of the data module ``dm`` with a stage module and write ``out_dir`` (predictions,
     ``metrics.json``, and the ``report`` writer's ``table.md`` and figures); returns the metrics payload.
 

@@ -1,10 +1,5 @@
-"""The one text table of test results: ``reloc.train``'s (:func:`results_table`) and ``reloc.evaluate``'s
-(:func:`evaluation_table`), both printed by :func:`summary_table`.
-
-One row per head: its median position / orientation error per condition (``all`` first), the share of its frames
-within 5 cm / 5° and, for a refined head, the share whose refinement was accepted (``flagged``); then the frame
-counts and the notes of the caller.
-"""
+"""The one text table of test results (:func:`summary_table`): ``reloc.train``'s (:func:`results_table`) and
+``reloc.evaluate``'s (:func:`evaluation_table`)."""
 
 from __future__ import annotations
 
@@ -17,8 +12,9 @@ __all__ = ["summary_table", "results_table", "evaluation_table", "describe_worse
 
 
 def summary_table(rows: Sequence[tuple[str, dict]], notes: Sequence[str] = ()) -> str:
-    """``rows``: ``(label, {"all" | condition: summary})`` (:mod:`reloc.scoring.metrics`'s summaries) as a text table,
-    followed by the frame counts of the first row and ``notes``."""
+    """``rows``: ``(label, {"all" | condition: summary})`` (:mod:`reloc.scoring.metrics`) as a text table: the median
+    position / orientation error per condition (``all`` first), the share within 5 cm / 5°, for a refined head the
+    share whose refinement was accepted (``flagged``); then the frame counts of the first row and ``notes``."""
     if not rows:
         return "(no test results)"
     width = max(26, *(len(label) for label, _ in rows))
@@ -26,7 +22,8 @@ def summary_table(rows: Sequence[tuple[str, dict]], notes: Sequence[str] = ()) -
     head = f"{'median error (m / deg)':<{width}}" + "".join(f"{c:>18}" for c in conds) + f"{'5cm/5°':>9}{'flagged':>9}"
     lines = [head, "-" * len(head)]
     for label, m in rows:
-        cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m else f"{'-':>18}" for c in conds)
+        cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m
+                        else f"{'-':>18}" for c in conds)
         recall = m["all"].get("recall_5cm_5deg")
         flagged = m["all"].get("refined_fraction")
         lines.append(f"{label:<{width}}{cells}{'-' if recall is None else f'{recall:.0%}':>9}"

@@ -10,63 +10,27 @@ ground-truth match are dropped and reported in one :class:`~reloc.data.io.DataWa
 counted in ``self.skipped``.
 
 One module per format (:mod:`.seven_scenes`, :mod:`.tum`, :mod:`.posenet`), the splits (:mod:`.splits`) and what
-they share (:mod:`.common`: cameras, intrinsics scaling, :func:`detect_kind`). The frame listings also run without
-ground truth, which is how ``reloc.predict`` lists a folder to relocalize.
+they share (:mod:`.common`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-from reloc.data.readers.common import (
-    CAMBRIDGE_FOCAL,
-    CAMBRIDGE_SIZE,
-    SEVEN_SCENES_DEPTH_K,
-    SEVEN_SCENES_SIZE,
-    TUM_INTRINSICS,
-    TUM_SIZE,
-    SizeCheck,
-    detect_kind,
-    scale_intrinsics,
-)
+from reloc.data.readers.common import (CAMBRIDGE_FOCAL, CAMBRIDGE_SIZE, SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE,
+                                      TUM_INTRINSICS, TUM_SIZE, SizeCheck, detect_kind, scale_intrinsics)
 from reloc.data.readers.posenet import PoseNetText
-from reloc.data.readers.seven_scenes import (
-    SevenScenes,
-    list_seven_scenes_frames,
-    seven_scenes_intrinsics,
-    seven_scenes_sequences,
-)
+from reloc.data.readers.seven_scenes import (SevenScenes, list_seven_scenes_frames, seven_scenes_intrinsics,
+                                            seven_scenes_sequences)
 from reloc.data.readers.splits import TUM_TIME_BLOCKS, hold_out_blocks, resolve_time_blocks, time_block_splits
 from reloc.data.readers.tum import TUMRGBD, TUMFrame, list_tum_frames, tum_intrinsics
 from reloc.data.schema import FrameDataset
 
-__all__ = [
-    "SEVEN_SCENES_DEPTH_K",
-    "SEVEN_SCENES_SIZE",
-    "TUM_INTRINSICS",
-    "TUM_SIZE",
-    "CAMBRIDGE_FOCAL",
-    "CAMBRIDGE_SIZE",
-    "scale_intrinsics",
-    "detect_kind",
-    "SizeCheck",
-    "seven_scenes_sequences",
-    "list_seven_scenes_frames",
-    "seven_scenes_intrinsics",
-    "SevenScenes",
-    "TUMFrame",
-    "list_tum_frames",
-    "tum_intrinsics",
-    "TUMRGBD",
-    "TUM_TIME_BLOCKS",
-    "resolve_time_blocks",
-    "time_block_splits",
-    "hold_out_blocks",
-    "PoseNetText",
-    "concat_datasets",
-    "build_dataset",
-    "DATASET_KINDS",
-]
+__all__ = ["SEVEN_SCENES_DEPTH_K", "SEVEN_SCENES_SIZE", "TUM_INTRINSICS", "TUM_SIZE", "CAMBRIDGE_FOCAL",
+           "CAMBRIDGE_SIZE", "scale_intrinsics", "detect_kind", "SizeCheck", "seven_scenes_sequences",
+           "list_seven_scenes_frames", "seven_scenes_intrinsics", "SevenScenes", "TUMFrame", "list_tum_frames",
+           "tum_intrinsics", "TUMRGBD", "TUM_TIME_BLOCKS", "resolve_time_blocks", "time_block_splits",
+           "hold_out_blocks", "PoseNetText", "concat_datasets", "build_dataset", "DATASET_KINDS"]
 
 
 def concat_datasets(datasets: Sequence[FrameDataset], name: str | None = None) -> FrameDataset:

@@ -13,6 +13,7 @@ from reloc.data.io import DataError, image_info, parse_number
 from reloc.data.readers.common import CAMBRIDGE_FOCAL, CAMBRIDGE_SIZE, SizeCheck, _as_K, _check_root
 from reloc.data.schema import Frame, FrameDataset
 
+
 class PoseNetText(FrameDataset):
     """PoseNet / Cambridge Landmarks text files: ``dataset_train.txt``, ``dataset_test.txt``.
 
@@ -62,15 +63,8 @@ class PoseNetText(FrameDataset):
             q_cw = vec[3:] * np.array([1.0, -1.0, -1.0, -1.0])  # conjugate: world-to-camera → camera-to-world
             q_cw = canonical_quaternion(torch.from_numpy(q_cw)).numpy()
             frames.append(
-                Frame(
-                    color_path=img,
-                    depth_path=None,
-                    pose=np.concatenate([vec[:3], q_cw]),
-                    K=K,
-                    sequence=seq,
-                    condition="normal",
-                    extra={"image": img.relative_to(root).as_posix()},
-                )
+                Frame(color_path=img, depth_path=None, pose=np.concatenate([vec[:3], q_cw]), K=K, sequence=seq,
+                      condition="normal", extra={"image": img.relative_to(root).as_posix()})
             )
         super().__init__(frames, name=root.name)
 

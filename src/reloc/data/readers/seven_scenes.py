@@ -12,8 +12,11 @@ import torch
 
 from reloc.common.geometry import matrix_to_pose
 from reloc.data.io import DataError, load_intrinsics_txt, load_pose_txt
-from reloc.data.readers.common import SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE, SizeCheck, _COLOR_EXTS, _FRAME_FILE, _SEQ_DIR, _SPLIT_LINE, _as_K, _check_root, _read_condition, _warn_skipped, scale_intrinsics
+from reloc.data.readers.common import (SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_SIZE, SizeCheck, _COLOR_EXTS, _FRAME_FILE,
+                                       _SEQ_DIR, _SPLIT_LINE, _as_K, _check_root, _read_condition, _warn_skipped,
+                                       scale_intrinsics)
 from reloc.data.schema import Frame, FrameDataset
+
 
 def seven_scenes_sequences(root: Path) -> dict[int, Path]:
     """The ``seq-XX`` folders of a 7-Scenes scene folder by sequence number (empty for a sequence folder)."""
@@ -184,16 +187,8 @@ class SevenScenes(FrameDataset):
 
         poses = matrix_to_pose(torch.from_numpy(np.stack(matrices))).numpy()
         frames = [
-            Frame(
-                color_path=color,
-                depth_path=depth,
-                pose=p,
-                K=K,
-                sequence=seq,
-                condition=cond,
-                depth_scale=1000.0,
-                extra={"frame": num},
-            )
+            Frame(color_path=color, depth_path=depth, pose=p, K=K, sequence=seq, condition=cond, depth_scale=1000.0,
+                  extra={"frame": num})
             for (color, depth, seq, cond, num, K), p in zip(frames_meta, poses)
         ]
         super().__init__(frames, name=root.name)

@@ -9,6 +9,7 @@ import numpy as np
 
 from reloc.data.schema import Frame
 
+
 #: defaults of :class:`TUMRGBD`'s ``time_blocks`` split (frames per block, held-out period, gap frames)
 TUM_TIME_BLOCKS = {"size": 20, "period": 4, "gap": 2}
 

@@ -13,9 +13,11 @@ import torch
 
 from reloc.common.geometry import canonical_quaternion
 from reloc.data.io import DataError, parse_number
-from reloc.data.readers.common import SizeCheck, TUM_INTRINSICS, TUM_SIZE, _as_K, _check_root, _read_condition, _warn_skipped, scale_intrinsics
+from reloc.data.readers.common import (SizeCheck, TUM_INTRINSICS, TUM_SIZE, _as_K, _check_root, _read_condition,
+                                       _warn_skipped, scale_intrinsics)
 from reloc.data.readers.splits import resolve_time_blocks, time_block_splits
 from reloc.data.schema import Frame, FrameDataset
+
 
 def _read_tum_list(path: Path, ncols: int, what: str) -> tuple[np.ndarray, list[list[str]]]:
     """Parse a TUM list file (``#`` comments): timestamps (float64) and the remaining fields."""
@@ -262,16 +264,9 @@ class TUMRGBD(FrameDataset):
         K = tum_intrinsics(intrinsics, root, check.size)
         condition = _read_condition(root)
         frames = [
-            Frame(
-                color_path=f.color,
-                depth_path=f.depth,
-                pose=p,
-                K=K,
-                sequence=seq,
-                condition=condition,
-                depth_scale=float(depth_scale),
-                extra={"timestamp": f.timestamp, "depth_timestamp": f.depth_timestamp, "pose_timestamp": f.pose_timestamp},
-            )
+            Frame(color_path=f.color, depth_path=f.depth, pose=p, K=K, sequence=seq, condition=condition,
+                  depth_scale=float(depth_scale),
+                  extra={"timestamp": f.timestamp, "depth_timestamp": f.depth_timestamp, "pose_timestamp": f.pose_timestamp})
             for f, p in zip(keep, poses)
         ]
         if self.time_blocks is not None:

@@ -202,7 +202,7 @@ class PoseStage(L.LightningModule):
         train = bool(self.trainer.training) if self._trainer is not None else self.training
         return self.preprocess(batch, train=train)
 
-    #: how :meth:`predict_step` samples (``trainer.predict``; set by :func:`reloc.scoring.scorer.run_model`):
+    #: how :meth:`predict_step` samples (set by :func:`reloc.scoring.scorer.run_model`):
     #: crops per frame (0/1: the deterministic centre crop), dropout active when sampling, rows per network pass
     sampling: dict[str, Any] = {"samples": 0, "dropout": True, "max_rows": None}
 

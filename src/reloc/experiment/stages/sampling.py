@@ -41,25 +41,20 @@ from reloc.common.geometry import mean_pose, normalize_pose, rotate_camera
 from reloc.experiment.registry import FUSION_TRAINED_STAGES
 from reloc.models import dropout_active
 
-__all__ = ["run_batches", "to_device", "predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks", "slice_batch"]
+__all__ = ["run_batches", "check_samples", "predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks",
+           "slice_batch"]
 
 #: one head's Bayesian prediction: (mean pose (B, 7), position_std_m (B,), orientation_std_deg (B,))
 HeadPrediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
-def to_device(batch: dict, device: torch.device | str | None) -> dict:
-    """A collated batch with its tensors on ``device`` (lists and other values kept; ``None``: unchanged)."""
-    if device is None:
-        return batch
-    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-
-
 def run_batches(step: Callable[[dict], Any], batches: Iterable[dict], device: torch.device | str | None = None,
                 context: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext) -> list:
-    """``[step(batch) for batch in batches]``, each batch on ``device`` first, under ``torch.inference_mode`` and
-    ``context()`` (e.g. a precision's autocast): the inference loop every caller shares."""
+    """``[step(batch) for batch in batches]``, each batch's tensors on ``device`` first (``None``: where they are),
+    under ``torch.inference_mode`` and ``context()`` (e.g. a precision's autocast): the loop every caller shares."""
     with torch.inference_mode(), context():
-        return [step(to_device(b, device)) for b in batches]
+        return [step(b if device is None else {k: v.to(device) if torch.is_tensor(v) else v for k, v in b.items()})
+                for b in batches]
 
 
 @contextlib.contextmanager
@@ -73,9 +68,11 @@ def _eval_mode(module: torch.nn.Module) -> Iterator[None]:
         module.train(was)
 
 
-def _check_samples(samples: int) -> int:
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
-        raise ValueError(f"expected samples >= 1 (crops per frame), got {samples!r}")
+def check_samples(samples: int, least: int = 1) -> int:
+    """``samples`` (crops per frame), refused unless an integer ``>= least`` (0 and 1: the deterministic crop)."""
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < least:
+        raise ValueError(f"samples: expected an integer >= {least} (crops per frame; 0/1: deterministic, N > 1: "
+                         f"Bayesian), got {samples!r}")
     return samples
 
 
@@ -89,7 +86,7 @@ def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> 
     off is the module's ``eval_outputs`` where it has one (:meth:`reloc.experiment.stages.base.PoseStage.eval_outputs`,
     which validation runs too); random crops always run the whole network.
     """
-    samples = _check_samples(samples)
+    samples = check_samples(samples)
     with torch.no_grad(), _eval_mode(module), dropout_active(module.model, bool(dropout)):
         b = module.preprocess(batch, train=False, n_crops=samples)
         centre = getattr(module, "eval_outputs", None) if samples == 1 and not dropout else None
@@ -102,7 +99,7 @@ def aggregate(module, inputs: dict, outputs: dict, samples: int) -> dict[str, He
 
     The poses are computed in float64 (the means and spreads of nearly identical samples stay exact).
     """
-    samples = _check_samples(samples)
+    samples = check_samples(samples)
     fi = inputs["frame_index"]
     rows = fi.shape[0]
     if rows % samples:
@@ -156,7 +153,7 @@ def predict(
 
     Returns ``{head: (pose (B, 7) float64 with qw >= 0, position_std_m (B,), orientation_std_deg (B,))}``.
     """
-    samples = _check_samples(samples)
+    samples = check_samples(samples)
     parts = [aggregate(module, inputs, outputs, samples)
              for inputs, outputs in _passes(module, batch, samples, dropout, max_rows)]
     return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]
@@ -199,9 +196,7 @@ def predict_batch(module, batch: dict, samples: int = 0, dropout: bool = True,
     pass). Returns ``{"heads": {head: (pose (B, 7) float64[, position_std_m, orientation_std_deg])},
     "activations": {name: (B,)}}`` on the CPU.
     """
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
-        raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
-    bayes = samples > 1
+    bayes = check_samples(samples, least=0) > 1
     n_samples = samples if bayes else 1
     heads: dict[str, list[list[torch.Tensor]]] = {}
     acts: dict[str, list[torch.Tensor]] = {}
