@@ -1,4 +1,4 @@
-"""Evaluation of a stage module over a split: its predictions, their refinement, ``predictions*.csv``, ``metrics.json``.
+"""A stage module evaluated over a split: predictions, refinement, ``predictions*.csv``, ``metrics.json``, loggers.
 
 Used by the end-of-stage evaluation of ``reloc.train`` and by the ``reloc.evaluate`` CLI, so both
 report the same numbers for the same checkpoint and data (same crops, batches, device and arithmetic)::
@@ -151,6 +151,7 @@ def run_model(module, loader: Iterable[dict], samples: int = 0, dropout: bool = 
         activations={k: torch.cat([b["activations"][k] for b in batches]).numpy() for k in batches[0]["activations"]},
     )
 
+
 def head_starts(result: EvalResult) -> dict[str, np.ndarray]:
     """The start poses of refinement for each frame of ``result``: its primary head's ``(N, 7)`` poses first (the
     pose a frame keeps when its refinement is not accepted), then the other network heads'."""
@@ -178,6 +179,7 @@ def refine_result(result: EvalResult, refiner, frames: Sequence) -> str:
     result.heads[name] = HeadResult(pose=pose, position_error_m=pos.numpy(), orientation_error_deg=ori.numpy(),
                                     refinement=refinement)
     return name
+
 
 def prediction_table(result: EvalResult, head: str) -> dict[str, Any]:
     """One head's predictions, column -> per-frame values (:mod:`reloc.scoring.predictions` has the columns)."""
