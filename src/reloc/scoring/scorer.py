@@ -91,6 +91,8 @@ def precision_plugin(precision: Any, device: torch.device):
 
     p = str(precision or "32-true")
     p = {"32": "32-true", "16": "16-mixed", "bf16": "bf16-mixed", "64": "64-true"}.get(p, p)
+    if p == "16-mixed" and device.type == "cpu":  # (no fp16 autocast on a CPU: Lightning takes bf16 there)
+        p = "bf16-mixed"
     if p.endswith("-mixed"):
         return MixedPrecision(p, device.type)
     if p in ("16-true", "bf16-true"):
