@@ -90,7 +90,8 @@ from reloc.data.readers import (
     tum_intrinsics,
 )
 from reloc.scoring.predictions import OPTIONAL_PREDICTION_COLUMNS, POSE_FIELDS, write_predictions_csv
-from reloc.scoring.scorer import pick_device
+from reloc.experiment.stages.sampling import run_batches
+from reloc.models import pick_device
 from reloc.common.geometry import pose_to_matrix
 from reloc.inference.relocalizer import Relocalizer, resize_inputs
 
@@ -257,13 +258,16 @@ def predict_frames(reloc: Relocalizer, frames: Sequence[InputFrame], batch_size:
         raise DataError("no frames to predict")
     loader = DataLoader(FrameFiles(frames, reloc.short_side), batch_size=max(1, int(batch_size)), shuffle=False,
                         num_workers=int(num_workers), persistent_workers=False)
-    parts: dict[str, list[np.ndarray]] = {}
-    for batch in loader:
+
+    def step(batch: dict) -> tuple[dict[str, np.ndarray], list[int]]:
         if not reloc.needs_depth:
             batch.pop("depth")
-        out = reloc.run(batch)
+        return reloc.step(batch), batch["index"].tolist()
+
+    parts: dict[str, list[np.ndarray]] = {}
+    for out, index in run_batches(step, loader, reloc.device):
         if reloc.refiner is not None:  # against the map, with each frame's depth at its full resolution
-            out.update(refine_batch(reloc, out["pose"], [frames[int(i)] for i in batch["index"]]))
+            out.update(refine_batch(reloc, out["pose"], [frames[i] for i in index]))
         for k, v in out.items():
             parts.setdefault(k, []).append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
@@ -275,19 +279,14 @@ def refine_batch(reloc: Relocalizer, pose: np.ndarray, frames: Sequence[InputFra
     ``refine_<fitness>``, ``refine_start``, ``refine_status``."""
     from reloc.refine.refiner import FITNESS_FIELDS
 
-    rows = []
-    for f, p in zip(frames, pose):
-        color = torch.from_numpy(load_color(f.color_path))[None]
-        depth = torch.from_numpy(load_depth(f.depth_path, f.depth_scale))[None] if f.depth_path is not None else None
-        K = torch.from_numpy(np.asarray(f.K, np.float64))[None]
-        rows.append(reloc.refine(np.asarray(p, np.float64)[None], color, depth, K))
-    out = {"pose": np.concatenate([r["pose"] for r in rows]),
-           "refined": np.concatenate([r["refined"] for r in rows]),
-           **{f"network_{k}": np.concatenate([r["network_pose"] for r in rows])[:, i] for i, k in enumerate(POSE_FIELDS)},
-           **{f"refine_{k}": np.concatenate([r["fitness"][k] for r in rows]) for k in FITNESS_FIELDS},
-           "refine_start": np.array([s for r in rows for s in r["refine_start"]], dtype=object),
-           "refine_status": np.array([s for r in rows for s in r["refine_status"]], dtype=object)}
-    return out
+    r = reloc.refine(np.asarray(pose, np.float64), [torch.from_numpy(load_color(f.color_path)) for f in frames],
+                     [None if f.depth_path is None else torch.from_numpy(load_depth(f.depth_path, f.depth_scale))
+                      for f in frames], [torch.from_numpy(np.asarray(f.K, np.float64)) for f in frames])
+    return {"pose": r["pose"], "refined": r["refined"],
+            **{f"network_{k}": r["network_pose"][:, i] for i, k in enumerate(POSE_FIELDS)},
+            **{f"refine_{k}": r["fitness"][k] for k in FITNESS_FIELDS},
+            "refine_start": np.array(r["refine_start"], dtype=object),
+            "refine_status": np.array(r["refine_status"], dtype=object)}
 
 
 # --------------------------------------------------------------------------------- writing
