@@ -39,7 +39,7 @@ from common import command_line, print_header, write_section  # noqa: E402
 
 from reloc.experiment.layout import ExperimentLayout  # noqa: E402
 from reloc.experiment.registry import PIPELINE  # noqa: E402
-from reloc.experiment.runner import phase_rows  # noqa: E402
+from reloc.experiment.summary import phase_rows  # noqa: E402
 
 SECTION = "## Main job phases"
 BASELINE = "none: the phases of one run (compare two runs' tables, e.g. before and after a change, on one machine)"

@@ -34,6 +34,7 @@ from conftest import compose_train
 from fakedata import write_seven_scenes
 from reloc.data.datamodule import RelocDataModule
 from reloc.common.paths import CONF_DIR
+from reloc.experiment.distributed import check_ddp_launch, rank_zero_writes
 from reloc.experiment.runner import Runner, train
 
 N_VAL = 7  # odd: DistributedSampler repeats frame 0 on rank 1
@@ -201,16 +202,16 @@ def test_ddp_strategy_that_reruns_the_command_is_refused_in_a_multirun():
     try:
         hydra_mode(RunMode.MULTIRUN)
         with pytest.raises(ValueError, match=r"trainer.strategy=ddp .* multirun .* trainer.strategy=ddp_spawn"):
-            Runner.check_ddp_launch(L.Trainer(strategy="ddp", **kw))
-        Runner.check_ddp_launch(L.Trainer(strategy="ddp_spawn", **kw))  # its workers are spawned, not re-run
+            check_ddp_launch(L.Trainer(strategy="ddp", **kw))
+        check_ddp_launch(L.Trainer(strategy="ddp_spawn", **kw))  # its workers are spawned, not re-run
         hydra_mode(RunMode.RUN)
-        Runner.check_ddp_launch(L.Trainer(strategy="ddp", **kw))  # a plain run: Lightning re-runs it, fine
+        check_ddp_launch(L.Trainer(strategy="ddp", **kw))  # a plain run: Lightning re-runs it, fine
     finally:
         HydraConfig.instance().cfg = None
 
 
 class FakeDDP:
-    """A trainer of a 2-process run as :meth:`Runner.rank_zero_writes` sees it; ``sent`` is what rank zero
+    """A trainer of a 2-process run as :func:`reloc.experiment.distributed.rank_zero_writes` sees it; ``sent`` is what rank zero
     broadcasts, ``zero_says`` what the other ranks receive."""
 
     def __init__(self, rank: int, zero_says: bool = True):
@@ -226,20 +227,20 @@ class FakeDDP:
 
 def test_rank_zero_writes_and_the_others_hear_whether_it_worked():
     zero = FakeDDP(0)
-    with Runner.rank_zero_writes(zero, "stage x") as is_zero:
+    with rank_zero_writes(zero, "stage x") as is_zero:
         assert is_zero
     assert zero.sent == [True]
     zero = FakeDDP(0)
-    with pytest.raises(OSError, match="disk full"), Runner.rank_zero_writes(zero, "stage x") as is_zero:
+    with pytest.raises(OSError, match="disk full"), rank_zero_writes(zero, "stage x") as is_zero:
         raise OSError("disk full")
     assert zero.sent == [False]  # the waiting ranks are told, then rank zero raises
 
     other = FakeDDP(1)
-    with Runner.rank_zero_writes(other, "stage x") as is_zero:
+    with rank_zero_writes(other, "stage x") as is_zero:
         assert not is_zero
     assert other.sent == [True]  # it met rank zero's broadcast
     with pytest.raises(RuntimeError, match="stage x: global rank zero failed"), \
-            Runner.rank_zero_writes(FakeDDP(1, zero_says=False), "stage x"):
+            rank_zero_writes(FakeDDP(1, zero_says=False), "stage x"):
         pass
 
 

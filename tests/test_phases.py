@@ -11,7 +11,8 @@ from fakedata import write_seven_scenes
 from reloc.common.paths import CONF_DIR
 from reloc.common.timing import PhaseClock
 from reloc.data.datamodule import RelocDataModule
-from reloc.experiment.runner import phase_rows, phase_table, train
+from reloc.experiment.runner import train
+from reloc.experiment.summary import phase_rows, phase_table
 
 
 class FakeClock:

@@ -23,7 +23,8 @@ BUDGET = [b for b in TINY_BUDGET if b != "evaluate_at_end=false"] + ["data.val_b
 
 @pytest.fixture(scope="module")
 def run(module_dir):
-    from reloc.experiment.runner import results_table, train
+    from reloc.experiment.runner import train
+    from reloc.experiment.summary import results_table
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(module_dir / "cache"))

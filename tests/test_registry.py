@@ -29,7 +29,8 @@ from reloc.experiment.registry import (
     primary_of,
     stage_chain,
 )
-from reloc.experiment.runner import Runner, results_table
+from reloc.experiment.runner import Runner
+from reloc.experiment.summary import results_table
 from reloc.experiment.stages.modules import STAGES
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "reloc"

@@ -11,6 +11,8 @@ from omegaconf import OmegaConf
 from conftest import compose_train
 from fakedata import write_posenet_txt, write_seven_scenes
 from reloc.experiment.checkpoints import CheckpointError, load_weights
+from reloc.experiment.callbacks import FinalCheckpoint
+from reloc.experiment.checkpoints import staged
 from reloc.experiment.runner import Runner, train
 
 
@@ -171,7 +173,7 @@ def test_resume_after_interruption(scene, tmp_path, caplog):
         raise RuntimeError("killed")
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(Runner.FinalCheckpoint, "on_fit_end", killed)
+        mp.setattr(FinalCheckpoint, "on_fit_end", killed)
         with pytest.raises(RuntimeError, match="killed"):
             train(cfg_for(scene, tmp_path, *over, "stages.single.max_steps=8"))
     assert (stage / "last.ckpt").is_file() and not (stage / "final.ckpt").exists()
@@ -262,14 +264,14 @@ def test_smoke_renders_a_small_benchmark(tmp_path):
 
 def test_depth_faults_only_in_the_stages_listed(scene, tmp_path):
     runner = Runner(cfg_for(scene, tmp_path))
-    assert runner.staged("depth_augment", "separate") is None  # stage one trains the depth stream on measured depth
+    assert staged(runner.cfg, "depth_augment", "separate") is None  # stage one trains the depth stream on measured depth
     for stage in ("finetune_fc", "finetune_all"):
-        da = runner.staged("depth_augment", stage)
+        da = staged(runner.cfg, "depth_augment", stage)
         assert da is not None and "stages" not in da and da["hole_p"] > 0
         assert runner.build_module(stage).preprocess.depth_aug is not None
     assert runner.build_module("separate").preprocess.depth_aug is None
     off = Runner(cfg_for(scene, tmp_path, "depth_augment=null"))
-    assert off.staged("depth_augment", "finetune_fc") is None
+    assert staged(off.cfg, "depth_augment", "finetune_fc") is None
 
 
 def test_occluders_off_by_default_and_only_in_the_stages_listed(scene, tmp_path):
@@ -278,16 +280,16 @@ def test_occluders_off_by_default_and_only_in_the_stages_listed(scene, tmp_path)
     has none."""
     default = Runner(cfg_for(scene, tmp_path))
     for stage in ("separate", "finetune_fc", "finetune_all", "single"):
-        assert default.staged("occlude", stage) is None
+        assert staged(default.cfg, "occlude", stage) is None
     assert default.build_module("finetune_fc").preprocess.occlude is None
     runner = Runner(cfg_for(scene, tmp_path, "occlude.stages=[separate,finetune_fc,finetune_all,single]"))
     want = {k: v for k, v in OmegaConf.to_container(runner.cfg.occlude).items() if k != "stages"}
     for stage in ("separate", "finetune_fc", "finetune_all", "single"):
-        assert runner.staged("occlude", stage) == want
+        assert staged(runner.cfg, "occlude", stage) == want
     occ = runner.build_module("separate").preprocess.occlude
     assert occ == {"p": want["p"], **{k: tuple(want[k]) for k in ("scale", "aspect", "depth")}}
     narrow = Runner(cfg_for(scene, tmp_path, "occlude.stages=[single]"))
-    assert narrow.build_module("separate").preprocess.occlude is None and narrow.staged("occlude", "single")
+    assert narrow.build_module("separate").preprocess.occlude is None and staged(narrow.cfg, "occlude", "single")
     paper = compose_train(["experiment=paper"], tmp_path)
     assert paper.occlude is None and paper.depth_augment is None
 

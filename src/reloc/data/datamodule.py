@@ -56,41 +56,69 @@ class EpochSampler(Sampler[int]):
     """Random order of ``n`` samples that depends on ``(seed, epoch)`` only, and that can start inside an epoch.
 
     Epoch ``e`` visits ``torch.randperm(n)`` of a generator seeded with ``seed`` and ``e`` (never the global RNG,
-    so nothing else a run draws shifts it); each ``iter()`` starts the next epoch. :meth:`resume_at` makes the
-    next ``iter()`` epoch ``epoch`` from its ``start``-th sample: what a run killed there had not seen yet.
-    ``len()`` is always ``n`` (Lightning counts the batches of the resumed epoch from its checkpoint).
+    so nothing else a run draws shifts it); each ``iter()`` starts the next epoch, from the ``start``-th sample of
+    :meth:`load_state_dict` (what a run killed there had not seen yet). ``len()`` is always ``n`` (Lightning counts
+    the batches of the resumed epoch from its checkpoint).
     """
 
     def __init__(self, n: int, seed: int = 0):
         self.n, self.seed = int(n), int(seed)
         self.epoch, self.start = 0, 0
+        #: ``(epoch, start)`` of the running ``iter()``
+        self.running = (0, 0)
 
     def __len__(self) -> int:
         return self.n
 
-    def resume_at(self, epoch: int, start: int) -> None:
-        self.epoch, self.start = int(epoch), int(start)
+    def state_dict(self) -> dict[str, int]:
+        """Where the next ``iter()`` starts: ``{"epoch", "start"}``."""
+        return {"epoch": self.epoch, "start": self.start}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.epoch, self.start = int(state["epoch"]), int(state["start"])
 
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
         order = torch.randperm(self.n, generator=g).tolist()[self.start:]
+        self.running = (self.epoch, self.start)
         self.epoch, self.start = self.epoch + 1, 0
         return iter(order)
 
 
-def resumable_loader(dataset, batch_size: int, seed: int, **kwargs) -> DataLoader:
-    """A shuffling training loader over :class:`EpochSampler` (``loader.sampler.resume_at`` continues a killed run
-    exactly); its own generator, so starting it draws nothing from the global RNG either."""
-    return DataLoader(dataset, batch_size=batch_size, sampler=EpochSampler(len(dataset), seed),
-                      generator=torch.Generator().manual_seed(seed), **kwargs)
+class ResumableLoader(DataLoader):
+    """A training loader over :class:`EpochSampler` that Lightning checkpoints and restores itself (a loader with
+    ``state_dict``/``load_state_dict`` is stateful to Lightning: its state goes into every checkpoint and is loaded
+    back when ``fit`` resumes from one): the sampler's position after the batches this loader has handed out, so
+    a killed run continues exactly. Under DDP Lightning puts its own sampler in: nothing is saved."""
+
+    #: batches handed out by the running ``iter()`` (counted here: worker processes fetch indices ahead)
+    handed_out = 0
+
+    def __iter__(self):
+        self.handed_out = 0
+        for batch in super().__iter__():
+            self.handed_out += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, int]:
+        if not isinstance(self.sampler, EpochSampler):
+            return {}
+        epoch, start = self.sampler.running
+        batches = start // self.batch_size + self.handed_out
+        if batches >= len(self):  # saved at the end of an epoch: the next one starts
+            epoch, batches = epoch + 1, 0
+        return {"epoch": epoch, "start": batches * self.batch_size}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        if state and isinstance(self.sampler, EpochSampler):
+            self.sampler.load_state_dict(state)
 
 
-def resume_loader(loader: DataLoader, epoch: int, batches: int) -> None:
-    """Start ``loader`` (of :func:`resumable_loader`) after ``batches`` batches of epoch ``epoch`` (a checkpoint's
-    loop counters); a checkpoint at the end of an epoch starts the next one."""
-    if batches >= len(loader):
-        epoch, batches = epoch + 1, 0
-    loader.sampler.resume_at(epoch, batches * loader.batch_size)
+def resumable_loader(dataset, batch_size: int, seed: int, **kwargs) -> ResumableLoader:
+    """A shuffling training loader over :class:`EpochSampler`, resumed exactly from a checkpoint
+    (:class:`ResumableLoader`); its own generator, so starting it draws nothing from the global RNG either."""
+    return ResumableLoader(dataset, batch_size=batch_size, sampler=EpochSampler(len(dataset), seed),
+                           generator=torch.Generator().manual_seed(seed), **kwargs)
 
 
 def precomputed_encoding(module, precompute: bool = True) -> EncodingSpec | None:
@@ -149,8 +177,6 @@ class RelocDataModule(L.LightningDataModule):
         self._scene_root: Path | None = None
         self.encoding: EncodingSpec | None = None
         self.seed = int(seed)
-        #: ``(epoch, batches done in it)`` where the next training loader starts (a resumed run), else ``None``
-        self.resume: tuple[int, int] | None = None
         #: seconds of the data work (:class:`~reloc.common.timing.PhaseClock`): ``render_benchmark`` (or
         #: ``find_benchmark`` when it was rendered before), ``frame_cache`` (reading a split, decoding and resizing
         #: it into the cache or opening the cache) and ``depth_encoding``; ``reloc.train`` times its stages on it too
@@ -316,12 +342,9 @@ class RelocDataModule(L.LightningDataModule):
         return DataLoader(self.dataset(stage), batch_size=batch_size, shuffle=False, **kwargs)
 
     def train_dataloader(self) -> DataLoader:
-        """Shuffled by :class:`EpochSampler` (seed ``seed``): the order of every epoch is fixed by the seed, and
-        :attr:`resume` (``(epoch, batches done)``, set by ``reloc.train`` when it resumes) starts inside one."""
-        loader = self._loader("train", True, self.batch_size)
-        if self.resume is not None:
-            resume_loader(loader, *self.resume)
-        return loader
+        """Shuffled by :class:`EpochSampler` (seed ``seed``): the order of every epoch is fixed by the seed; a
+        resumed ``fit`` starts inside one (:class:`ResumableLoader`)."""
+        return self._loader("train", True, self.batch_size)
 
     def train_eval_dataloader(self) -> DataLoader:
         """Training frames in order, for computing features once (stage two)."""

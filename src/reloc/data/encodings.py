@@ -233,9 +233,10 @@ def build_encoding(cfg: Any, method: str | None = None) -> EncodingSpec:
     ``_target_`` (a config without one, such as an old checkpoint's, names :class:`EncodingSpec`); ``method``
     overrides the config's (a PoseNet's own ``model.depth_encoding``)."""
     from hydra.utils import instantiate
-    from omegaconf import DictConfig, OmegaConf
 
-    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    from reloc.common.config import to_plain
+
+    cfg = dict(to_plain(cfg))
     cfg.setdefault("_target_", f"{__name__}.EncodingSpec")
     return instantiate(cfg, **({"method": method} if method else {}))
 

@@ -1,4 +1,4 @@
-"""Checkpoints of the stages: our metadata, and checked loading across stages."""
+"""Stage modules and their checkpoints: a stage module built from a run's config or from a checkpoint, our checkpoint metadata, finding and checked loading."""
 
 from __future__ import annotations
 
@@ -6,17 +6,17 @@ import shlex
 from pathlib import Path
 
 import torch
+from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from reloc.experiment.layout import EVAL_PREFIX, FINAL, ExperimentLayout, eval_folder_name, stage_dir_of
 from reloc.experiment.registry import ALL, DUAL_ORDER, FINAL_ORDER, PIPELINE, STAGE_NAMES
-from reloc.experiment.stages.base import to_container
+from reloc.common.config import to_plain
 from reloc.experiment.stages.modules import STAGES
 
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, not ours, or of another model/encoding."""
-
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -165,6 +165,32 @@ def find_checkpoint(cfg: DictConfig, overrides: list[str] | None = None) -> tupl
     )
 
 
+def staged(cfg: DictConfig, key: str, name: str) -> dict | None:
+    """The augmentation settings ``cfg[key]`` for stage ``name`` without their ``stages`` list, or None where they
+    are off or ``<key>.stages`` does not name this stage (no ``stages``: every stage)."""
+    da = to_plain(cfg.get(key))
+    if not da:
+        return None
+    stages = da.pop("stages", None)
+    return da if stages is None or name in stages else None
+
+
+def build_module(cfg: DictConfig, name: str):
+    """A new stage module ``name`` to train, from the run's config (:func:`load_module` rebuilds one from a
+    checkpoint)."""
+    extra = {"same_init": cfg.model.get("same_init", True)} if name == "separate" else {}
+    if name == "finetune_all":
+        extra["freeze_bn"] = bool(cfg.stages[name].get("freeze_bn", False))
+    return STAGES[name](
+        model=cfg.model, encoding=cfg.encoding, loss=cfg.loss, optimizer=instantiate(cfg.optimizer),
+        scheduler=instantiate(cfg.scheduler) if cfg.get("scheduler") else None, crop=cfg.crop,
+        lr_scale=cfg.stages[name].lr_scale, fail_on_nonfinite=cfg.fail_on_nonfinite,
+        short_side=cfg.data.get("short_side"), augment=cfg.get("augment"),
+        depth_augment=staged(cfg, "depth_augment", name), occlude=staged(cfg, "occlude", name),
+        crop_pose=cfg.crop_pose, **extra,
+    )
+
+
 def load_module(path: Path, cfg: DictConfig | None = None):
     """The stage module a reloc checkpoint holds, with its weights: Lightning's ``load_from_checkpoint`` of the
     checkpoint's stage class, with the model rebuilt from the checkpoint's own ``reloc`` metadata
@@ -181,8 +207,8 @@ def load_module(path: Path, cfg: DictConfig | None = None):
     model_cfg.update({k: None for k in pretrained})
     init = {"model": model_cfg, "encoding": meta["encoding"], "short_side": meta.get("short_side", hp.get("short_side")),
             "augment": None, "depth_augment": None, "occlude": None}  # evaluation and prediction never augment
-    if not hp.get("loss"):  # written before the loss was recorded
-        init["loss"] = to_container(cfg.loss) if cfg is not None else {"_target_": "reloc.models.losses.EuclideanLoss"}
+    if not hp.get("loss"):  # a checkpoint that records no loss
+        init["loss"] = to_plain(cfg.loss) if cfg is not None else {"_target_": "reloc.models.losses.EuclideanLoss"}
     if "crop" not in hp:
         init["crop"] = cfg.crop if cfg is not None else 224
     if "pytorch-lightning_version" not in ckpt:

@@ -29,6 +29,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from reloc.common.config import to_plain
 from reloc.common.options import EvaluateOptions, ExportOptions, PredictOptions
 from reloc.common.paths import CONF_DIR
 from reloc.data.synth.config import SynthConfig
@@ -188,12 +189,6 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
 )
 
 
-def _plain(cfg: Any) -> Any:
-    if isinstance(cfg, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return cfg
-
-
 def _values(data: Mapping, pattern: str) -> Iterable[tuple[str, Any]]:
     """``(full key, value)`` of every entry of ``data`` that ``pattern`` (dotted, ``*`` = any one key) names."""
     parts = pattern.split(".")
@@ -222,7 +217,7 @@ def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
     """Raise :class:`ConfigError` listing every value of ``cfg`` that :data:`SCHEMA` refuses, and a crop larger
     than the frames' short side (``crop`` against ``data.short_side``)."""
     try:
-        data = _plain(cfg)
+        data = to_plain(cfg)
     except Exception as e:  # an interpolation that does not resolve
         raise ConfigError(f"{who}: the configuration does not resolve ({type(e).__name__}: {e})") from e
     problems = []

@@ -61,6 +61,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.common.atomic import write_text
+from reloc.common.config import to_plain
 from reloc.experiment.layout import BEST, FINAL, LAST, METRICS_CSV
 
 log = logging.getLogger(__name__)
@@ -95,7 +96,7 @@ def plain(value: Any) -> Any:
     """``value`` as JSON-friendly Python: configs as containers, ``functools.partial`` (an optimiser
     config) as ``{"_target_": ..., **keywords}``, other callables by name, anything else unknown as text."""
     if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
+        return to_plain(value)
     if isinstance(value, Mapping):
         return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -367,12 +368,12 @@ def build_loggers(cfg: DictConfig, stage: str, stage_dir: Path) -> list[Logger]:
         return loggers
     job = hydra_job(cfg.paths.output_root)
     sweep = job.get("sweep") if job else None
-    run_config = OmegaConf.to_container(cfg, resolve=True)
+    run_config = to_plain(cfg)
     wandb_config = {**run_config, **({"hydra": job} if job else {})}
     # the stage continues an interrupted run (reloc.train resumes from last.ckpt when final.ckpt is missing)
     resume = (stage_dir / LAST).is_file() and not (stage_dir / FINAL).is_file()
     for key, lcfg in entries:
-        lcfg = OmegaConf.to_container(lcfg, resolve=True)
+        lcfg = to_plain(lcfg)
         target = lcfg["_target_"]
         extra: dict[str, Any] = {}
         try:

@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from reloc.common.config import to_plain
 from reloc.experiment.registry import ALL, PIPELINE, STAGE_INFO
 
 #: the file every multirun job writes into its folder
@@ -61,8 +62,7 @@ class Objective:
     @classmethod
     def from_mapping(cls, metrics: Any, where: str = "objective.metrics") -> Objective:
         """Check ``{metric name: weight}`` (non-empty, names ``val/...``, finite numeric weights)."""
-        if isinstance(metrics, DictConfig):
-            metrics = OmegaConf.to_container(metrics, resolve=True)
+        metrics = to_plain(metrics)
         if not isinstance(metrics, Mapping) or not metrics:
             raise ObjectiveError(f"{where} must be a non-empty mapping of validation metric -> weight, e.g. "
                                  f"{{val/median_position_m: 1.0, val/median_orientation_deg: 0.02}}; got {metrics!r}")

@@ -12,8 +12,9 @@ import logging
 from collections.abc import Mapping
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from reloc.common.config import to_plain
 from reloc.experiment.stages.base import model_inputs
 from reloc.experiment.registry import stage_chain
 
@@ -71,7 +72,7 @@ def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
     encoding the model actually uses, e.g. ``single`` for ``posenet_rgbd_single``).
     """
     if isinstance(cfg, DictConfig):
-        data = OmegaConf.to_container(cfg, resolve=True)
+        data = to_plain(cfg)
     else:
         data = json.loads(json.dumps(cfg, default=str))
     flat = _flatten(data)

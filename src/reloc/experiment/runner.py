@@ -1,4 +1,4 @@
-"""Training (``python -m reloc.train [+stage=...] [overrides]``, the app in :mod:`reloc.train`).
+"""A training job (``python -m reloc.train``): its stages chained through the experiment folder, each built, fitted, evaluated and written; the baseline.
 
 Stages (``+stage=``): ``separate`` → ``finetune_fc`` → ``finetune_all`` for the dual-stream network
 (``all`` runs the three in one process), ``single`` for a PoseNet baseline. Without ``+stage`` a
@@ -8,7 +8,7 @@ Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights
 stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run;
 removed once ``final.ckpt`` is written), ``best.ckpt`` (by ``val/median_position_m``), ``metrics.csv``
 and ``metrics.json`` (test medians per condition; ``phases``: the seconds of the stage's phases, which :func:`train`
-prints after its results, :func:`phase_table`), and
+prints after its results, :func:`reloc.experiment.summary.phase_table`), and
 ``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.scoring.scorer`, the same
 core as ``python -m reloc.evaluate``).
 A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
@@ -23,7 +23,6 @@ and writes ``status.json`` there; failed jobs are recorded and tolerated up to `
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import json
 import logging
@@ -38,39 +37,31 @@ import torch
 from hydra.utils import instantiate
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
-from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher, _SubprocessScriptLauncher
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.data import TensorDataset
 
 from reloc.common.atomic import check_writable, write_json, write_text
-from reloc.experiment.checkpoints import CheckpointError, load_weights
-from reloc.experiment.objective import Objective, ObjectiveError
+from reloc.common.config import to_plain
+from reloc.common.paths import CONF_DIR
+from reloc.common.timing import PhaseClock
+from reloc.data.datamodule import precomputed_encoding, resumable_loader
+from reloc.experiment.callbacks import FinalCheckpoint, TimedValidation, keep_better_start
+from reloc.experiment.checkpoints import CheckpointError, build_module, load_weights
+from reloc.experiment.checkpoints import requested_stage as asked_stage
 from reloc.experiment.config_check import check_added_keys, check_config
-from reloc.data.datamodule import precomputed_encoding, resumable_loader, resume_loader
-from reloc.experiment.provenance import config_differences, weight_config
+from reloc.experiment.distributed import check_ddp_launch, fitted_steps, rank_zero_writes, spawned
+from reloc.experiment.layout import BEST_STEM, LAST_STEM, STAGE_FILES, ExperimentLayout
+from reloc.experiment.loggers import build_loggers, finish_loggers
+from reloc.experiment.objective import Objective
+from reloc.experiment.progress import JobPlan
+from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS
+from reloc.experiment.resume import keep_history, resume_point
+from reloc.experiment.stages.modules import FinetuneFCStage, FrozenStreamCache
+from reloc.experiment.summary import phase_order, phase_table, results_table
 from reloc.scoring.refinement import stage_refiner
 from reloc.scoring.scorer import evaluate_stage
-from reloc.experiment.loggers import build_loggers, finish_loggers
-from reloc.common.paths import CONF_DIR
-from reloc.experiment.layout import (
-    BEST_STEM,
-    FINAL,
-    LAST,
-    LAST_STEM,
-    METRICS_JSON,
-    STAGE_FILES,
-    ExperimentLayout,
-    stage_dir_of,
-)
-from reloc.experiment.registry import ALL, PIPELINE, PREVIOUS, STAGE_INFO, STAGE_NAMES, STAGE_TABLE
-from reloc.experiment.stages.modules import STAGES, FinetuneFCStage, FrozenStreamCache
-from reloc.experiment.progress import JobPlan
-from reloc.common.timing import PhaseClock
 
 log = logging.getLogger("reloc.train")
-
-KNOWN_STAGES = (*STAGE_NAMES, ALL)
-
 
 class FeatureDataModule(L.LightningDataModule):
     """Stage two's data: precomputed (features, pose) pairs for training, the images for validation."""
@@ -82,10 +73,7 @@ class FeatureDataModule(L.LightningDataModule):
         self.images = images
 
     def train_dataloader(self):
-        loader = resumable_loader(self.train_set, self.batch_size, self.images.seed, drop_last=False)
-        if self.images.resume is not None:
-            resume_loader(loader, *self.images.resume)
-        return loader
+        return resumable_loader(self.train_set, self.batch_size, self.images.seed, drop_last=False)
 
     def val_dataloader(self):
         return self.images.val_dataloader()
@@ -105,25 +93,15 @@ def use_channels_last(setting: Any, device: torch.device) -> bool:
     return setting
 
 
-def default_stage(cfg: DictConfig) -> str:
-    return ALL if cfg.model.name == "dual_stream" else "single"
-
-
 def requested_stage(cfg: DictConfig) -> str:
-    stage = cfg.get("stage")
-    name = stage.get("name") if stage is not None else default_stage(cfg)
-    if name not in KNOWN_STAGES:
-        raise ValueError(f"+stage={name}: unknown stage; expected one of {', '.join(KNOWN_STAGES)}")
+    """The stage ``+stage=`` names (without it: ``all`` for a dual-stream model, ``single`` for a PoseNet), checked
+    against the model."""
+    name = asked_stage(cfg) or (ALL if cfg.model.name == "dual_stream" else "single")
     if cfg.model.name == "posenet" and name != "single":
         raise ValueError(f"+stage={name} trains the dual-stream network, but model={cfg.model.name} is a PoseNet; use +stage=single")
     if cfg.model.name == "dual_stream" and name == "single":
         raise ValueError("+stage=single trains a PoseNet baseline; the dual-stream model uses separate/finetune_fc/finetune_all/all")
     return name
-
-
-def describe_worse(worse: dict[str, list[float]]) -> str:
-    """``val/median_orientation_deg 12.37 against 11.14, ...``: the validation metrics a stage ended worse in."""
-    return ", ".join(f"{m} {end:.3f} against {start:.3f}" for m, (end, start) in worse.items())
 
 
 class Runner:
@@ -168,26 +146,8 @@ class Runner:
 
     # -- one stage --------------------------------------------------------------------------
     def build_module(self, name: str):
-        cfg = self.cfg
-        extra = {"same_init": cfg.model.get("same_init", True)} if name == "separate" else {}
-        if name == "finetune_all":
-            extra["freeze_bn"] = bool(cfg.stages[name].get("freeze_bn", False))
-        module = STAGES[name](
-            model=cfg.model,
-            encoding=cfg.encoding,
-            loss=cfg.loss,
-            optimizer=instantiate(cfg.optimizer),
-            scheduler=instantiate(cfg.scheduler) if cfg.get("scheduler") else None,
-            crop=cfg.crop,
-            lr_scale=cfg.stages[name].lr_scale,
-            fail_on_nonfinite=cfg.fail_on_nonfinite,
-            short_side=cfg.data.get("short_side"),
-            augment=cfg.get("augment"),
-            depth_augment=self.staged("depth_augment", name),
-            occlude=self.staged("occlude", name),
-            crop_pose=cfg.crop_pose,
-            **extra,
-        )
+        """Stage ``name``'s module from this run's config (:func:`reloc.experiment.checkpoints.build_module`)."""
+        module = build_module(self.cfg, name)
         # stage one's last validation and test pass give stage two, whose streams are those weights frozen, their
         # streams' outputs; stage three trains the streams, so nothing is kept for it
         if name in ("separate", "finetune_fc"):
@@ -195,16 +155,6 @@ class Runner:
         else:
             self.stream_cache.clear()
         return module
-
-    def staged(self, key: str, name: str) -> dict | None:
-        """The augmentation settings ``cfg[key]`` for stage ``name`` without their ``stages`` list, or None where
-        they are off or ``<key>.stages`` does not name this stage (no ``stages``: every stage)."""
-        da = self.cfg.get(key)
-        if not da:
-            return None
-        da = OmegaConf.to_container(da, resolve=True)
-        stages = da.pop("stages", None)
-        return da if stages is None or name in stages else None
 
     def build_trainer(self, name: str, stage_dir: Path) -> L.Trainer:
         cfg = self.cfg
@@ -218,7 +168,7 @@ class Runner:
             if isinstance(c, ProgressBar) and callable(getattr(c, "attach", None)):
                 c.attach(plan, key)
         callbacks += [
-            self.TimedValidation(self.clock),  # the validation passes inside fit: the stage's "validation" phase
+            TimedValidation(self.clock),  # the validation passes inside fit: the stage's "validation" phase
             # after each validation (every val_every steps), when that step's rows of metrics.csv are written: a run
             # killed after it resumes with its history complete (keep_history)
             ModelCheckpoint(dirpath=stage_dir, filename=LAST_STEM, save_on_train_epoch_end=False,
@@ -237,198 +187,6 @@ class Runner:
             callbacks=callbacks,
             logger=build_loggers(cfg, name, stage_dir),
         )
-
-    # -- resuming a killed stage ------------------------------------------------------------------
-    def resume_point(self, name: str, stage_dir: Path, module) -> tuple[Path | None, dict | None]:
-        """``(last.ckpt, what it resumes)`` when ``stage_dir`` holds an interrupted run to continue, else
-        ``(None, None)``.
-
-        ``resume`` (``conf/train.yaml``): ``auto`` continues it when the config its checkpoint recorded has the
-        same weight-determining values as this run's (:func:`reloc.experiment.provenance.weight_config`, the comparison
-        ``reloc.reproduce`` uses) and stops naming the keys otherwise; ``force`` continues with the new values
-        (listed in ``metrics.json``'s ``resumed.changed``); ``never`` starts the stage again.
-        """
-        last = stage_dir / LAST
-        if not last.is_file() or (stage_dir / FINAL).is_file():
-            return None, None
-        mode = str(self.cfg.get("resume", "auto"))
-        if mode not in ("auto", "force", "never"):
-            raise ValueError(f"resume={mode!r}: expected auto (continue an interrupted stage when its config matches), "
-                             "force (continue it with this config) or never (train the stage again)")
-        if mode == "never":
-            log.warning("stage %s: resume=never: training it again from its start (discarding %s)", name, last)
-            return None, None
-        try:
-            ck = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
-        except Exception as e:  # truncated by a kill during a copy, or another file
-            raise CheckpointError(
-                f"{last}: the interrupted run's checkpoint cannot be read ({type(e).__name__}: {e}); delete it, or "
-                f"add resume=never, to train stage {name} from its start"
-            ) from e
-        meta = ck.get("reloc") or {}
-        recorded = meta.get("config")
-        if recorded is None:
-            changed = ["(the checkpoint records no config: written by an older reloc)"]
-        else:
-            changed = config_differences(weight_config(recorded, name), weight_config(self.cfg, name))
-        if changed and mode != "force":
-            shown = "; ".join(changed[:12]) + (f"; and {len(changed) - 12} more" if len(changed) > 12 else "")
-            raise ValueError(
-                f"stage {name}: {last} is an interrupted run of another configuration ({shown}). Run the same command "
-                "as before to resume it, add resume=force to continue it with these values (recorded in "
-                f"{METRICS_JSON}), or resume=never to train the stage again"
-            )
-        loops = (ck.get("loops") or {}).get("fit_loop") or {}
-        # saved in on_train_batch_end: the epoch's batches "processed" include this step's, "completed" not yet
-        epoch = int(((loops.get("epoch_progress") or {}).get("current") or {}).get("completed", 0))
-        batches = int(((loops.get("epoch_loop.batch_progress") or {}).get("current") or {}).get("processed", 0))
-        step = int(ck.get("global_step", 0))
-        if changed:
-            log.warning("stage %s: resume=force: continuing %s (step %d) with a changed config: %s", name, last, step,
-                        "; ".join(changed))
-        else:
-            log.info("stage %s: resuming the interrupted run from %s (step %d, its config matches)", name, last, step)
-        return last, {"step": step, "changed": changed, "position": (epoch, batches),
-                      "train_time_s": float(meta.get("train_time_s", 0.0))}
-
-    # -- distributed runs (trainer=ddp | ddp_cpu, SLURM tasks): see docs/cluster.md -----------------
-    class FinalCheckpoint(L.Callback):
-        """Writes the stage's ``final.ckpt`` when ``fit`` ends, in the training processes.
-
-        ``trainer.save_checkpoint`` writes on global rank zero only (all ranks meet in its barrier). It runs
-        here rather than after ``fit`` because with ``ddp_spawn`` only the workers hold the step count and
-        the optimiser state (the main process gets the weights back, nothing else).
-        """
-
-        def __init__(self, path: Path):
-            self.path = path
-
-        def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-            trainer.save_checkpoint(self.path)
-            if trainer.is_global_zero:  # final.ckpt holds all of last.ckpt's state (and is newer): no resume needs it
-                (stage_dir_of(self.path) / LAST).unlink(missing_ok=True)
-
-    class TimedValidation(L.Callback):
-        """Counts each validation pass inside ``fit`` as the ``validation`` phase of a
-        :class:`~reloc.common.timing.PhaseClock` (the seconds are not the ``training`` phase's)."""
-
-        def __init__(self, clock: PhaseClock):
-            self.clock = clock
-
-        def on_validation_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-            self.clock.start("validation")
-
-        def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-            self.clock.stop("validation")
-
-    class KeepBetterStart(L.Callback):
-        """``stages.<name>.keep_better_start``: when ``fit`` ends (before :class:`FinalCheckpoint` writes), compare the
-        stage's last validation with the previous stage's (its ``metrics.json`` ``val``, the same weights the stage
-        started from) on each term of the sweep objective (``objective.metrics``: the primary head's position and
-        orientation by default), and where the stage ended worse in any of them put the previous stage's weights
-        back, so ``final.ckpt`` holds a stage no worse than the one before it. ``decision`` says what happened
-        (``metrics.json`` ``kept_start``: the terms that got worse, both objectives, the trained weights' validation)."""
-
-        def __init__(self, init: Path, previous: str, previous_val: dict, objective):
-            self.init, self.previous, self.previous_val, self.objective = init, previous, previous_val, objective
-            self.decision: dict | None = None
-
-        def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-            trained_val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
-            where = f"stage {pl_module.stage_name}"
-            try:
-                start = self.objective.value(self.previous_val, f"{where}'s start ({self.previous})")
-                end = self.objective.value(trained_val, where)
-            except ObjectiveError as e:
-                log.warning("%s: keep_better_start cannot compare (%s): the trained weights are kept", where, e)
-                return
-            worse = {m: [trained_val[m], float(self.previous_val[m])] for m, w in self.objective.terms.items()
-                     if w * (trained_val[m] - float(self.previous_val[m])) > 0}
-            self.decision = {"kept": bool(worse), "previous": self.previous, "worse_in": worse,
-                             "start_objective": start, "trained_objective": end, "trained_val": trained_val}
-            if worse:
-                load_weights(pl_module, self.init, from_stages=(self.previous,))
-                log.warning("%s ended worse on validation than it started (%s): %s keeps the %s weights it started "
-                            "from", where, describe_worse(worse), FINAL, self.previous)
-
-    def keep_better_start(self, name: str, init: Path | None) -> KeepBetterStart | None:
-        """The :class:`KeepBetterStart` callback of stage ``name``, or None where it is off or there is nothing to
-        compare (no previous stage, its ``metrics.json`` has no validation metrics, or the validation frames are the
-        test frames: choosing by them would be choosing by the test split)."""
-        if init is None or not self.cfg.stages[name].get("keep_better_start", False):
-            return None
-        if self.dm.val_is_test():
-            log.warning("stage %s: keep_better_start is on, but the validation frames are the test frames (the dataset "
-                        "has no validation split): the trained weights are kept, so the test split chooses nothing "
-                        "(give a validation split to compare: data.val_blocks, cut from the training sequences, "
-                        "data.val_split or a ValSplit.txt)", name)
-            return None
-        prev = PREVIOUS[name]
-        path = ExperimentLayout(init.resolve().parent.parent).metrics_json(prev)  # beside <exp>/<prev>/final.ckpt
-        val = json.loads(path.read_text()).get("val") if path.is_file() else None
-        if not val:
-            log.warning("stage %s: keep_better_start is on, but %s holds no validation metrics of the weights it "
-                        "starts from (%s): the trained weights are kept", name, path, init)
-            return None
-        return self.KeepBetterStart(init, prev, val, Objective.from_config(self.cfg))
-
-    @staticmethod
-    def spawned(trainer: L.Trainer) -> bool:
-        """Whether ``fit`` ran in spawned worker processes (``ddp_spawn``) and this is the main process."""
-        return isinstance(trainer.strategy.launcher, _MultiProcessingLauncher)
-
-    @staticmethod
-    def check_ddp_launch(trainer: L.Trainer) -> None:
-        """Stop before ``trainer.strategy=ddp`` starts its other processes inside a multirun.
-
-        That strategy starts them by running the command line again (with ``LOCAL_RANK`` set), which in a
-        multirun (``-m``; every job of ``hydra/launcher=local``) would start the whole sweep again.
-        """
-        launcher = trainer.strategy.launcher
-        if not isinstance(launcher, _SubprocessScriptLauncher) or launcher.num_processes < 2:
-            return
-        if launcher.cluster_environment.creates_processes_externally:  # SLURM tasks, torchrun, already started
-            return
-        from hydra.core.hydra_config import HydraConfig
-        from hydra.types import RunMode
-
-        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
-            raise ValueError(
-                f"trainer.strategy=ddp with trainer.devices={launcher.num_processes} starts "
-                "its other processes by running the command line again, which in a multirun (-m, hydra/launcher=local) "
-                "would start the sweep again; use trainer.strategy=ddp_spawn in a local sweep, or hydra/launcher=slurm "
-                "(SLURM starts one task per GPU)"
-            )
-
-    @staticmethod
-    def fitted_steps(trainer: L.Trainer, final: Path) -> int:
-        """Optimiser steps of the stage: ``trainer.global_step``, or under ``ddp_spawn`` (whose main process
-        ran no loop) the workers' count saved in ``final.ckpt``."""
-        if Runner.spawned(trainer):
-            return int(torch.load(final, map_location="cpu", mmap=True, weights_only=False)["global_step"])
-        return trainer.global_step
-
-    @staticmethod
-    @contextlib.contextmanager
-    def rank_zero_writes(trainer: L.Trainer, what: str):
-        """``with Runner.rank_zero_writes(trainer, what) as zero: if zero: ...``: the evaluation and the files
-        of a stage happen on global rank zero only (the only process with ``ddp_spawn``); under DDP the other
-        ranks wait for it at the end of the block and stop with an error if it failed, so none waits forever."""
-        if trainer.world_size > 1 and not trainer.is_global_zero:
-            log.info("%s: global rank %d of %d leaves the test evaluation and the stage's files to rank zero",
-                     what, trainer.global_rank, trainer.world_size)
-            yield False
-            if not trainer.strategy.broadcast(True, src=0):
-                raise RuntimeError(f"{what}: global rank zero failed after training (see its log); "
-                                   f"rank {trainer.global_rank} stops too")
-            return
-        try:
-            yield True
-        except BaseException:
-            with contextlib.suppress(Exception):
-                trainer.strategy.broadcast(False, src=0)  # tell the waiting ranks
-            raise
-        trainer.strategy.broadcast(True, src=0)
 
     def run_stage(self, name: str, requested: bool = True, init_from: str | None = "auto") -> dict:
         cfg = self.cfg
@@ -456,8 +214,8 @@ class Runner:
             poses = np.stack([np.asarray(f.pose, dtype=np.float64) for f in self.dm.dataset("train").frames])
             module.set_pose_prior(torch.from_numpy(poses), orientation=bool(cfg.get("standardize_orientation", False)))
         stage_dir.mkdir(parents=True, exist_ok=True)
-        module.run_config = OmegaConf.to_container(cfg, resolve=True)  # recorded in every checkpoint (resume check)
-        resume, resumed = self.resume_point(name, stage_dir, module)
+        module.run_config = to_plain(cfg)  # recorded in every checkpoint (resume check)
+        resume, resumed = resume_point(cfg, name, stage_dir)
         if resume is None:  # a fresh start: nothing of an earlier run of this stage stays
             for old in STAGE_FILES:
                 (stage_dir / old).unlink(missing_ok=True)
@@ -465,7 +223,7 @@ class Runner:
         else:
             keep_history(self.layout.metrics_csv(name), resumed["step"])
         trainer = self.build_trainer(name, stage_dir)
-        self.check_ddp_launch(trainer)
+        check_ddp_launch(trainer)
         module.accelerate(channels_last=use_channels_last(cfg.get("channels_last", "auto"), trainer.strategy.root_device),
                           compile=bool(cfg.get("compile", False)))
         data = self.dm
@@ -479,23 +237,19 @@ class Runner:
             log.info("stage %s: computed %d frozen stream features (%d crops/frame) in %.1fs",
                      name, len(feats), scfg.feature_crops, time.perf_counter() - tf)
             data = FeatureDataModule(feats, poses, scfg.feature_batch_size, self.dm)
-        guard = self.keep_better_start(name, init)
+        guard = keep_better_start(cfg, self.dm, name, init)
         if guard is not None:  # before final.ckpt is written
             trainer.callbacks.append(guard)
-        trainer.callbacks.append(self.FinalCheckpoint(final))  # final.ckpt: written by rank zero when fit ends
+        trainer.callbacks.append(FinalCheckpoint(final))  # final.ckpt: written by rank zero when fit ends
         if resume is not None and trainer.world_size > 1:
             log.warning("stage %s: resuming under DDP (%d processes): weights, optimiser and RNG states are restored, but "
                         "Lightning's distributed sampler orders the remaining frames differently from an uninterrupted "
                         "run, so its metrics will differ slightly (exact resume holds for one process)",
                         name, trainer.world_size)
-        self.dm.resume = resumed["position"] if resumed else None
         module.train_time_before = resumed["train_time_s"] if resumed else 0.0
-        try:
-            with self.clock.phase("training"):
-                trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
-        finally:
-            self.dm.resume = None
-        steps = self.fitted_steps(trainer, final)
+        with self.clock.phase("training"):
+            trainer.fit(module, datamodule=data, ckpt_path=str(resume) if resume else None)
+        steps = fitted_steps(trainer, final)
         result: dict[str, Any] = {"stage": name, "checkpoint": str(final),
                                   "train_time_s": module.train_time_before + time.perf_counter() - t0, "steps": steps,
                                   "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
@@ -508,10 +262,10 @@ class Runner:
         if module.skipped_nonfinite:
             result["skipped_nonfinite_batches"] = module.skipped_nonfinite
         # under ddp_spawn the test medians go to metrics.json only: the workers that held the loggers' runs are gone
-        eval_loggers = () if self.spawned(trainer) else trainer.loggers
+        eval_loggers = () if spawned(trainer) else trainer.loggers
         # the test evaluation in the default memory layout, as `python -m reloc.evaluate` runs it: the same digits
         module.accelerate(channels_last=False)
-        with self.rank_zero_writes(trainer, f"stage {name}") as zero:  # DDP: rank zero evaluates and writes
+        with rank_zero_writes(trainer, f"stage {name}") as zero:  # DDP: rank zero evaluates and writes
             if zero:
                 # the scene map beside the checkpoint and the refinement thresholds chosen on validation, also
                 # without a test evaluation, so the checkpoint can refine (reloc.scoring.refinement)
@@ -543,7 +297,7 @@ class Runner:
         trainer, loading weights, writing files). A resumed stage's are this process's."""
         phases = self.clock.since(clock_at_start)
         phases["other"] = max(0.0, time.perf_counter() - t0 - sum(phases.values()))
-        return {k: round(v, 3) for k, v in sorted(phases.items(), key=lambda kv: _phase_order(kv[0]))}
+        return {k: round(v, 3) for k, v in sorted(phases.items(), key=lambda kv: phase_order(kv[0]))}
 
     def job_plan(self, name: str, init_from: str | None = "auto") -> JobPlan:
         """The stages ``run_stage(name)`` trains, in order (``all``: the pipeline; otherwise the missing stages it
@@ -601,123 +355,6 @@ class Runner:
         runner.dm = self.dm  # the same data (and cache)
         runner.clock, runner.plan, runner.plan_key = self.clock, self.plan, "baseline"  # timed and shown in this job
         return {**runner.run_stage("single"), "baseline": str(model)}
-
-
-def keep_history(csv_path: Path, step: int) -> None:
-    """A resumed stage's ``metrics.csv`` up to the checkpoint's ``step`` (what was logged after it, before the
-    kill, is logged again by the resumed run), so the file ends as the uninterrupted run's would."""
-    if not csv_path.is_file():
-        return
-    import csv
-    import io
-
-    with csv_path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        fields = reader.fieldnames or []
-        rows = [r for r in reader if not r.get("step") or float(r["step"]) < step]  # logged at global step - 1
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=fields)  # the line ends of Lightning's CSV writer, which appends to it
-    w.writeheader()
-    w.writerows(rows)
-    write_text(csv_path, buf.getvalue())
-
-
-#: the phases of a stage's metrics.json ``phases`` (:meth:`Runner.stage_phases`) in the order of
-#: :func:`phase_table`, as it names them; the first four are the data's, shown once for the job
-PHASE_LABELS = {
-    "render_benchmark": "rendering the benchmark",
-    "find_benchmark": "finding the rendered benchmark (cached)",
-    "frame_cache": "reading and caching the frames",
-    "depth_encoding": "encoding the depth (once per frame)",
-    "stream_features": "frozen stream features",
-    "training": "training",
-    "validation": "validation",
-    "refine_setup": "scene map and refinement thresholds (validation pass)",
-    "test": "test evaluation",
-    "other": "set-up and files",
-}
-DATA_PHASES = ("render_benchmark", "find_benchmark", "frame_cache", "depth_encoding")
-
-
-def _phase_order(phase: str) -> int:
-    return list(PHASE_LABELS).index(phase) if phase in PHASE_LABELS else len(PHASE_LABELS)
-
-
-def phase_rows(results: dict[str, dict]) -> list[tuple[str, float]]:
-    """``(what, seconds)`` of every phase the stages of ``results`` (:meth:`Runner.run`'s, or their metrics.json
-    files by stage name, ``baseline`` for the baseline's) timed in this job: the data phases summed over the
-    stages first, then each stage's in the order it ran; stages reused from an earlier job are left out."""
-    data: dict[str, float] = {}
-    rows: list[tuple[str, float]] = []
-    for key, r in results.items():
-        phases = r.get("phases")
-        if not phases or r.get("reused"):
-            continue
-        if key == "baseline":
-            label = f"baseline {r.get('baseline', '')}".rstrip()
-        else:
-            label = f"{STAGE_INFO[key].label} ({key})" if key in STAGE_INFO else key
-        for phase, seconds in sorted(phases.items(), key=lambda kv: _phase_order(kv[0])):
-            if phase in DATA_PHASES:
-                data[phase] = data.get(phase, 0.0) + float(seconds)
-            else:
-                rows.append((f"{label}: {PHASE_LABELS.get(phase, phase)}", float(seconds)))
-    return [(PHASE_LABELS[p], data[p]) for p in DATA_PHASES if p in data] + rows
-
-
-def phase_table(results: dict[str, dict]) -> str:
-    """One line per phase of :func:`phase_rows`: its seconds and share of their total, then the total."""
-    rows = phase_rows(results)
-    if not rows:
-        return "(no phases timed)"
-    total = sum(s for _, s in rows)
-    width = max(40, *(len(w) for w, _ in rows))
-    head = f"{'phase':<{width}} {'seconds':>9} {'share':>6}"
-    lines = [head, "-" * len(head)]
-    lines += [f"{what:<{width}} {s:>9.1f} {100 * s / total if total else 0:>5.0f}%" for what, s in rows]
-    lines.append(f"{'total':<{width}} {total:>9.1f} {100 if total else 0:>5.0f}%")
-    return "\n".join(lines)
-
-
-#: the heads' names in :func:`results_table` (followed by the stage's label)
-_TABLE_HEADS = {"color": "colour stream", "depth": "depth stream", "fused": "dual-stream"}
-
-
-def results_table(results: dict[str, dict]) -> str:
-    """The per-condition test medians of the trained heads as a text table."""
-    rows = []
-    for info in STAGE_TABLE:  # each stage's headline heads, e.g. "dual-stream (stage 2)"; the PoseNet by its label
-        test = results.get(info.name, {}).get("test")
-        if test is not None:
-            for h in info.headline_heads:
-                label = f"{_TABLE_HEADS[h]} ({info.label})" if h in _TABLE_HEADS else info.label
-                rows.append((label, test[h]))
-                if f"{h}/refined" in test:  # the pose refined against the scene map (reloc.refine)
-                    rows.append(("  refined", test[f"{h}/refined"]))
-    if "baseline" in results and "test" in results["baseline"]:
-        name = {"posenet_rgb": "PoseNet RGB"}.get(results["baseline"].get("baseline"), results["baseline"].get("baseline"))
-        rows.append((f"{name}, same budget", results["baseline"]["test"]["pose"]))
-        if "pose/refined" in results["baseline"]["test"]:
-            rows.append(("  refined", results["baseline"]["test"]["pose/refined"]))
-    if not rows:
-        return "(no test results)"
-    conds = ["all"] + [c for c in rows[0][1] if c != "all"]
-    head = f"{'median error (m / deg)':<26}" + "".join(f"{c:>18}" for c in conds) + f"{'5cm/5°':>9}{'flagged':>9}"
-    lines = [head, "-" * len(head)]
-    for label, m in rows:
-        cells = "".join(f"{m[c]['median_position_m']:>9.3f} {m[c]['median_orientation_deg']:>6.2f}°" if c in m else f"{'-':>18}" for c in conds)
-        recall = m["all"].get("recall_5cm_5deg")
-        flagged = m["all"].get("refined_fraction")
-        lines.append(f"{label:<26}{cells}{'-' if recall is None else f'{recall:.0%}':>9}"
-                     f"{'' if flagged is None else f'{flagged:.0%}':>9}")
-    n = {c: rows[0][1][c]["n"] for c in conds}
-    lines.append("frames: " + ", ".join(f"{c} {n[c]}" for c in conds))
-    for info in STAGE_TABLE:
-        kept = results.get(info.name, {}).get("kept_start")
-        if kept and kept["kept"]:
-            lines.append(f"{info.label}: ended worse on validation than it started ({describe_worse(kept['worse_in'])}), "
-                         f"so it keeps the {STAGE_INFO[kept['previous']].label} weights it started from")
-    return "\n".join(lines)
 
 
 def train(cfg: DictConfig) -> float:

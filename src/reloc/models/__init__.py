@@ -28,7 +28,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
+
+from reloc.common.config import to_plain
 
 from .backbones import BACKBONES, Backbone, available_backbones, build_backbone, register_backbone
 from .dual_stream import FUSION_POINTS, DualStream
@@ -88,7 +90,7 @@ NAMED_TARGETS = {"posenet": "reloc.models.PoseNet", "dual_stream": "reloc.models
 def to_plain_dict(cfg: Any) -> dict[str, Any]:
     """A plain (recursively converted) dict from a dict or an OmegaConf config."""
     if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+        return to_plain(cfg)
     if not isinstance(cfg, Mapping):
         raise TypeError(f"expected a mapping or an OmegaConf DictConfig, got {type(cfg).__name__}")
     return {k: to_plain_dict(v) if isinstance(v, (Mapping, DictConfig)) else v for k, v in cfg.items()}

@@ -334,9 +334,10 @@ def build_loss(cfg: Any, stream: str | None = None) -> PoseLoss:
     """
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
-    from omegaconf import DictConfig, OmegaConf
 
-    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    from reloc.common.config import to_plain
+
+    cfg = dict(to_plain(cfg))
     own = (cfg.get(stream) if stream else None) or {}
     shared = {k: v for k, v in cfg.items() if k not in (*TERMS, "kind")}
     if "_target_" not in cfg and cfg.get("kind") in KIND_TARGETS:  # a checkpoint's config from before _target_

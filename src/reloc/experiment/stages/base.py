@@ -19,8 +19,8 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.utilities.warnings import PossibleUserWarning
-from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from reloc.common.config import to_plain
 from reloc.data.transforms import BatchPreprocessor
 from reloc.data.encodings import CHANNELS, build_encoding
 from reloc.common.geometry import normalize_pose, pose_errors
@@ -29,13 +29,6 @@ from reloc.experiment.registry import STAGE_INFO, StageInfo
 from reloc.experiment.stages.sampling import predict_batch
 
 log = logging.getLogger(__name__)
-
-
-def to_container(cfg: Any) -> Any:
-    """Plain Python containers for configs (checkpoints store these, not OmegaConf objects)."""
-    if isinstance(cfg, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return cfg
 
 
 def model_inputs(model_cfg: dict, encoding: dict) -> dict:
@@ -125,9 +118,8 @@ class PoseStage(L.LightningModule):
         super().__init__()
         if stage is not None and stage != self.stage_name:
             raise ValueError(f"hyper-parameters of stage {stage!r} given to the {self.stage_name!r} stage module")
-        model, encoding, loss = to_container(model), to_container(encoding), to_container(loss)
-        augment, crop, depth_augment = to_container(augment), to_container(crop), to_container(depth_augment)
-        occlude = to_container(occlude)
+        model, encoding, loss = to_plain(model), to_plain(encoding), to_plain(loss)
+        augment, crop, depth_augment, occlude = to_plain(augment), to_plain(crop), to_plain(depth_augment), to_plain(occlude)
         self.save_hyperparameters({"model": model, "encoding": encoding, "loss": loss, "crop": crop,
                                    "lr_scale": lr_scale, "stage": self.stage_name,
                                    "short_side": None if short_side is None else int(short_side),

@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 
+from reloc.common.config import check_samples
 from reloc.common.geometry import mean_pose, normalize_pose, rotate_camera
 from reloc.experiment.registry import FUSION_TRAINED_STAGES
 from reloc.models import dropout_active
@@ -53,12 +54,6 @@ def _eval_mode(module: torch.nn.Module) -> Iterator[None]:
         module.train(was)
 
 
-def _check_samples(samples: int) -> int:
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
-        raise ValueError(f"expected samples >= 1 (crops per frame), got {samples!r}")
-    return samples
-
-
 def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> tuple[dict, dict]:
     """One pass of ``samples`` crops per frame of a raw batch through ``module``'s network.
 
@@ -69,7 +64,7 @@ def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> 
     off is the module's ``eval_outputs`` where it has one (:meth:`reloc.experiment.stages.base.PoseStage.eval_outputs`,
     which validation runs too); random crops always run the whole network.
     """
-    samples = _check_samples(samples)
+    samples = check_samples(samples, least=1)
     with torch.no_grad(), _eval_mode(module), dropout_active(module.model, bool(dropout)):
         b = module.preprocess(batch, train=False, n_crops=samples)
         centre = getattr(module, "eval_outputs", None) if samples == 1 and not dropout else None
@@ -82,7 +77,7 @@ def aggregate(module, inputs: dict, outputs: dict, samples: int) -> dict[str, He
 
     The poses are computed in float64 (the means and spreads of nearly identical samples stay exact).
     """
-    samples = _check_samples(samples)
+    samples = check_samples(samples, least=1)
     fi = inputs["frame_index"]
     rows = fi.shape[0]
     if rows % samples:
@@ -136,7 +131,7 @@ def predict(
 
     Returns ``{head: (pose (B, 7) float64 with qw >= 0, position_std_m (B,), orientation_std_deg (B,))}``.
     """
-    samples = _check_samples(samples)
+    samples = check_samples(samples, least=1)
     parts = [aggregate(module, inputs, outputs, samples)
              for inputs, outputs in _passes(module, batch, samples, dropout, max_rows)]
     return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]
@@ -179,9 +174,7 @@ def predict_batch(module, batch: dict, samples: int = 0, dropout: bool = True,
     pass). Returns ``{"heads": {head: (pose (B, 7) float64[, position_std_m, orientation_std_deg])},
     "activations": {name: (B,)}}`` on the CPU.
     """
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
-        raise ValueError(f"samples: expected an integer >= 0 (0/1: deterministic), got {samples!r}")
-    bayes = samples > 1
+    bayes = check_samples(samples) > 1
     n_samples = samples if bayes else 1
     heads: dict[str, list[list[torch.Tensor]]] = {}
     acts: dict[str, list[torch.Tensor]] = {}
