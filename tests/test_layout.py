@@ -118,6 +118,6 @@ def test_packages_import_only_those_before_them():
             if len(tp) >= 2 and tp[1] in rank and rank[tp[1]] > rank[parts[1]]:
                 against.add((m, t))
     assert against == EXCEPTIONS
-    # only runner imports sweep inside experiment/, and nothing in the library imports runner but paper_tables
+    # nothing in the library imports runner but experiment.reproduce (a paper table's runs)
     users = {m for m, ts in import_graph().items() if "reloc.experiment.runner" in ts}
-    assert users <= {"reloc.train", "reloc.report.paper_tables"}
+    assert users <= {"reloc.train", "reloc.experiment.reproduce"}

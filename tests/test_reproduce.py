@@ -22,6 +22,8 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from fakedata import write_seven_scenes
+from reloc.experiment import reproduce as xr
+from reloc.experiment import provenance
 from reloc.report import paper_tables as rp
 from reloc.experiment.checkpoints import read_checkpoint
 from reloc.common.paths import CONF_DIR
@@ -50,6 +52,13 @@ def run_reproduce(overrides: list[str]) -> dict:
 def compose_reproduce(overrides: list[str]):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("reproduce", overrides=overrides)
+
+
+def plan(over: list[str]):
+    """``(table spec, run plans)`` of ``python -m reloc.reproduce <over>``."""
+    cfg = compose_reproduce(over)
+    spec = rp.table_spec(cfg)
+    return spec, xr.plan_runs(cfg, over, spec)
 
 
 def scene_overrides(root: Path) -> list[str]:
@@ -175,7 +184,7 @@ def test_second_invocation_reuses_the_checkpoints(table4, tmp_path, monkeypatch,
     def no_training(*args, **kwargs):
         raise AssertionError("a matching run was trained again")
 
-    monkeypatch.setattr(rp.Runner, "run_stage", no_training)
+    monkeypatch.setattr(xr.Runner, "run_stage", no_training)
     t0 = time.perf_counter()
     with caplog.at_level(logging.INFO, logger="reloc.reproduce"):
         payload = run_reproduce(["table=table4", *base_overrides(table4, out)])
@@ -255,12 +264,12 @@ def test_table3_has_the_papers_eight_columns():
 
 
 def test_bayesian_table_reuses_table4_runs():
-    spec, plans = rp.plan_runs(compose_reproduce(["table=bayesian"]), ["table=bayesian"])
+    spec, plans = plan(["table=bayesian"])
     assert [(r.label, r.bayesian) for r in spec.rows] == [
         ("PoseNet (RGB)", 0), ("Bayesian PoseNet (RGB)", 30), ("Dual-stream CNN (RGB-MND depth (3+3))", 0),
         ("Bayesian dual-stream CNN (RGB-MND depth (3+3))", 30)]
     assert spec.improvement == ("bayes_posenet", "bayes_dual_stream")
-    _, table4 = rp.plan_runs(compose_reproduce(["table=table4"]), ["table=table4"])
+    _, table4 = plan(["table=table4"])
     assert {p.key: p.exp_dir for p in plans} == {p.key: p.exp_dir for p in table4}
 
 
@@ -329,7 +338,7 @@ def test_scene_table_layout():
 
 
 def test_tables_1_and_2_compose_the_right_models():
-    spec, plans = rp.plan_runs(compose_reproduce(["table=table1"]), ["table=table1"])
+    spec, plans = plan(["table=table1"])
     inputs = {p.key: model_inputs(OmegaConf.to_container(p.cfg.model, resolve=True),
                                   OmegaConf.to_container(p.cfg.encoding, resolve=True)) for p in plans}
     assert inputs == {
@@ -344,7 +353,7 @@ def test_tables_1_and_2_compose_the_right_models():
     assert [r.input for r in spec.rows] == ["RGB", "Single depth", "Triple-depth", "Normalized depth",
                                             "Colorized depth", "MND"]
 
-    spec, plans = rp.plan_runs(compose_reproduce(["table=table2"]), ["table=table2"])
+    spec, plans = plan(["table=table2"])
     by_key = {p.key: p for p in plans}
     assert model_inputs(dict(by_key["posenet_rgbd_single"].cfg.model), dict(by_key["posenet_rgbd_single"].cfg.encoding)) \
         == {"encoding": "single", "in_channels": 4}
@@ -356,14 +365,14 @@ def test_tables_1_and_2_compose_the_right_models():
                                                                   ("dual_stream", "finetune_all", "fused")]
     # a table that needs only stage one of the dual-stream run trains only stage one
     over = ["table=table4", "table.rows.dual_stream.stage=separate", "table.rows.dual_stream.head=depth"]
-    _, plans = rp.plan_runs(compose_reproduce(over), over)
+    _, plans = plan(over)
     assert {p.key: p.stages for p in plans} == {"posenet_rgb": ["single"], "dual_stream": ["separate"]}
 
 
 def test_runs_compose_exactly_like_the_plain_training_command():
     """The lead's `python -m reloc.train model=posenet_rgb name=runs/posenet_rgb` (and `name=runs/dual_stream`)
     resolve to the very config reloc.reproduce composes for those runs, so their stages are reused."""
-    _, plans = rp.plan_runs(compose_reproduce(["table=table4"]), ["table=table4"])
+    _, plans = plan(["table=table4"])
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         plain = {"posenet_rgb": compose("train", overrides=["model=posenet_rgb", "name=runs/posenet_rgb"]),
                  "dual_stream": compose("train", overrides=["name=runs/dual_stream"])}
@@ -378,7 +387,7 @@ def test_weight_config_compares_what_changes_the_weights():
             return compose("train", overrides=list(over))
 
     def diff(a, b, stage, defaults=None):
-        return rp.config_differences(rp.weight_config(a, stage), rp.weight_config(b, stage), defaults)
+        return provenance.config_differences(provenance.weight_config(a, stage), provenance.weight_config(b, stage), defaults)
 
     rgb = cfg("model=posenet_rgb")
     # outputs, dashboards, progress bars, loader workers and other stages' budgets do not change the weights
@@ -394,19 +403,19 @@ def test_weight_config_compares_what_changes_the_weights():
         "stages.separate.max_steps: trained with 200, now 1"]
     assert diff(dual, cfg("encoding=jet"), "separate") == ["encoding.method: trained with 'mnd', now 'jet'"]
     # a key the recorded config lacks: accepted at its default (an option added later), not when set by an override
-    old = rp.weight_config(rgb, "single")
+    old = provenance.weight_config(rgb, "single")
     old.pop("model.dropout")
-    assert rp.config_differences(old, rp.weight_config(rgb, "single"), rp.weight_config(rgb, "single")) == []
+    assert provenance.config_differences(old, provenance.weight_config(rgb, "single"), provenance.weight_config(rgb, "single")) == []
     added = cfg("model=posenet_rgb", "+model.feat_dim=128")
-    assert rp.config_differences(rp.weight_config(rgb, "single"), rp.weight_config(added, "single"),
-                                 rp.weight_config(rgb, "single")) == ["model.feat_dim: trained with '<absent>', now 128"]
+    assert provenance.config_differences(provenance.weight_config(rgb, "single"), provenance.weight_config(added, "single"),
+                                 provenance.weight_config(rgb, "single")) == ["model.feat_dim: trained with '<absent>', now 128"]
 
 
 def test_overrides_split_and_merge():
-    assert rp.training_overrides(["table=table3", "table.scenes=[chess]", "runs.x=['a=1']", "sevenscenes_root=/d",
+    assert xr.training_overrides(["table=table3", "table.scenes=[chess]", "runs.x=['a=1']", "sevenscenes_root=/d",
                                   "retrain=true", "hydra.verbose=true", "name=mine", "+stage=separate",
                                   "experiment=smoke", "data.root=/x"]) == ["experiment=smoke", "data.root=/x"]
-    assert rp.merge_overrides(["data=rendered", "model.backbone=tiny", "encoding=jet"], ["encoding=single"],
+    assert xr.merge_overrides(["data=rendered", "model.backbone=tiny", "encoding=jet"], ["encoding=single"],
                               ["data=sevenscenes"]) == ["model.backbone=tiny", "encoding=single", "data=sevenscenes"]
 
 
@@ -425,7 +434,7 @@ def test_bad_table_config_is_named(override, message, tmp_path):
     if "stage=single" in override:
         over.append("table.rows.dual_stream.head=pose")
     with pytest.raises(rp.ReproduceError, match=message):
-        rp.plan_runs(compose_reproduce(over), over)
+        plan(over)
 
 
 @pytest.mark.parametrize(
@@ -473,9 +482,9 @@ def test_command_line_error_names_the_key(tmp_path):
 def test_a_stage_after_one_that_trains_names_the_stage_it_starts_from(tmp_path):
     """A run with no stage trained yet: stage one trains because it has no final.ckpt, and each later stage because
     the stage right before it trains in this invocation (the reason names that stage, not stage one)."""
-    plan = rp.RunPlan(key="dual_stream", scene=None, overrides=[], cfg=OmegaConf.create({"paths": {"exp_dir": str(tmp_path)}}),
+    plan = xr.RunPlan(key="dual_stream", scene=None, overrides=[], cfg=OmegaConf.create({"paths": {"exp_dir": str(tmp_path)}}),
                       stages=["separate", "finetune_fc", "finetune_all"])
-    rp.check_plans([plan], retrain=False)
+    xr.check_plans([plan], retrain=False)
     assert plan.train == ["separate", "finetune_fc", "finetune_all"]
     assert "has no final.ckpt" in plan.reasons["separate"]
     assert plan.reasons["finetune_fc"] == "it starts from stage separate, trained in this invocation"

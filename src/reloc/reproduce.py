@@ -1,6 +1,7 @@
 """``python -m reloc.reproduce table=<table> [overrides]``: train what one of the paper's tables needs and write it.
 
-The library is :mod:`reloc.report.paper_tables`; the tables are ``conf/table/*.yaml``.
+The runs are :mod:`reloc.experiment.reproduce`'s, the table :mod:`reloc.report.paper_tables`'; the tables are
+``conf/table/*.yaml``.
 """
 
 import logging
@@ -11,7 +12,8 @@ from omegaconf import DictConfig
 from reloc.common.cli import errors_logged, task_overrides
 from reloc.common.paths import CONF_DIR
 from reloc.experiment.checkpoints import CheckpointError
-from reloc.report.paper_tables import ReproduceError, reproduce
+from reloc.experiment.reproduce import ReproduceError
+from reloc.report.paper_tables import reproduce
 
 log = logging.getLogger("reloc.reproduce")
 
