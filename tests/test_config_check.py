@@ -31,8 +31,7 @@ BAD = [
     ("crop=[96]", r"crop=\[96\]: expected a positive integer or \[height, width\]"),
     ("crop=0", r"crop=0: expected a positive integer"),
     ("crop=500", r"crop=500: larger than the frames' short side data.short_side=112"),
-    ("stages.separate.max_steps=abc", r"stages.separate.max_steps='abc' \(a string\): expected an integer >= 1"),
-    ("stages.separate.max_steps=1.5", r"stages.separate.max_steps=1.5: expected an integer >= 1"),
+    ("stages.separate.max_steps=0", r"stages.separate.max_steps=0: expected an integer >= 1"),
     ("stages.finetune_all.val_every=0", r"stages.finetune_all.val_every=0: expected an integer >= 1"),
     ("stages.finetune_all.lr_scale=-0.1", r"stages.finetune_all.lr_scale=-0.1: expected a number > 0"),
     ("optimizer.lr=abc", r"optimizer.lr='abc' \(a string\): expected a number > 0"),
@@ -47,7 +46,7 @@ BAD = [
     ("model.dropout=1.5", r"model.dropout=1.5: expected a number >= 0 <= 1"),
     ("loss.depth.beta=-3", r"loss.depth.beta=-3: expected a number >= 0"),
     ("resume=maybe", r"resume='maybe' \(a string\): expected one of auto, force, never"),
-    ("seed=1.5", r"seed=1.5: expected an integer >= 0"),
+    ("seed=-1", r"seed=-1: expected an integer >= 0"),
     ("trainer.precision=8", r"trainer.precision=8: expected one of 32-true"),
 ]
 
@@ -76,20 +75,26 @@ def test_every_problem_at_once_and_good_configs_pass():
 
 
 @pytest.mark.parametrize("app, override, key", [
+    ("train", "stages.separate.max_steps=abc", "stages.separate.max_steps"),
+    ("train", "stages.separate.max_steps=1.5", "stages.separate.max_steps"),
+    ("train", "seed=1.5", "seed"),
+    ("train", "evaluate_at_end=maybe", "evaluate_at_end"),
+    ("evaluate", "stages.single.max_steps=1.5", "stages.single.max_steps"),
     ("evaluate", "bayesian.samples=abc", "bayesian.samples"),
     ("predict", "max_dt=soon", "max_dt"),
     ("export", "formats=onnx", "formats"),
     ("export", "onnx.opset=1.5", "onnx.opset"),
 ])  # fmt: skip
 def test_app_options_are_typed(app, override, key):
-    """The options of reloc.evaluate/predict/export are dataclasses (reloc.common.options): a value of the wrong
-    type stops at composition, naming the key; the defaults come from the dataclass."""
+    """conf/train.yaml's own keys and the options of reloc.evaluate/predict/export are dataclasses
+    (reloc.common.options): a value of the wrong type stops at composition, naming the key; the apps' defaults come
+    from the dataclass."""
     with pytest.raises(ConfigCompositionException) as e:
         cfg_of(app, override)
     assert key in str(e.value) + str(e.value.__cause__)
     cfg = cfg_of(app)
-    assert cfg.ckpt_path is None and (app == "export" or cfg.bayesian.samples == 0)
-    assert OmegaConf.get_type(cfg).__name__ == f"{app.capitalize()}Options"
+    assert OmegaConf.get_type(cfg).__name__ == ("TrainConfig" if app == "train" else f"{app.capitalize()}Options")
+    assert app == "train" or (cfg.ckpt_path is None and (app == "export" or cfg.bayesian.samples == 0))
 
 
 def test_added_keys_must_be_known():
@@ -112,8 +117,8 @@ def run_app(module: str, *args: str, env_extra: dict | None = None) -> subproces
 @pytest.mark.parametrize("module, args, message", [
     ("reloc.train", ["experiment=smoke", "crop='48'"], "crop='48' (a string): expected a positive integer"),
     ("reloc.train", ["experiment=smoke", "+lr=0.1"], "unknown key '+lr=0.1'"),
-    ("reloc.evaluate", ["experiment=smoke", "stages.single.max_steps=1.5"],
-     "stages.single.max_steps=1.5: expected an integer >= 1"),
+    ("reloc.evaluate", ["experiment=smoke", "stages.single.max_steps=0"],
+     "stages.single.max_steps=0: expected an integer >= 1"),
     ("reloc.predict", ["experiment=smoke", "data.batch_size=-4"], "data.batch_size=-4: expected an integer >= 1"),
     ("reloc.export", ["experiment=smoke", "optimizer.lr=abc"], "optimizer.lr='abc' (a string): expected a number > 0"),
 ])  # fmt: skip

@@ -1,20 +1,82 @@
-"""Typed options of the apps that use a trained checkpoint: ``reloc.evaluate``, ``reloc.predict``, ``reloc.export``.
+"""Typed options of the apps, in Hydra's ConfigStore: ``reloc.train``'s own keys, and those of evaluate, predict, export, reproduce and map.
 
-Each dataclass is registered in Hydra's ConfigStore (``evaluate_options``, ``predict_options``,
-``export_options``) and sits last in its app's defaults list (``conf/evaluate.yaml`` ..., after ``train`` and
-``_self_``: the root becomes typed there and would refuse keys merged after it), so its fields are top-level keys of the composed config with their types and defaults: ``split=7`` or
-``bayesian.samples=abc`` stops at composition naming the key, and the library reads ``cfg.split`` with no
-default of its own. ``python -m reloc.evaluate --cfg job`` prints them with the rest of the config.
+:class:`TrainConfig` types the top-level keys of ``conf/train.yaml`` that are no group instantiated by ``_target_``
+(``train_schema``, first in its defaults list; every value comes from the YAML, which documents it): a mistyped
+key or a value of the wrong type stops at composition naming the key. The other apps' options subclass it
+(``evaluate_options``, ...) and sit after ``train`` in their app's defaults list (a typed root refuses keys merged
+into it that its class lacks), so their fields are top-level keys of the composed config with their types and
+defaults: ``split=7`` or ``bayesian.samples=abc`` stops at composition naming the key, and the library reads
+``cfg.split`` with no default of its own. ``python -m reloc.evaluate --cfg job`` prints them with the rest.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
 
-__all__ = ["BayesianOptions", "EvaluateOptions", "ExportOptions", "OnnxOptions", "PredictOptions"]
+__all__ = ["BayesianOptions", "EvaluateOptions", "ExportOptions", "OnnxOptions", "PredictOptions", "TrainConfig"]
+
+
+@dataclass
+class StageBudget:
+    max_steps: int = MISSING
+    lr_scale: float = MISSING
+    val_every: int = MISSING
+
+
+@dataclass
+class FeatureStageBudget(StageBudget):
+    feature_crops: int = MISSING
+    feature_batch_size: int = MISSING
+
+
+@dataclass
+class FinetuneAllBudget(StageBudget):
+    freeze_bn: bool = MISSING
+    keep_better_start: bool = MISSING
+
+
+@dataclass
+class StageBudgets:
+    separate: StageBudget = field(default_factory=StageBudget)
+    finetune_fc: FeatureStageBudget = field(default_factory=FeatureStageBudget)
+    finetune_all: FinetuneAllBudget = field(default_factory=FinetuneAllBudget)
+    single: StageBudget = field(default_factory=StageBudget)
+
+
+@dataclass
+class SweepSettings:
+    name: str = MISSING
+    max_failure_rate: float = MISSING
+    summarize: bool = MISSING
+
+
+@dataclass
+class _TrainKeys:
+    name: str = MISSING
+    seed: int = MISSING
+    standardize_targets: bool = MISSING
+    standardize_orientation: bool = MISSING
+    crop_pose: bool = MISSING
+    compile: bool = MISSING
+    resume: str = MISSING
+    fail_on_nonfinite: bool = MISSING
+    baseline: Optional[str] = MISSING
+    evaluate_at_end: bool = MISSING
+    stages: StageBudgets = field(default_factory=StageBudgets)
+    sweep: SweepSettings = field(default_factory=SweepSettings)
+    stage: Any = None  # +stage=<name>
+
+
+#: ``conf/train.yaml``'s own keys (the YAML says what each does); these of no one type (the groups instantiated by
+#: ``_target_``, the free-form mappings, ``crop``, ``channels_last``) are checked where they are read
+#: (:mod:`reloc.experiment.config_check`)
+TrainConfig = make_dataclass("TrainConfig", [(k, Any, field(default=MISSING)) for k in (
+    "crop", "augment", "depth_augment", "occlude", "channels_last", "objective", "data", "encoding", "model", "loss",
+    "optimizer", "scheduler", "trainer", "logger", "callbacks", "refine", "paths")], bases=(_TrainKeys,))
 
 
 @dataclass
@@ -28,7 +90,7 @@ class BayesianOptions:
 
 
 @dataclass
-class EvaluateOptions:
+class EvaluateOptions(TrainConfig):
     #: a checkpoint to evaluate; null: ``${paths.exp_dir}/<stage>/final.ckpt`` of the run the overrides describe
     ckpt_path: Optional[str] = None
     #: test | val | train
@@ -41,7 +103,7 @@ class EvaluateOptions:
 
 
 @dataclass
-class PredictOptions:
+class PredictOptions(TrainConfig):
     #: a checkpoint to predict with; null: the final checkpoint of the run the overrides describe
     ckpt_path: Optional[str] = None
     #: a 7-Scenes sequence (or scene) folder or a TUM RGB-D sequence folder; null: ``split`` of data=...
@@ -83,7 +145,7 @@ class OnnxOptions:
 
 
 @dataclass
-class ExportOptions:
+class ExportOptions(TrainConfig):
     #: a checkpoint to export; null: the final checkpoint of the run the overrides describe
     ckpt_path: Optional[str] = None
     #: null: ``<checkpoint folder>/export[-<checkpoint name unless final>]``
@@ -105,7 +167,21 @@ class ExportOptions:
     onnx: OnnxOptions = field(default_factory=OnnxOptions)
 
 
+@dataclass
+class ReproduceOptions(TrainConfig):
+    table: Any = None
+    sevenscenes_root: Optional[str] = None
+    retrain: bool = False
+    runs: Any = None
+
+
+@dataclass
+class MapOptions(TrainConfig):
+    out: Optional[str] = None
+
+
 _store = ConfigStore.instance()
-for _name, _node in (("evaluate_options", EvaluateOptions), ("predict_options", PredictOptions),
-                     ("export_options", ExportOptions)):
+for _name, _node in (("train_schema", TrainConfig), ("evaluate_options", EvaluateOptions),
+                     ("predict_options", PredictOptions), ("export_options", ExportOptions),
+                     ("reproduce_options", ReproduceOptions), ("map_options", MapOptions)):
     _store.store(name=_name, node=_node)

@@ -4,7 +4,7 @@
 defaults:
   - train
   - _self_
-  - evaluate_options   # its options, typed: reloc.common.options.EvaluateOptions  (last: a typed root refuses new keys)
+  - evaluate_options   # its options, typed: reloc.common.options.EvaluateOptions  (after train: a typed root refuses keys its class lacks)
   - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
 
 # ckpt_path=..., and the other options of reloc.common.options.EvaluateOptions (types, defaults and what each

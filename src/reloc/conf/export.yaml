@@ -4,7 +4,7 @@
 defaults:
   - train
   - _self_
-  - export_options   # its options, typed: reloc.common.options.ExportOptions  (last: a typed root refuses new keys)
+  - export_options   # its options, typed: reloc.common.options.ExportOptions  (after train: a typed root refuses keys its class lacks)
   - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
 
 # ckpt_path=..., and the other options of reloc.common.options.ExportOptions (types, defaults and what each

@@ -3,6 +3,7 @@
 # (reloc.refine): the same data and refine groups as training, so a training run's overrides name its map.
 defaults:
   - train
+  - map_options        # typed: reloc.common.options.MapOptions (a typed root refuses keys its class lacks)
   - _self_
   - override hydra/job_logging: stdout   # log to the console only (no log file in the working directory)
 

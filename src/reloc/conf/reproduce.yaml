@@ -5,6 +5,7 @@
 # Several tables: python -m reloc.reproduce -m table=table1,table2,table4 (runs shared by tables train once).
 defaults:
   - train
+  - reproduce_options  # typed: reloc.common.options.ReproduceOptions (a typed root refuses keys its class lacks)
   - table: table4
   - _self_
 

@@ -1,6 +1,7 @@
 # reloc training: python -m reloc.train [+stage=separate|finetune_fc|finetune_all|all|single] [overrides]
 # Without +stage, a dual-stream model runs all three stages and a PoseNet model its single stage.
 defaults:
+  - train_schema       # the types of the keys below (reloc.common.options.TrainConfig)
   - _self_
   - data: rendered
   - encoding: mnd
@@ -24,7 +25,7 @@ crop: [96, 128]      # crop (h, w) taken on the device from the cached images: 8
 # output is in metres) and quaternion biases started at the mean training orientation (reloc.models.regressors)
 standardize_targets: true
 # Quaternion outputs standardised the same way: raw quaternion = mean + spread * FC(x), the spread the per-component
-# standard deviation of the training quaternions (reloc.models.regressors). Measured (docs/results.md, 2026-12-18):
+# standard deviation of the training quaternions (reloc.models.regressors). Measured (docs/results.md):
 # better single-stream networks (PoseNet RGB, each stream), no gain for the fused network, so off by default
 standardize_orientation: false
 # A random crop off the frame's centre shows what the camera would see turned towards the crop's centre (a shift of

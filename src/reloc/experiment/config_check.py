@@ -1,12 +1,13 @@
-"""Checked configuration: every value the code reads, validated before anything trains, each error naming its key.
+"""What a config's types cannot say, checked before anything trains: ranges, choices, a crop that fits the frames, added keys.
 
-Hydra composes the config and refuses unknown keys of the YAML files (struct mode: ``model.fushion=final``
-fails). This module adds what Hydra does not check: the **types and ranges** of the values
+Hydra composes the config, refuses unknown keys of the YAML files (struct mode: ``model.fushion=final`` fails) and
+the wrong type of a typed key (``conf/train.yaml``'s own keys and the apps' options, :mod:`reloc.common.options`:
+``stages.separate.max_steps=1.5`` stops at composition). This module adds the **ranges** of the values, the
+**types** of the values of the groups instantiated by ``_target_`` (``optimizer.lr=abc``) and of untyped keys
 (``crop='48'``, a quoted number from YAML or ``${oc.env:...}``, is refused instead of being split into
-characters; ``stages.separate.max_steps=1.5`` is refused instead of failing inside Lightning), the
-**choices** (encodings, backbones, fusion points) and the relations between values (a crop larger than the
-frames' short side). :func:`check_config` collects every problem and raises one :class:`ConfigError` listing
-them, each as ``<full key>=<value>: expected <what>``.
+characters), the **choices** (encodings, backbones, fusion points, ``resume``) and the relations between values
+(a crop larger than the frames' short side). :func:`check_config` collects every problem and raises one
+:class:`ConfigError` listing them, each as ``<full key>=<value>: expected <what>``.
 
 **Keys added with ``+``** (``+lr=0.1``): Hydra adds them without complaint, and nothing would read them.
 :func:`check_added_keys` refuses a ``+key=value`` override whose key is none the configs define
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
+from importlib import import_module
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -107,25 +109,9 @@ def crop_size(v: Any) -> str | None:
     return what
 
 
-def _backbones() -> tuple[str, ...]:
-    from reloc.models.backbones import BACKBONES
-
-    return tuple(sorted(BACKBONES))
-
-
-def backbone(v: Any) -> str | None:
-    names = _backbones()
-    return None if v in names else "one of " + ", ".join(names)
-
-
-def _encodings() -> tuple[str, ...]:
-    from reloc.data.encodings import METHODS
-
-    return METHODS
-
-
-def encoding_method(v: Any) -> str | None:
-    return None if v in _encodings() else "one of " + ", ".join(_encodings())
+def listed(names: Callable[[], Iterable[Any]]) -> Callable[[Any], str | None]:
+    """One of ``names()``, read when a value is checked (the registries are imported then, not with this module)."""
+    return lambda v: choice(*names())(v)
 
 
 def pretrained(v: Any) -> str | None:
@@ -136,14 +122,8 @@ def pretrained(v: Any) -> str | None:
 SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("seed", integer(0)),
     ("crop", crop_size),
-    ("standardize_targets", boolean),
-    ("standardize_orientation", boolean),
-    ("crop_pose", boolean),
-    ("fail_on_nonfinite", boolean),
-    ("evaluate_at_end", boolean),
     ("resume", choice("auto", "force", "never")),
     ("channels_last", choice("auto", True, False)),
-    ("compile", boolean),
     ("data.source", choice("rendered", "7scenes", "tum", "posenet")),
     ("data.short_side", integer(1, null=True)),
     ("data.batch_size", integer(1)),
@@ -152,12 +132,12 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("data.cache", boolean),
     ("data.pin_memory", choice("auto", True, False)),
     ("data.seed", integer(0)),
-    ("encoding.method", encoding_method),
+    ("encoding.method", listed(lambda: import_module("reloc.data.encodings").METHODS)),
     ("encoding.max_depth", number(0, strict=True)),
     ("encoding.normal_sigma", number(0)),
     ("encoding.precompute", boolean),
     ("model.name", choice("dual_stream", "posenet")),
-    ("model.backbone", backbone),
+    ("model.backbone", listed(lambda: sorted(import_module("reloc.models.backbones").BACKBONES))),
     ("model.pretrained", pretrained),
     ("model.dropout", number(0, 1)),
     ("model.fusion", choice("final", "regression1", "regression2")),
@@ -175,8 +155,6 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("stages.*.lr_scale", number(0, strict=True)),
     ("stages.finetune_fc.feature_crops", integer(1)),
     ("stages.finetune_fc.feature_batch_size", integer(1)),
-    ("stages.finetune_all.freeze_bn", boolean),
-    ("stages.finetune_all.keep_better_start", boolean),
     ("trainer.precision", choice("32-true", "32", 32, "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true")),
     ("trainer.log_every_n_steps", integer(1)),
     ("bayesian.samples", integer(0, null=True)),
