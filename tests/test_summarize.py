@@ -12,7 +12,8 @@ import yaml
 
 from reloc.report.sweep_summary import SummaryError, objective_figure, summarize
 from reloc.summarize import main
-from reloc.experiment.sweep import STATUS_FILE, ObjectiveError, SweepJob
+from reloc.experiment.objective import STATUS_FILE, ObjectiveError
+from reloc.experiment.sweep import SweepJob
 
 WEIGHTS = {"val/median_position_m": 1.0, "val/median_orientation_deg": 0.02}
 

@@ -18,7 +18,8 @@ from omegaconf import OmegaConf
 
 from conftest import compose_train
 from fakedata import write_seven_scenes
-from reloc.experiment.sweep import STATUS_FILE, Objective, ObjectiveError, SweepJob, val_metric_names
+from reloc.experiment.objective import STATUS_FILE, Objective, ObjectiveError, val_metric_names
+from reloc.experiment.sweep import SweepJob
 from reloc.experiment.runner import train
 
 SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"

@@ -1,7 +1,8 @@
-"""Config values read in many places: an OmegaConf node as plain Python, and the check of an MC-dropout sample count."""
+"""Config values read in many places: an OmegaConf node as plain Python, a nested mapping flattened, an MC-dropout sample count checked."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -22,3 +23,15 @@ def check_samples(samples: Any, key: str = "samples", least: int = 0) -> int:
         raise ValueError(f"{key}={samples!r}: expected an integer >= {least} (random crops per frame; 0 or 1: "
                          "deterministic, N > 1: Bayesian)")
     return samples
+
+
+def flatten(tree: Mapping, sep: str = "/", prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` → ``{"a/b": 1}`` (lists are kept as values)."""
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        key = f"{prefix}{sep}{k}" if prefix else str(k)
+        if isinstance(v, Mapping) and v:
+            out.update(flatten(v, sep, key))
+        else:
+            out[key] = v
+    return out

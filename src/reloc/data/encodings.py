@@ -230,7 +230,7 @@ class EncodingSpec:
 
 def build_encoding(cfg: Any, method: str | None = None) -> EncodingSpec:
     """The :class:`EncodingSpec` of an encoding config (``conf/encoding/*.yaml``), instantiated by Hydra from its
-    ``_target_`` (a config without one, such as an old checkpoint's, names :class:`EncodingSpec`); ``method``
+    ``_target_`` (a config without one names :class:`EncodingSpec`); ``method``
     overrides the config's (a PoseNet's own ``model.depth_encoding``)."""
     from hydra.utils import instantiate
 

@@ -61,7 +61,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.common.atomic import write_text
-from reloc.common.config import to_plain
+from reloc.common.config import flatten, to_plain
 from reloc.experiment.layout import BEST, FINAL, LAST, METRICS_CSV
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,6 @@ __all__ = [
     "StageWandbLogger",
     "build_loggers",
     "finish_loggers",
-    "flatten",
     "hydra_job",
     "image_loggers",
     "log_images",
@@ -112,18 +111,6 @@ def plain(value: Any) -> Any:
 
 def _qualname(obj: Any) -> str:
     return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}".lstrip(".")
-
-
-def flatten(tree: Mapping, sep: str = "/", prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": 1}}`` → ``{"a/b": 1}`` (lists are kept as values)."""
-    out: dict[str, Any] = {}
-    for k, v in tree.items():
-        key = f"{prefix}{sep}{k}" if prefix else str(k)
-        if isinstance(v, Mapping) and v:
-            out.update(flatten(v, sep, key))
-        else:
-            out[key] = v
-    return out
 
 
 def hydra_job(output_root: str | Path | None = None) -> dict[str, Any] | None:

@@ -14,7 +14,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from reloc.common.config import to_plain
+from reloc.common.config import flatten, to_plain
 from reloc.experiment.stages.base import model_inputs
 from reloc.experiment.registry import stage_chain
 
@@ -50,19 +50,6 @@ IGNORED_KEYS = (
 )
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(d, dict) or not d:
-        return {prefix.rstrip("."): d} if prefix else {}
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
     """The flattened (``a.b.c`` keys) resolved config entries that determine the weights of ``stage``.
 
@@ -75,7 +62,7 @@ def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
         data = to_plain(cfg)
     else:
         data = json.loads(json.dumps(cfg, default=str))
-    flat = _flatten(data)
+    flat = flatten(data, ".")
     keep_stages = stage_chain(stage)
 
     def ignored(key: str) -> bool:

@@ -1,24 +1,16 @@
 """The runs of a paper table (``python -m reloc.reproduce``): composed from the table's rows, each stage reused or trained.
 
-Runs (``runs:`` in ``conf/reproduce.yaml``, shared by the tables) map a run key to training overrides. A run
-is composed exactly as ``python -m reloc.train <the command line's training overrides> <the run's overrides>
-name=runs/<key>`` (Table III: ``name=runs/7scenes-<scene>/<key>`` after the scene's data overrides) and
-trained with :class:`reloc.experiment.runner.Runner` in ``${paths.output_root}/runs/<key>/``, only the stages the
-table's rows need (a dual-stream run up to the deepest stage asked for, a PoseNet its ``single`` stage). A run's
-overrides are changed on the command line as a quoted list, ``"runs.posenet_rgb=['model=posenet_rgb',
-'model.backbone=resnet18']"``; a row's with ``table.rows.<id>.stage=...``; ``~table.rows.<id>`` drops a row.
+A run (``runs:`` of ``conf/reproduce.yaml``: a run key and its training overrides) is composed exactly as
+``python -m reloc.train <the command line's training overrides> <the run's overrides> name=runs/<key>`` (Table III:
+``name=runs/7scenes-<scene>/<key>`` after the scene's data overrides) and trained with
+:class:`reloc.experiment.runner.Runner`, only the stages the table's rows need.
 
-Reuse: a stage folder that holds ``final.ckpt``, ``metrics.json`` and ``config.yaml`` is reused when its
-``config.yaml`` (the resolved config it was trained with) equals the config the run is composed with now,
-compared on what determines the weights (:func:`reloc.experiment.provenance.weight_config`: everything except the
-output paths, ``name``, loggers, callbacks, progress bar / model summary / logging interval, ``evaluate_at_end``,
-the sweep keys, data loading keys that do not change the data, the budgets of stages outside the stage's chain, and
-the depth encoding of a model that reads no depth; a key the recorded config lacks counts only when its value
-differs from the current ``conf/`` default). A stage whose config differs, or whose previous stage was trained
-after it, is never replaced silently: the command stops before training anything, naming each such folder and the
-keys that differ, unless ``retrain=true``, which retrains those stages (and the stages after them) and still reuses
-the rest. Missing or interrupted stages are simply trained (an interrupted one resumes from its ``last.ckpt``).
-The table itself (its schema, evaluations, Markdown and figures) is :mod:`reloc.report.paper_tables`'.
+A finished stage folder (``final.ckpt``, ``metrics.json``, ``config.yaml``) is reused when its recorded config equals
+the run's on what determines the weights (:func:`reloc.experiment.provenance.weight_config`; a key the recorded config
+lacks counts only when its value differs from the current ``conf/`` default). A stage whose config differs, or whose
+previous stage was trained after it, stops the command before anything trains, naming the folder and the keys,
+unless ``retrain=true``, which retrains it and the stages after it. Missing stages are trained, interrupted ones
+resumed. The table itself is :mod:`reloc.report.paper_tables`'.
 """
 
 from __future__ import annotations

@@ -1,24 +1,14 @@
 """A training job (``python -m reloc.train``): its stages chained through the experiment folder, each built, fitted, evaluated and written; the baseline.
 
-Stages (``+stage=``): ``separate`` → ``finetune_fc`` → ``finetune_all`` for the dual-stream network
-(``all`` runs the three in one process), ``single`` for a PoseNet baseline. Without ``+stage`` a
-dual-stream model runs ``all`` and a PoseNet model ``single``.
+Stages (``+stage=``): ``separate`` → ``finetune_fc`` → ``finetune_all`` for the dual-stream network (``all`` runs
+the three in one process), ``single`` for a PoseNet baseline; without ``+stage`` a dual-stream model runs ``all`` and
+a PoseNet model ``single``. Each writes the files of :mod:`reloc.experiment.layout` into ``${paths.exp_dir}/<stage>/``;
+``stage.init_from`` names the checkpoint it starts from (``auto``: the previous stage's ``final.ckpt`` in the same
+folder, trained first when missing).
 
-Every stage writes to ``${paths.exp_dir}/<stage>/``: ``final.ckpt`` (the weights at the end of the
-stage, what the next stage starts from), ``last.ckpt`` (while it trains, for resuming a killed run;
-removed once ``final.ckpt`` is written), ``best.ckpt`` (by ``val/median_position_m``), ``metrics.csv``
-and ``metrics.json`` (test medians per condition; ``phases``: the seconds of the stage's phases, which :func:`train`
-prints after its results, :func:`reloc.experiment.summary.phase_table`), and
-``eval-test/`` (per-frame ``predictions*.csv`` and ``metrics.json`` of :mod:`reloc.scoring.scorer`, the same
-core as ``python -m reloc.evaluate``).
-A stage's ``stage.init_from`` names the checkpoint it starts from; ``auto`` (default) is the
-previous stage's ``final.ckpt`` in the same experiment folder, trained first when missing.
-
-``train(cfg)`` returns the sweep objective (``objective.metrics`` of ``conf/train.yaml``: by default the
-final stage's ``val/median_position_m + 0.02 * val/median_orientation_deg``). In a multirun (``-m``; the
-``sweeps/`` definitions) every job trains in its own folder ``${paths.output_root}/sweeps/<sweep>/<time>/<job>``
-and writes ``status.json`` there; failed jobs are recorded and tolerated up to ``sweep.max_failure_rate``
-(:mod:`reloc.experiment.sweep`). Under DDP (``trainer=ddp``, docs/cluster.md) global rank zero writes the files.
+``train(cfg)`` returns the sweep objective (``objective.metrics``, :mod:`reloc.experiment.objective`); in a multirun
+every job trains in its own folder and writes ``status.json`` (:mod:`reloc.experiment.sweep`). Under DDP
+(``trainer=ddp``, docs/cluster.md) global rank zero writes the files.
 """
 
 from __future__ import annotations
@@ -360,9 +350,9 @@ class Runner:
 def train(cfg: DictConfig) -> float:
     """Run the configured stage(s); returns the objective of the final stage (what a sweeper minimises).
 
-    The objective is ``objective.metrics`` (:class:`reloc.experiment.sweep.Objective`) of the final stage's validation
+    The objective is ``objective.metrics`` (:class:`reloc.experiment.objective.Objective`) of the final stage's validation
     metrics: by default ``val/median_position_m + 0.02 * val/median_orientation_deg``. A metric the final stage
-    does not log is an :class:`reloc.experiment.sweep.ObjectiveError` before anything trains; so is a NaN/Inf objective.
+    does not log is an :class:`reloc.experiment.objective.ObjectiveError` before anything trains; so is a NaN/Inf objective.
     """
     from reloc.experiment.objective import final_stage
 

@@ -10,10 +10,10 @@ A Hydra multirun of ``reloc.train`` (ad hoc, or one of the sweep definitions in 
   (``hydra.sweep`` in ``conf/hydra/default.yaml``): :class:`SweepJob` makes it the job's ``paths.exp_dir``
   (unless ``paths.exp_dir`` is given as an override), so the stage folders sit next to Hydra's ``.hydra/``
   and the job's log. A single run (no ``-m``) keeps ``${paths.output_root}/${name}``.
-- The value a job returns to the sweeper is :class:`Objective`: ``objective.metrics`` weights the final
+- The value a job returns to the sweeper is :class:`~reloc.experiment.objective.Objective`: ``objective.metrics`` weights the final
   stage's validation metrics (default ``val/median_position_m`` + 0.02 ``val/median_orientation_deg``: metres
   plus 0.02 x degrees, 1 degree counting like 2 cm; lower is better). A metric the final stage does not log
-  stops the run before training with :class:`ObjectiveError` listing those it logs; a non-finite objective
+  stops the run before training with :class:`~reloc.experiment.objective.ObjectiveError` listing those it logs; a non-finite objective
   is an error too (a NaN handed to the Optuna sweeper would crash it instead of failing the trial).
 - Each job writes ``status.json`` atomically: ``{"status": "running", ...}`` when it starts, then
   ``{"status": "ok", "objective", "objective_metrics", "stage", "metrics_file", "val", ...}`` or
@@ -58,33 +58,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from reloc.common.atomic import write_json
 from reloc.experiment.layout import ExperimentLayout
-from reloc.experiment.objective import (  # noqa: F401  (re-exported: the sweep's vocabulary)
-    DEFAULT_OBJECTIVE,
-    STATUS_FILE,
-    Objective,
-    ObjectiveError,
-    final_stage,
-    read_status,
-    val_metric_names,
-)
+from reloc.experiment.objective import STATUS_FILE, read_status
 
 log = logging.getLogger(__name__)
-
-__all__ = [
-    "DEFAULT_OBJECTIVE",
-    "STATUS_FILE",
-    "Objective",
-    "ObjectiveError",
-    "SweepAborted",
-    "SweepCallback",
-    "SweepJob",
-    "final_stage",
-    "in_multirun",
-    "override_keys",
-    "planned_jobs",
-    "read_status",
-    "val_metric_names",
-]
 
 BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
 

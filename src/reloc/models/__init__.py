@@ -82,8 +82,7 @@ __all__ = [
 
 #: model config keys that configure the stage training the network, not the network (reloc.experiment.stages)
 STAGE_KEYS = ("name", "input", "depth_encoding", "same_init", "fusion_init")
-#: the network of a model config without ``_target_``, by its ``name`` (checkpoints written before model configs
-#: named their target)
+#: the network of a model config without ``_target_``, by its ``name``
 NAMED_TARGETS = {"posenet": "reloc.models.PoseNet", "dual_stream": "reloc.models.DualStream.build"}
 
 

@@ -318,8 +318,7 @@ class DualStreamLoss(nn.Module):
 # from a config
 
 
-#: the loss of a loss config without ``_target_``, by its ``kind`` (checkpoints written before loss configs named
-#: their target)
+#: the loss of a loss config that names its ``kind`` instead of a ``_target_``
 KIND_TARGETS = {"euclidean": f"{__name__}.EuclideanLoss", "l1": f"{__name__}.L1Loss",
                 "learned": f"{__name__}.LearnedWeightingLoss"}
 
@@ -340,7 +339,7 @@ def build_loss(cfg: Any, stream: str | None = None) -> PoseLoss:
     cfg = dict(to_plain(cfg))
     own = (cfg.get(stream) if stream else None) or {}
     shared = {k: v for k, v in cfg.items() if k not in (*TERMS, "kind")}
-    if "_target_" not in cfg and cfg.get("kind") in KIND_TARGETS:  # a checkpoint's config from before _target_
+    if "_target_" not in cfg and cfg.get("kind") in KIND_TARGETS:  # a config naming its kind only
         shared["_target_"] = KIND_TARGETS[cfg["kind"]]
     if "_target_" not in shared:
         raise ValueError(f"loss config {sorted(cfg)}: no _target_ (e.g. reloc.models.losses.EuclideanLoss)")

@@ -531,7 +531,7 @@ def summarize(folder: str | Path, objective: Objective | str | None = None, out:
     """Summarise the sweep in ``folder``: write ``summary.csv``, ``summary.md`` and ``objective.png`` (into ``out``).
 
     ``objective``: re-rank with these weights of the final stage's validation metrics (an
-    :class:`reloc.experiment.sweep.Objective` or its ``METRIC=WEIGHT,...`` text); default: the objective each job recorded.
+    :class:`reloc.experiment.objective.Objective` or its ``METRIC=WEIGHT,...`` text); default: the objective each job recorded.
     Raises :class:`SummaryError` when there is no job folder (nothing written); when no job has finished the
     files are written and the returned summary has ``best`` ``None``.
     """

@@ -20,6 +20,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from reloc.common.config import to_plain
+
 __all__ = [
     "CONDITIONS",
     "GENERATOR_VERSION",
@@ -175,7 +177,7 @@ class SynthConfig:
         if cfg is not None and not (isinstance(cfg, dict) or OmegaConf.is_dict(cfg)):
             raise TypeError(f"synth config: expected a mapping, got {type(cfg).__name__}")
         try:
-            data = OmegaConf.to_container(OmegaConf.create(cfg or {}), resolve=True)  # a typed node may hold an added key
+            data = to_plain(OmegaConf.create(cfg or {}))  # a typed node may hold an added key
             out = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), data))
         except OmegaConfBaseException as e:  # unknown key, wrong type: one line naming the key
             raise ValueError(f"synth.{e.full_key}: {e.msg.splitlines()[0]}" if getattr(e, "full_key", None)
