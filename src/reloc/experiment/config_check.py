@@ -51,42 +51,23 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_number(v: Any) -> bool:
-    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
-
-
-def integer(lo: int | None = None, hi: int | None = None, null: bool = False) -> Callable[[Any], str | None]:
+def number(lo: float | None = None, hi: float | None = None, strict: bool = False, null: bool = False,
+           whole: bool = False) -> Callable[[Any], str | None]:
+    """A finite number (``whole``: an integer) ``>= lo`` (``strict``: ``> lo``) and ``<= hi``, or null where ``null``."""
     def check(v: Any) -> str | None:
         if v is None and null:
             return None
-        what = "an integer" + (f" >= {lo}" if lo is not None else "") + (f" <= {hi}" if hi is not None else "") + \
-            (" or null" if null else "")
-        if not _is_int(v):
-            return what
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
+        what = ("an integer" if whole else "a number") + (f" {'>' if strict else '>='} {lo:g}" if lo is not None else "") \
+            + (f" <= {hi:g}" if hi is not None else "") + (" or null" if null else "")
+        fine = _is_int(v) if whole else isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not fine or (lo is not None and (v <= lo if strict else v < lo)) or (hi is not None and v > hi):
             return what
         return None
 
     return check
 
 
-def number(lo: float | None = None, hi: float | None = None, strict: bool = False,
-           null: bool = False) -> Callable[[Any], str | None]:
-    def check(v: Any) -> str | None:
-        if v is None and null:
-            return None
-        op = ">" if strict else ">="
-        what = "a number" + (f" {op} {lo:g}" if lo is not None else "") + (f" <= {hi:g}" if hi is not None else "") + \
-            (" or null" if null else "")
-        if not _is_number(v):
-            return what
-        if lo is not None and (v <= lo if strict else v < lo):
-            return what
-        if hi is not None and v > hi:
-            return what
-        return None
-
-    return check
+integer = functools.partial(number, whole=True)
 
 
 def boolean(v: Any) -> str | None:
@@ -185,12 +166,6 @@ def _values(data: Mapping, pattern: str) -> Iterable[tuple[str, Any]]:
     yield from walk(data, 0, [])
 
 
-def _show(v: Any) -> str:
-    if isinstance(v, str):
-        return repr(v) + " (a string)"
-    return repr(v)
-
-
 def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
     """Raise :class:`ConfigError` listing every value of ``cfg`` that :data:`SCHEMA` refuses, and a crop larger
     than the frames' short side (``crop`` against ``data.short_side``)."""
@@ -203,7 +178,7 @@ def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
         for key, value in _values(data, pattern):
             expected = check(value)
             if expected is not None:
-                problems.append(f"{key}={_show(value)}: expected {expected}")
+                problems.append(f"{key}={value!r}{' (a string)' if isinstance(value, str) else ''}: expected {expected}")
     crop, short = data.get("crop"), (data.get("data") or {}).get("short_side")
     if crop_size(crop) is None and _is_int(short) and short >= 1:
         h, w = (crop, crop) if _is_int(crop) else tuple(crop)

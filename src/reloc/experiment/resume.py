@@ -1,8 +1,7 @@
 """Resume of an interrupted stage: whether its ``last.ckpt`` may continue under this config, and its ``metrics.csv`` up to it.
 
-The data order, weights, optimiser, schedule and random state come back through Lightning's own restore of
-``last.ckpt`` (``trainer.fit(ckpt_path=...)``; the training loader is stateful,
-:class:`reloc.data.datamodule.ResumableLoader`).
+The weights, optimiser, schedule, random state and data order (:class:`reloc.data.datamodule.ResumableLoader`) come
+back through Lightning's own restore of ``last.ckpt`` (``trainer.fit(ckpt_path=...)``).
 """
 
 from __future__ import annotations

@@ -1,32 +1,19 @@
 """The paper's tables (``python -m reloc.reproduce``): a table's schema checked, its rows evaluated, written as Markdown, JSON and figures.
 
-A Hydra app over ``conf/reproduce.yaml`` (which composes ``conf/train.yaml``, so every training override
-works) that trains the runs a table needs, reuses the ones already trained, and writes the table::
+``python -m reloc.reproduce table=table4`` (any training override applies to every run; ``-m table=table1,table2``:
+several tables, shared runs train once). A table (``conf/table/<table>.yaml``, :mod:`reloc.report.table_config`)
+maps row ids to a run key, the stage and head whose test results fill the row, its labels and optionally
+``bayesian: N`` (the same checkpoint evaluated with MC dropout over N random crops per frame into the stage's
+``eval-test-bayes<N>/``, as ``python -m reloc.evaluate bayesian.samples=N`` does, reused while newer than
+``final.ckpt``); ``conditions`` are the test conditions shown; ``improvement`` names a baseline and a model row;
+``scenes`` (Table III) trains every run once per scene folder of ``sevenscenes_root`` and shows one line per scene.
+The runs are planned, reused or trained by :mod:`reloc.experiment.reproduce`; a reused stage without test results is
+evaluated with :func:`reloc.scoring.scorer.evaluate_stage`, the end-of-stage evaluation of training.
 
-    python -m reloc.reproduce table=table4                        # Table IV on the rendered benchmark
-    python -m reloc.reproduce table=table1 experiment=smoke       # any training override applies to every run
-    python -m reloc.reproduce table=table3 sevenscenes_root=/data/7scenes
-    python -m reloc.reproduce -m table=table1,table2,table4       # several tables (shared runs train once)
-
-Tables (``conf/table/<table>.yaml``): ``rows`` maps a row id to a run key, the stage and head of that run
-whose test results fill the row, and the labels shown (``architecture``, ``input``), and optionally ``bayesian: N``
-(a Bayesian row: the same checkpoint evaluated with MC dropout over N random crops per frame, written to the
-stage's ``eval-test-bayes<N>/`` exactly as ``python -m reloc.evaluate bayesian.samples=N`` does, seeded with
-``seed``, and reused while it is newer than ``final.ckpt``; Table III's last three columns); ``conditions`` are the
-test conditions shown; ``improvement`` (Table IV) names a baseline and a model row; ``scenes`` (Table III)
-trains every run once per scene folder of ``sevenscenes_root`` (``data=sevenscenes
-data.root=${sevenscenes_root}/<scene>``) and lays the table out with one line per scene.
-
-The runs are planned, reused or trained by :mod:`reloc.experiment.reproduce`. A reused stage without test results
-(trained with ``evaluate_at_end=false``) is evaluated with :func:`reloc.scoring.scorer.evaluate_stage`, the
-end-of-stage evaluation of training.
-
-Outputs (atomically) in ``${paths.output_root}/tables/<table>/``: ``table.md`` (the table in the paper's
-layout with its title and data, Table IV's improvement in percent, and which checkpoint each row came
-from), ``table.json`` (the numbers, the run, stage, head, checkpoint and config of every row, the
-improvements), ``cumulative.png`` (cumulative position and orientation error histograms of every row, from
-each row's ``eval-test/predictions-<head>.csv``, restricted to the table's conditions) and, for a table with
-several conditions, ``cumulative-<condition>.png`` (the paper's Fig. 7). The table is printed at the end.
+Outputs (atomically) in ``${paths.output_root}/tables/<table>/``: ``table.md`` (the table in the paper's layout, its
+title and data, Table IV's improvement in percent, each row's checkpoint), ``table.json`` (the numbers, the run,
+stage, head, checkpoint and config of every row, the improvements), ``cumulative.png`` (cumulative error histograms
+of every row over the table's conditions) and, for several conditions, ``cumulative-<condition>.png`` (Fig. 7).
 """
 
 from __future__ import annotations
