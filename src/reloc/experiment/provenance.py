@@ -54,8 +54,8 @@ def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
     """The flattened (``a.b.c`` keys) resolved config entries that determine the weights of ``stage``.
 
     Left out: :data:`IGNORED_KEYS`, ``stages.<s>`` of stages outside ``stage``'s chain (stage two's weights
-    depend on stages one and two), ``stage.name`` (``stage.init_from`` stays when it is not ``auto``: it
-    names other weights), and ``encoding`` of a model that reads no depth (its ``method`` replaced by the
+    depend on stages one and two), ``stage`` without ``+stage`` and ``stage.name`` (``stage.init_from`` stays when it
+    is not ``auto``: it names other weights), and ``encoding`` of a model that reads no depth (its ``method`` replaced by the
     encoding the model actually uses, e.g. ``single`` for ``posenet_rgbd_single``).
     """
     if isinstance(cfg, DictConfig):
@@ -71,7 +71,7 @@ def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
         parts = key.split(".")
         if parts[0] == "stages" and len(parts) > 1 and parts[1] not in keep_stages:
             return True
-        return key == "stage.name" or (key == "stage.init_from" and flat[key] in (None, "auto"))
+        return key in ("stage", "stage.name") or (key == "stage.init_from" and flat[key] in (None, "auto"))
 
     out = {k: v for k, v in flat.items() if not ignored(k)}
     model = data.get("model") or {}
