@@ -150,6 +150,6 @@ def later_layer_imports(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
 
 def test_packages_import_only_those_before_them():
     assert later_layer_imports(import_graph()) == EXCEPTIONS
-    # only runner imports sweep inside experiment/, and nothing in the library imports runner but paper_tables
+    # nothing in the library imports runner but experiment.reproduce (a paper table's runs)
     users = {m for m, ts in import_graph().items() if "reloc.experiment.runner" in ts}
-    assert users <= {"reloc.train", "reloc.report.paper_tables"}
+    assert users <= {"reloc.train", "reloc.experiment.reproduce"}

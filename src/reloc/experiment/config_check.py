@@ -1,12 +1,13 @@
-"""Checked configuration: every value the code reads, validated before anything trains, each error naming its key.
+"""What a config's types cannot say, checked before anything trains: ranges, choices, a crop that fits the frames, added keys.
 
-Hydra composes the config and refuses unknown keys of the YAML files (struct mode: ``model.fushion=final``
-fails). This module adds what Hydra does not check: the **types and ranges** of the values
+Hydra composes the config, refuses unknown keys of the YAML files (struct mode: ``model.fushion=final`` fails) and
+the wrong type of a typed key (``conf/train.yaml``'s own keys and the apps' options, :mod:`reloc.common.options`:
+``stages.separate.max_steps=1.5`` stops at composition). This module adds the **ranges** of the values, the
+**types** of the values of the groups instantiated by ``_target_`` (``optimizer.lr=abc``) and of untyped keys
 (``crop='48'``, a quoted number from YAML or ``${oc.env:...}``, is refused instead of being split into
-characters; ``stages.separate.max_steps=1.5`` is refused instead of failing inside Lightning), the
-**choices** (encodings, backbones, fusion points) and the relations between values (a crop larger than the
-frames' short side). :func:`check_config` collects every problem and raises one :class:`ConfigError` listing
-them, each as ``<full key>=<value>: expected <what>``.
+characters), the **choices** (encodings, backbones, fusion points, ``resume``) and the relations between values
+(a crop larger than the frames' short side). :func:`check_config` collects every problem and raises one
+:class:`ConfigError` listing them, each as ``<full key>=<value>: expected <what>``.
 
 **Keys added with ``+``** (``+lr=0.1``): Hydra adds them without complaint, and nothing would read them.
 :func:`check_added_keys` refuses a ``+key=value`` override whose key is none the configs define
@@ -24,11 +25,13 @@ from __future__ import annotations
 
 import functools
 import math
+from importlib import import_module
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from reloc.common.config import to_plain
 from reloc.common.options import EvaluateOptions, ExportOptions, PredictOptions
 from reloc.common.paths import CONF_DIR
 from reloc.data.synth.config import SynthConfig
@@ -48,42 +51,23 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_number(v: Any) -> bool:
-    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
-
-
-def integer(lo: int | None = None, hi: int | None = None, null: bool = False) -> Callable[[Any], str | None]:
+def number(lo: float | None = None, hi: float | None = None, strict: bool = False, null: bool = False,
+           whole: bool = False) -> Callable[[Any], str | None]:
+    """A finite number (``whole``: an integer) ``>= lo`` (``strict``: ``> lo``) and ``<= hi``, or null where ``null``."""
     def check(v: Any) -> str | None:
         if v is None and null:
             return None
-        what = "an integer" + (f" >= {lo}" if lo is not None else "") + (f" <= {hi}" if hi is not None else "") + \
-            (" or null" if null else "")
-        if not _is_int(v):
-            return what
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
+        what = ("an integer" if whole else "a number") + (f" {'>' if strict else '>='} {lo:g}" if lo is not None else "") \
+            + (f" <= {hi:g}" if hi is not None else "") + (" or null" if null else "")
+        fine = _is_int(v) if whole else isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not fine or (lo is not None and (v <= lo if strict else v < lo)) or (hi is not None and v > hi):
             return what
         return None
 
     return check
 
 
-def number(lo: float | None = None, hi: float | None = None, strict: bool = False,
-           null: bool = False) -> Callable[[Any], str | None]:
-    def check(v: Any) -> str | None:
-        if v is None and null:
-            return None
-        op = ">" if strict else ">="
-        what = "a number" + (f" {op} {lo:g}" if lo is not None else "") + (f" <= {hi:g}" if hi is not None else "") + \
-            (" or null" if null else "")
-        if not _is_number(v):
-            return what
-        if lo is not None and (v <= lo if strict else v < lo):
-            return what
-        if hi is not None and v > hi:
-            return what
-        return None
-
-    return check
+integer = functools.partial(number, whole=True)
 
 
 def boolean(v: Any) -> str | None:
@@ -106,25 +90,9 @@ def crop_size(v: Any) -> str | None:
     return what
 
 
-def _backbones() -> tuple[str, ...]:
-    from reloc.models.backbones import BACKBONES
-
-    return tuple(sorted(BACKBONES))
-
-
-def backbone(v: Any) -> str | None:
-    names = _backbones()
-    return None if v in names else "one of " + ", ".join(names)
-
-
-def _encodings() -> tuple[str, ...]:
-    from reloc.data.encodings import METHODS
-
-    return METHODS
-
-
-def encoding_method(v: Any) -> str | None:
-    return None if v in _encodings() else "one of " + ", ".join(_encodings())
+def listed(names: Callable[[], Iterable[Any]]) -> Callable[[Any], str | None]:
+    """One of ``names()``, read when a value is checked (the registries are imported then, not with this module)."""
+    return lambda v: choice(*names())(v)
 
 
 def pretrained(v: Any) -> str | None:
@@ -135,14 +103,8 @@ def pretrained(v: Any) -> str | None:
 SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("seed", integer(0)),
     ("crop", crop_size),
-    ("standardize_targets", boolean),
-    ("standardize_orientation", boolean),
-    ("crop_pose", boolean),
-    ("fail_on_nonfinite", boolean),
-    ("evaluate_at_end", boolean),
     ("resume", choice("auto", "force", "never")),
     ("channels_last", choice("auto", True, False)),
-    ("compile", boolean),
     ("data.source", choice("rendered", "7scenes", "tum", "posenet")),
     ("data.short_side", integer(1, null=True)),
     ("data.batch_size", integer(1)),
@@ -151,12 +113,12 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("data.cache", boolean),
     ("data.pin_memory", choice("auto", True, False)),
     ("data.seed", integer(0)),
-    ("encoding.method", encoding_method),
+    ("encoding.method", listed(lambda: import_module("reloc.data.encodings").METHODS)),
     ("encoding.max_depth", number(0, strict=True)),
     ("encoding.normal_sigma", number(0)),
     ("encoding.precompute", boolean),
     ("model.name", choice("dual_stream", "posenet")),
-    ("model.backbone", backbone),
+    ("model.backbone", listed(lambda: sorted(import_module("reloc.models.backbones").BACKBONES))),
     ("model.pretrained", pretrained),
     ("model.dropout", number(0, 1)),
     ("model.fusion", choice("final", "regression1", "regression2")),
@@ -174,8 +136,6 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("stages.*.lr_scale", number(0, strict=True)),
     ("stages.finetune_fc.feature_crops", integer(1)),
     ("stages.finetune_fc.feature_batch_size", integer(1)),
-    ("stages.finetune_all.freeze_bn", boolean),
-    ("stages.finetune_all.keep_better_start", boolean),
     ("trainer.precision", choice("32-true", "32", 32, "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true")),
     ("trainer.log_every_n_steps", integer(1)),
     ("bayesian.samples", integer(0, null=True)),
@@ -186,12 +146,6 @@ SCHEMA: tuple[tuple[str, Callable[[Any], str | None]], ...] = (
     ("min_valid_depth", number(0, 1)),
     ("backend", choice("auto", "eager", "torchscript", "onnx")),
 )
-
-
-def _plain(cfg: Any) -> Any:
-    if isinstance(cfg, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return cfg
 
 
 def _values(data: Mapping, pattern: str) -> Iterable[tuple[str, Any]]:
@@ -212,17 +166,11 @@ def _values(data: Mapping, pattern: str) -> Iterable[tuple[str, Any]]:
     yield from walk(data, 0, [])
 
 
-def _show(v: Any) -> str:
-    if isinstance(v, str):
-        return repr(v) + " (a string)"
-    return repr(v)
-
-
 def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
     """Raise :class:`ConfigError` listing every value of ``cfg`` that :data:`SCHEMA` refuses, and a crop larger
     than the frames' short side (``crop`` against ``data.short_side``)."""
     try:
-        data = _plain(cfg)
+        data = to_plain(cfg)
     except Exception as e:  # an interpolation that does not resolve
         raise ConfigError(f"{who}: the configuration does not resolve ({type(e).__name__}: {e})") from e
     problems = []
@@ -230,7 +178,7 @@ def check_config(cfg: DictConfig | Mapping, who: str = "config") -> None:
         for key, value in _values(data, pattern):
             expected = check(value)
             if expected is not None:
-                problems.append(f"{key}={_show(value)}: expected {expected}")
+                problems.append(f"{key}={value!r}{' (a string)' if isinstance(value, str) else ''}: expected {expected}")
     crop, short = data.get("crop"), (data.get("data") or {}).get("short_side")
     if crop_size(crop) is None and _is_int(short) and short >= 1:
         h, w = (crop, crop) if _is_int(crop) else tuple(crop)

@@ -61,6 +61,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from reloc.common.atomic import write_text
+from reloc.common.config import flatten, to_plain
 from reloc.experiment.layout import BEST, FINAL, LAST, METRICS_CSV
 
 log = logging.getLogger(__name__)
@@ -70,7 +71,6 @@ __all__ = [
     "StageWandbLogger",
     "build_loggers",
     "finish_loggers",
-    "flatten",
     "hydra_job",
     "image_loggers",
     "log_images",
@@ -95,7 +95,7 @@ def plain(value: Any) -> Any:
     """``value`` as JSON-friendly Python: configs as containers, ``functools.partial`` (an optimiser
     config) as ``{"_target_": ..., **keywords}``, other callables by name, anything else unknown as text."""
     if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
+        return to_plain(value)
     if isinstance(value, Mapping):
         return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -111,18 +111,6 @@ def plain(value: Any) -> Any:
 
 def _qualname(obj: Any) -> str:
     return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}".lstrip(".")
-
-
-def flatten(tree: Mapping, sep: str = "/", prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": 1}}`` → ``{"a/b": 1}`` (lists are kept as values)."""
-    out: dict[str, Any] = {}
-    for k, v in tree.items():
-        key = f"{prefix}{sep}{k}" if prefix else str(k)
-        if isinstance(v, Mapping) and v:
-            out.update(flatten(v, sep, key))
-        else:
-            out[key] = v
-    return out
 
 
 def hydra_job(output_root: str | Path | None = None) -> dict[str, Any] | None:
@@ -367,12 +355,12 @@ def build_loggers(cfg: DictConfig, stage: str, stage_dir: Path) -> list[Logger]:
         return loggers
     job = hydra_job(cfg.paths.output_root)
     sweep = job.get("sweep") if job else None
-    run_config = OmegaConf.to_container(cfg, resolve=True)
+    run_config = to_plain(cfg)
     wandb_config = {**run_config, **({"hydra": job} if job else {})}
     # the stage continues an interrupted run (reloc.train resumes from last.ckpt when final.ckpt is missing)
     resume = (stage_dir / LAST).is_file() and not (stage_dir / FINAL).is_file()
     for key, lcfg in entries:
-        lcfg = OmegaConf.to_container(lcfg, resolve=True)
+        lcfg = to_plain(lcfg)
         target = lcfg["_target_"]
         extra: dict[str, Any] = {}
         try:

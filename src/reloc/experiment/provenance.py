@@ -12,8 +12,9 @@ import logging
 from collections.abc import Mapping
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from reloc.common.config import flatten, to_plain
 from reloc.experiment.stages.base import model_inputs
 from reloc.experiment.registry import stage_chain
 
@@ -49,32 +50,19 @@ IGNORED_KEYS = (
 )
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(d, dict) or not d:
-        return {prefix.rstrip("."): d} if prefix else {}
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
     """The flattened (``a.b.c`` keys) resolved config entries that determine the weights of ``stage``.
 
     Left out: :data:`IGNORED_KEYS`, ``stages.<s>`` of stages outside ``stage``'s chain (stage two's weights
-    depend on stages one and two), ``stage.name`` (``stage.init_from`` stays when it is not ``auto``: it
-    names other weights), and ``encoding`` of a model that reads no depth (its ``method`` replaced by the
+    depend on stages one and two), ``stage`` without ``+stage`` and ``stage.name`` (``stage.init_from`` stays when it
+    is not ``auto``: it names other weights), and ``encoding`` of a model that reads no depth (its ``method`` replaced by the
     encoding the model actually uses, e.g. ``single`` for ``posenet_rgbd_single``).
     """
     if isinstance(cfg, DictConfig):
-        data = OmegaConf.to_container(cfg, resolve=True)
+        data = to_plain(cfg)
     else:
         data = json.loads(json.dumps(cfg, default=str))
-    flat = _flatten(data)
+    flat = flatten(data, ".")
     keep_stages = stage_chain(stage)
 
     def ignored(key: str) -> bool:
@@ -83,7 +71,7 @@ def weight_config(cfg: DictConfig | Mapping, stage: str) -> dict[str, Any]:
         parts = key.split(".")
         if parts[0] == "stages" and len(parts) > 1 and parts[1] not in keep_stages:
             return True
-        return key == "stage.name" or (key == "stage.init_from" and flat[key] in (None, "auto"))
+        return key in ("stage", "stage.name") or (key == "stage.init_from" and flat[key] in (None, "auto"))
 
     out = {k: v for k, v in flat.items() if not ignored(k)}
     model = data.get("model") or {}

@@ -73,7 +73,8 @@ import torch
 from PIL import Image
 
 from reloc.inference.backends import EagerBackend, build_backend, resolve_backend
-from reloc.experiment.stages.sampling import check_samples, predict as bayesian_predict, run_batches
+from reloc.common.config import check_samples
+from reloc.experiment.stages.sampling import predict as bayesian_predict, run_batches
 from reloc.inference.networks import choose_head, example_inputs, module_heads, placeholder_K
 from reloc.experiment.checkpoints import load_module, resolve_checkpoint
 from reloc.data.cache import resize_frame

@@ -29,7 +29,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
+
+from reloc.common.config import to_plain
 
 from .backbones import BACKBONES, Backbone, available_backbones, build_backbone, register_backbone
 from .dual_stream import FUSION_POINTS, DualStream
@@ -99,14 +101,14 @@ def pick_device(accelerator: Any = "auto") -> torch.device:
 
 #: model config keys that configure the stage training the network, not the network (reloc.experiment.stages)
 STAGE_KEYS = ("name", "input", "depth_encoding", "same_init", "fusion_init")
-#: the network of a model config without ``_target_`` (a checkpoint's config that names none), by its ``name``
+#: the network of a model config without ``_target_``, by its ``name``
 NAMED_TARGETS = {"posenet": "reloc.models.PoseNet", "dual_stream": "reloc.models.DualStream.build"}
 
 
 def to_plain_dict(cfg: Any) -> dict[str, Any]:
     """A plain (recursively converted) dict from a dict or an OmegaConf config."""
     if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+        return to_plain(cfg)
     if not isinstance(cfg, Mapping):
         raise TypeError(f"expected a mapping or an OmegaConf DictConfig, got {type(cfg).__name__}")
     return {k: to_plain_dict(v) if isinstance(v, (Mapping, DictConfig)) else v for k, v in cfg.items()}

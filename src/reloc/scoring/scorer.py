@@ -46,7 +46,8 @@ from reloc.common.atomic import write_text
 from reloc.common.geometry import pose_errors
 from reloc.experiment.layout import METRICS_JSON, eval_folder_name
 from reloc.experiment.registry import HEAD_ORDER
-from reloc.experiment.stages.sampling import check_samples, run_batches
+from reloc.common.config import check_samples
+from reloc.experiment.stages.sampling import run_batches
 from reloc.refine.refiner import FITNESS_FIELDS
 from reloc.scoring.metrics import EvalResult, EvaluationError, HeadResult, build_metrics
 from reloc.scoring.predictions import ACTIVATION_COLUMNS, POSE_FIELDS, write_predictions_csv

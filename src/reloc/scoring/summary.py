@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from reloc.experiment.callbacks import describe_worse
 from reloc.experiment.registry import STAGE_INFO, STAGE_TABLE
 from reloc.models.regressors import HEAD_LABELS, head_label
 
-__all__ = ["summary_table", "results_table", "evaluation_table", "describe_worse"]
+__all__ = ["summary_table", "results_table", "evaluation_table"]
 
 
 def summary_table(rows: Sequence[tuple[str, dict]], notes: Sequence[str] = ()) -> str:
@@ -31,11 +32,6 @@ def summary_table(rows: Sequence[tuple[str, dict]], notes: Sequence[str] = ()) -
     n = {c: rows[0][1][c]["n"] for c in conds}
     lines.append("frames: " + ", ".join(f"{c} {n[c]}" for c in conds))
     return "\n".join([*lines, *notes])
-
-
-def describe_worse(worse: dict[str, list[float]]) -> str:
-    """``val/median_orientation_deg 12.37 against 11.14, ...``: the validation metrics a stage ended worse in."""
-    return ", ".join(f"{m} {end:.3f} against {start:.3f}" for m, (end, start) in worse.items())
 
 
 def results_table(results: dict[str, dict]) -> str:

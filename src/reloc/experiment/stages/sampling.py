@@ -37,11 +37,12 @@ from typing import Any
 
 import torch
 
+from reloc.common.config import check_samples
 from reloc.common.geometry import mean_pose, normalize_pose, rotate_camera
 from reloc.experiment.registry import FUSION_TRAINED_STAGES
 from reloc.models import dropout_active
 
-__all__ = ["run_batches", "check_samples", "predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks",
+__all__ = ["run_batches", "predict", "predict_batch", "forward_samples", "aggregate", "frame_chunks",
            "slice_batch"]
 
 #: one head's Bayesian prediction: (mean pose (B, 7), position_std_m (B,), orientation_std_deg (B,))
@@ -68,14 +69,6 @@ def _eval_mode(module: torch.nn.Module) -> Iterator[None]:
         module.train(was)
 
 
-def check_samples(samples: int, least: int = 1) -> int:
-    """``samples`` (crops per frame), refused unless an integer ``>= least`` (0 and 1: the deterministic crop)."""
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < least:
-        raise ValueError(f"samples: expected an integer >= {least} (crops per frame; 0/1: deterministic, N > 1: "
-                         f"Bayesian), got {samples!r}")
-    return samples
-
-
 def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> tuple[dict, dict]:
     """One pass of ``samples`` crops per frame of a raw batch through ``module``'s network.
 
@@ -86,7 +79,7 @@ def forward_samples(module, batch: dict, samples: int, dropout: bool = True) -> 
     off is the module's ``eval_outputs`` where it has one (:meth:`reloc.experiment.stages.base.PoseStage.eval_outputs`,
     which validation runs too); random crops always run the whole network.
     """
-    samples = check_samples(samples)
+    samples = check_samples(samples, least=1)
     with torch.no_grad(), _eval_mode(module), dropout_active(module.model, bool(dropout)):
         b = module.preprocess(batch, train=False, n_crops=samples)
         centre = getattr(module, "eval_outputs", None) if samples == 1 and not dropout else None
@@ -99,7 +92,7 @@ def aggregate(module, inputs: dict, outputs: dict, samples: int) -> dict[str, He
 
     The poses are computed in float64 (the means and spreads of nearly identical samples stay exact).
     """
-    samples = check_samples(samples)
+    samples = check_samples(samples, least=1)
     fi = inputs["frame_index"]
     rows = fi.shape[0]
     if rows % samples:
@@ -153,7 +146,7 @@ def predict(
 
     Returns ``{head: (pose (B, 7) float64 with qw >= 0, position_std_m (B,), orientation_std_deg (B,))}``.
     """
-    samples = check_samples(samples)
+    samples = check_samples(samples, least=1)
     parts = [aggregate(module, inputs, outputs, samples)
              for inputs, outputs in _passes(module, batch, samples, dropout, max_rows)]
     return {h: tuple(torch.cat([p[h][i] for p in parts]) for i in range(3)) for h in parts[0]}  # type: ignore[misc]
@@ -196,7 +189,7 @@ def predict_batch(module, batch: dict, samples: int = 0, dropout: bool = True,
     pass). Returns ``{"heads": {head: (pose (B, 7) float64[, position_std_m, orientation_std_deg])},
     "activations": {name: (B,)}}`` on the CPU.
     """
-    bayes = check_samples(samples, least=0) > 1
+    bayes = check_samples(samples) > 1
     n_samples = samples if bayes else 1
     heads: dict[str, list[list[torch.Tensor]]] = {}
     acts: dict[str, list[torch.Tensor]] = {}
