@@ -6,11 +6,6 @@ import torch
 
 from reloc.data.encodings import CHANNELS, METHODS, DepthEncoder, channels, encode_depth
 
-DEVICES = [
-    "cpu",
-    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")),
-]
-
 H, W = 48, 64
 
 
@@ -81,7 +76,6 @@ def test_bad_max_depth():
         encode_depth(torch.ones(1, 1, 8, 8), make_K(), "single", max_depth=0)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("method", METHODS)
 def test_shapes_dtype_range(method, device):
     g = torch.Generator().manual_seed(0)
@@ -96,7 +90,6 @@ def test_shapes_dtype_range(method, device):
         assert out.min() >= 0 and out.max() <= 1
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_module_form(device):
     enc = DepthEncoder("mnd", max_depth=5.0)
     assert enc.out_channels == 3 and "mnd" in repr(enc)
@@ -107,7 +100,6 @@ def test_module_form(device):
 # ---------------------------------------------------------------------------- depth channels
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_single_triple_exact_and_clamped(device):
     vals = torch.tensor([0.5, 2.0, 2.5, 7.25, 10.0, 13.0, 100.0], device=device)
     d = vals.view(1, 1, 1, -1).expand(1, 1, 4, -1).contiguous()
@@ -125,7 +117,6 @@ def test_single_triple_exact_and_clamped(device):
     torch.testing.assert_close(encode_depth(d, K, "single", max_depth=4.0)[0, 0, 0, :3], vals[:3] / 4.0)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_fronto_parallel_plane(device):
     K = make_K(device=device)
     d = torch.full((1, 1, H, W), 2.0, device=device)
@@ -138,7 +129,6 @@ def test_fronto_parallel_plane(device):
     torch.testing.assert_close(mnd, exp_m, rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("slopes", [(0.5, 0.0), (0.0, -0.7), (0.4, 0.3), (-1.2, 0.6)])
 def test_tilted_plane_normal(slopes, device):
     """z = a + b·X + c·Y, i.e. n · X = a with n ∝ (-b, -c, 1); facing the camera: (b, c, -1)/|·|."""
@@ -159,7 +149,6 @@ def test_tilted_plane_normal(slopes, device):
         torch.testing.assert_close(m[2], (d[0, 0].to(dtype) / 10).clamp(max=1), rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_normals_face_camera_and_are_unit(device):
     """A curved surface (a bump): every valid normal has n · ray < 0 and unit length."""
     K = make_K(device=device)
@@ -171,7 +160,6 @@ def test_normals_face_camera_and_are_unit(device):
     torch.testing.assert_close(n.norm(dim=1), torch.ones(1, H, W, device=device), rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_batch_with_different_K(device):
     """Each sample uses its own intrinsics: a tilted plane rendered with K_b gives the same normal for each b."""
     Ks = torch.cat(
@@ -191,7 +179,6 @@ def test_batch_with_different_K(device):
 # ------------------------------------------------------------------------------ invalid depth
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("method", METHODS)
 def test_holes_are_zero_in_every_channel(method, device):
     K = make_K(device=device)
@@ -218,7 +205,6 @@ def test_holes_are_zero_in_every_channel(method, device):
         assert torch.equal(zero, hole), "exactly the invalid pixels are 0 in every channel"
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_image_border_is_not_a_hole(device):
     K = make_K(device=device)
     d = torch.full((1, 1, H, W), 3.0, device=device)
@@ -232,7 +218,6 @@ def test_all_invalid_gives_zeros():
         assert torch.equal(encode_depth(d, make_K(B=2), m), torch.zeros(2, CHANNELS[m], 8, 8))
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_beyond_max_depth_is_clamped(device):
     K = make_K(device=device)
     d = torch.full((1, 1, 16, 16), 15.0, device=device)
@@ -247,7 +232,6 @@ def test_beyond_max_depth_is_clamped(device):
 # ---------------------------------------------------------------------------------------- jet
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_jet_colours(device):
     K = make_K(device=device)
     vals = torch.tensor([1e-4, 10.0, 5.0, 0.0, 12.0], device=device)  # 0 is invalid
@@ -291,7 +275,6 @@ def test_jet_small_depth_map_not_misread():
 # ------------------------------------------------------------------------------- smoothing, dtypes
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_normal_smoothing(device):
     """normal_sigma smooths only the depth used for normals, keeps planes planar and holes black."""
     K = make_K(device=device, dtype=torch.float64)
@@ -318,7 +301,6 @@ def test_normal_smoothing(device):
         encode_depth(d, K, "mnd", normal_sigma=-1)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_half_precision(device):
     K = make_K(device=device)
     d = torch.full((1, 1, 16, 16), 2.0, device=device)

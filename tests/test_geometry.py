@@ -22,18 +22,18 @@ def rot_z(deg: float) -> torch.Tensor:
     )
 
 
-def test_pose_errors_hand_computed():
+def test_pose_errors_hand_computed(device, dtype):
     # identity vs (3, 4, 0) m and a 90 deg turn about z: q = (cos45, 0, 0, sin45)
-    gt = torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [1.0, 1, 1, 1, 0, 0, 0]])
+    gt = torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [1.0, 1, 1, 1, 0, 0, 0]], device=device, dtype=dtype)
     s = math.sqrt(0.5)
-    pred = torch.tensor([[3.0, 4, 0, s, 0, 0, s], [1.0, 1, 2, 1, 0, 0, 0]])
+    pred = torch.tensor([[3.0, 4, 0, s, 0, 0, s], [1.0, 1, 2, 1, 0, 0, 0]], device=device, dtype=dtype)
     pos, ang = pose_errors(pred, gt)
     assert pos.tolist() == pytest.approx([5.0, 1.0])
     assert ang.tolist() == pytest.approx([90.0, 0.0], abs=1e-4)
 
 
-def test_pose_errors_sign_and_scale_invariant():
-    gt = torch.tensor([[0.0, 0, 0, 0.9, 0.1, -0.3, 0.2]])
+def test_pose_errors_sign_and_scale_invariant(device, dtype):
+    gt = torch.tensor([[0.0, 0, 0, 0.9, 0.1, -0.3, 0.2]], device=device, dtype=dtype)
     # -q, scaled by 3, is the same rotation
     pred = torch.cat([gt[:, :3], -3.0 * gt[:, 3:]], dim=1)
     pos, ang = pose_errors(pred, gt)
@@ -73,23 +73,24 @@ def test_batched_conversions():
     assert torch.allclose(pose_to_matrix(matrix_to_pose(Ts)), Ts, atol=1e-9)
 
 
-def test_canonical_quaternion():
-    q = torch.tensor([[-2.0, 0, 0, 0], [0.0, 0, 3, 4]])
-    assert torch.allclose(canonical_quaternion(q), torch.tensor([[1.0, 0, 0, 0], [0.0, 0, 0.6, 0.8]]))
+def test_canonical_quaternion(device, dtype):
+    q = torch.tensor([[-2.0, 0, 0, 0], [0.0, 0, 3, 4]], device=device, dtype=dtype)
+    assert torch.allclose(canonical_quaternion(q), torch.tensor([[1.0, 0, 0, 0], [0.0, 0, 0.6, 0.8]], device=device,
+                                                                dtype=dtype))
 
 
-def test_mean_pose_sign_aligned():
+def test_mean_pose_sign_aligned(device, dtype):
     # the same rotation given as q and -q must average to q, not cancel out
     s = math.sqrt(0.5)
-    q = torch.tensor([s, 0, 0, s])
+    q = torch.tensor([s, 0, 0, s], device=device, dtype=dtype)
     samples = torch.stack(
         [
-            torch.cat([torch.tensor([1.0, 0, 0]), q]),
-            torch.cat([torch.tensor([3.0, 0, 0]), -q]),
+            torch.cat([torch.tensor([1.0, 0, 0], device=device, dtype=dtype), q]),
+            torch.cat([torch.tensor([3.0, 0, 0], device=device, dtype=dtype), -q]),
         ]
     )
     mean, pos_std, ang_std = mean_pose(samples)
-    assert torch.allclose(mean, torch.tensor([2.0, 0, 0, s, 0, 0, s]), atol=1e-6)
+    assert torch.allclose(mean, torch.tensor([2.0, 0, 0, s, 0, 0, s], device=device, dtype=dtype), atol=1e-6)
     assert pos_std.item() == pytest.approx(1.0)
     assert ang_std.item() == pytest.approx(0.0, abs=1e-3)
 

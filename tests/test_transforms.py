@@ -14,11 +14,6 @@ from reloc.data.transforms import (
 )
 from reloc.data.encodings import encode_depth
 
-DEVICES = [
-    "cpu",
-    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")),
-]
-
 H, W = 40, 56
 
 
@@ -94,7 +89,6 @@ def check_consistent(out, batch, frame_offset=0.5):
 # --------------------------------------------------------------------------------- crops
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("train", [True, False])
 def test_crop_consistency_and_K(train, device):
     batch = make_batch(B=4, device=device)
@@ -111,7 +105,6 @@ def test_crop_consistency_and_K(train, device):
     assert out["path"] == batch["path"] and out["sequence"] == batch["sequence"]
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("method", ["normals", "mnd", "jet", "triple"])
 def test_encoded_before_crop(method, device):
     """depth_enc is the full-frame encoding (with the full-frame K), cropped with the same window."""
@@ -124,7 +117,6 @@ def test_encoded_before_crop(method, device):
         assert torch.equal(out["depth_enc"][k], full[k, :, y0:y1, x0:x1])
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_center_crop_deterministic(device):
     batch = make_batch(B=3, device=device)
     pre = BatchPreprocessor(crop_size=(24, 32), encoding="mnd").to(device)
@@ -145,7 +137,6 @@ def test_center_crop_deterministic(device):
     assert torch.equal(after, torch.rand(1))
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_random_crops_differ_across_samples_and_reproduce(device):
     batch = make_batch(B=8, device=device)
     batch["color"][:] = batch["color"][:1]  # eight identical frames
@@ -165,7 +156,6 @@ def test_random_crops_differ_across_samples_and_reproduce(device):
     assert (boxes[:, 1] >= 0).all() and (boxes[:, 3] <= H).all()
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("train", [True, False])
 def test_n_crops_frame_major(train, device):
     batch = make_batch(B=3, device=device)
@@ -186,7 +176,6 @@ def test_n_crops_frame_major(train, device):
 # -------------------------------------------------------------------------------- jitter, nearest
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_color_jitter_never_touches_depth(device):
     batch = make_batch(B=4, device=device)
     batch["color"] = torch.randint(30, 220, batch["color"].shape, generator=torch.Generator().manual_seed(0),
@@ -211,7 +200,6 @@ def test_color_jitter_never_touches_depth(device):
     assert plain.color_jitter is None
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_nearest_no_new_depth_values(device):
     g = torch.Generator().manual_seed(3)
     batch = make_batch(B=2, h=48, w=64, device=device)
@@ -240,7 +228,6 @@ def test_resized_shape_and_scale_intrinsics():
     assert torch.equal(K, torch.tensor([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]]))  # not in place
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_resize_scales_K(device):
     """A linear colour ramp survives bilinear resizing, so each output pixel names the (sub-pixel) source
     point it samples; the output K must unproject it to that point's ray under the source K."""
@@ -270,7 +257,6 @@ def test_resize_scales_K(device):
 # ------------------------------------------------------------------------------- outputs, checks
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_colour_normalisation_and_rgb_only(device):
     batch = make_batch(B=2, device=device)
     batch["color"][:] = 128
@@ -340,7 +326,6 @@ COLOR_AUG = dict(p=1.0, gain=[0.2, 0.4], gamma=[1.2, 1.5], saturation=0.2, noise
                  blur_kernel=5)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_colour_augmentation_darkens_colour_only_and_only_in_training(device):
     batch = make_batch(B=4, device=device)
     batch["color"] = torch.randint(60, 200, batch["color"].shape, generator=torch.Generator().manual_seed(1),
@@ -364,7 +349,6 @@ def test_colour_augmentation_darkens_colour_only_and_only_in_training(device):
         BatchPreprocessor(crop_size=8, color_aug={"blur_p": 0.5, "blur_kernel": 4})
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_depth_augmentation_corrupts_depth_only_and_only_in_training(device):
     batch = make_batch(B=6, device=device)
     plain = BatchPreprocessor(crop_size=(24, 32), encoding="mnd").to(device)
@@ -393,7 +377,6 @@ def test_depth_augmentation_corrupts_depth_only_and_only_in_training(device):
         BatchPreprocessor(crop_size=8, depth_aug={"hole_p": 2})
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_occluders_cover_the_same_pixels_in_colour_and_depth_and_only_in_training(device):
     """occlude p=1: every frame gets one upright box, at one depth in the range, whose colour is the fill; the
     pixels outside it are the frame's, in both modalities; evaluation sees the frame as measured."""
@@ -427,7 +410,6 @@ def test_occluders_cover_the_same_pixels_in_colour_and_depth_and_only_in_trainin
         BatchPreprocessor(crop_size=8, occlude={"scale": [0.2, 1.5]})
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_crop_pose_turns_the_label_towards_the_crops_centre(device):
     """crop_pose: the turned camera sees the point at the crop's centre where the centre crop's camera sees the
     centre of its crop; the label turns in training only, and the centre crop's turn is the identity."""
