@@ -39,12 +39,18 @@ def _isolated_cache(tmp_path, monkeypatch):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Under ``--dist loadgroup`` the tests of a module that share its trained runs (their fixtures use
-    :func:`module_dir`) go to one xdist worker together (group ``<module>:shared``), so those runs are built once,
-    not once per worker; the module's other tests, and modules with an ``xdist_group`` mark of their own, are left
-    as they are."""
+    """Under ``--dist loadgroup`` the tests that share trained runs go to one xdist worker together, so those runs
+    are built once, not once per worker: the tests of a module whose fixtures use :func:`module_dir` (group
+    ``<module>:shared``), and every test of the session-wide :func:`tiny_runs` (group ``tiny_runs``: no worker
+    waits on the other's build). A module's other tests, and tests with an ``xdist_group`` mark of their own, are
+    left as they are (scheduled one by one)."""
     for item in items:
-        if "module_dir" in getattr(item, "fixturenames", ()) and item.get_closest_marker("xdist_group") is None:
+        names = getattr(item, "fixturenames", ())
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        if "tiny_runs" in names:
+            item.add_marker(pytest.mark.xdist_group("tiny_runs"))
+        elif "module_dir" in names:
             item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}:shared"))
 
 
