@@ -2,13 +2,15 @@
 
 import json
 import logging
+import shutil
+from types import SimpleNamespace
 
 import pytest
 import torch
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from conftest import compose_train
+from conftest import TINY_BUDGET, compose_train
 from fakedata import write_posenet_txt, write_seven_scenes
 from reloc.experiment.checkpoints import CheckpointError, load_weights
 from reloc.experiment.runner import Runner, train
@@ -25,16 +27,39 @@ def cfg_for(scene, out, *extra):
     return compose_train(["data=sevenscenes", f"data.root={scene}", *extra], out)
 
 
+@pytest.fixture(scope="module")
+def stage_two(scene, module_dir):
+    """Stages one and two trained once for the module, in two invocations (``+stage=separate``, then
+    ``+stage=finetune_fc``), with the experiment's default budget; what stage one's folder held before stage two
+    ran. Tests only read it; one that trains on copies it first (:func:`copy_run`)."""
+    out = module_dir / "stage-two"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RELOC_CACHE", str(module_dir / "cache"))
+        train(cfg_for(scene, out, "+stage=separate"))
+        after_stage_one = {p.name for p in (out / "smoke" / "separate").iterdir()}
+        train(cfg_for(scene, out, "+stage=finetune_fc"))
+    return SimpleNamespace(out=out, exp=out / "smoke", after_stage_one=after_stage_one)
+
+
+def copy_run(run, out):
+    """A copy of the shared run's output folder at ``out`` (its experiment folder ``out / "smoke"``)."""
+    shutil.copytree(run.out, out, dirs_exist_ok=True)
+    return out / "smoke"
+
+
+#: a few steps per stage, each stage evaluated on the test split, for tests whose assertions do not depend on the budget
+FEW_STEPS = [b for b in TINY_BUDGET if b != "evaluate_at_end=false"]
+
+
 def model_state(path):
     return torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
 
 
-def test_stages_chain_across_invocations(scene, tmp_path):
-    train(cfg_for(scene, tmp_path, "+stage=separate"))
-    exp = tmp_path / "smoke"
-    assert (exp / "separate" / "final.ckpt").is_file()
-    assert not (exp / "separate" / "last.ckpt").exists()  # removed: final.ckpt holds the same state, newer
-    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+def test_stages_chain_across_invocations(scene, stage_two, tmp_path):
+    # stage_two: +stage=separate, then +stage=finetune_fc
+    assert "final.ckpt" in stage_two.after_stage_one
+    assert "last.ckpt" not in stage_two.after_stage_one  # removed: final.ckpt holds the same state, newer
+    exp = copy_run(stage_two, tmp_path)
     s1 = model_state(exp / "separate" / "final.ckpt")
     s2 = model_state(exp / "finetune_fc" / "final.ckpt")
     streams = [k for k in s1 if k.startswith(("model.color_stream.", "model.depth_stream."))]
@@ -57,12 +82,11 @@ def test_stages_chain_across_invocations(scene, tmp_path):
     assert metrics["test"]["fused"]["all"]["n"] == 12
 
 
-def test_stage_three_starts_from_stage_two_weights(scene, tmp_path):
-    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))  # runs stage one first
+def test_stage_three_starts_from_stage_two_weights(scene, stage_two, tmp_path):
     runner = Runner(cfg_for(scene, tmp_path, "+stage=finetune_all"))
     module = runner.build_module("finetune_all")
-    load_weights(module, tmp_path / "smoke" / "finetune_fc" / "final.ckpt", from_stages=("finetune_fc",))
-    s2 = model_state(tmp_path / "smoke" / "finetune_fc" / "final.ckpt")
+    load_weights(module, stage_two.exp / "finetune_fc" / "final.ckpt", from_stages=("finetune_fc",))
+    s2 = model_state(stage_two.exp / "finetune_fc" / "final.ckpt")
     for k, v in module.state_dict().items():
         if k.startswith("model."):
             assert torch.equal(v, s2[k]), k
@@ -79,7 +103,7 @@ def test_stage_three_keeps_stage_two_weights_when_it_ends_worse_on_validation(sc
     has a validation sequence of its own: where the validation frames are the test frames, the guard is off."""
     scene = write_seven_scenes(tmp_path / "with-val", sequences={"seq-01": 12, "seq-02": 6, "seq-03": 6}, train=(1,),
                                test=(2,), val=(3,), size=(64, 48))
-    train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+    train(cfg_for(scene, tmp_path, "+stage=finetune_fc", *FEW_STEPS))
     exp = tmp_path / "smoke"
     m2_path = exp / "finetune_fc" / "metrics.json"
     m2 = json.loads(m2_path.read_text())
@@ -93,7 +117,7 @@ def test_stage_three_keeps_stage_two_weights_when_it_ends_worse_on_validation(sc
         m2["val"].update({"val/median_position_m": pos, "val/median_orientation_deg": ori})
         m2_path.write_text(json.dumps(m2))
         capsys.readouterr()
-        train(cfg_for(scene, tmp_path, "+stage=finetune_all"))
+        train(cfg_for(scene, tmp_path, "+stage=finetune_all", *FEW_STEPS))
         m3 = json.loads((exp / "finetune_all" / "metrics.json").read_text())
         s3 = model_state(exp / "finetune_all" / "final.ckpt")
         assert m3["kept_start"]["kept"] is kept and m3["kept_start"]["previous"] == "finetune_fc"
@@ -112,7 +136,7 @@ def test_standardize_orientation_scales_every_quaternion_output_and_stage_two_ke
     import numpy as np
     from reloc.models import PoseRegressor, set_pose_prior
 
-    cfg = cfg_for(scene, tmp_path, "+stage=finetune_fc", "standardize_orientation=true")
+    cfg = cfg_for(scene, tmp_path, "+stage=finetune_fc", "standardize_orientation=true", *TINY_BUDGET)
     train(cfg)
     poses = np.stack([f.pose for f in Runner(cfg).dm.dataset("train").frames])
     reference = PoseRegressor(1)
@@ -129,7 +153,7 @@ def test_standardize_orientation_scales_every_quaternion_output_and_stage_two_ke
 
 def test_missing_previous_stage_is_trained_first(scene, tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="reloc.train"):
-        train(cfg_for(scene, tmp_path, "+stage=finetune_fc"))
+        train(cfg_for(scene, tmp_path, "+stage=finetune_fc", *TINY_BUDGET))
     assert "training stage separate first" in caplog.text
     assert (tmp_path / "smoke" / "separate" / "final.ckpt").is_file()
 
@@ -139,9 +163,20 @@ def test_explicit_missing_checkpoint_names_the_command(scene, tmp_path):
         train(cfg_for(scene, tmp_path, "+stage=finetune_fc", f"stage.init_from={tmp_path}/nope.ckpt"))
 
 
+def write_stage_checkpoint(cfg, stage: str, path):
+    """A checkpoint of an untrained ``stage`` module of ``cfg``, with the metadata reloc.train writes
+    (the stage module's ``on_save_checkpoint``): for tests of the metadata checks."""
+    module = Runner(cfg).build_module(stage)
+    ckpt = {"state_dict": module.state_dict()}
+    module.on_save_checkpoint(ckpt)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ckpt, path)
+    return path
+
+
 def test_wrong_encoding_checkpoint_is_refused(scene, tmp_path):
-    train(cfg_for(scene, tmp_path, "+stage=separate", "encoding=mnd"))
-    ckpt = tmp_path / "smoke" / "separate" / "final.ckpt"
+    ckpt = write_stage_checkpoint(cfg_for(scene, tmp_path, "+stage=separate", "encoding=mnd"), "separate",
+                                  tmp_path / "smoke" / "separate" / "final.ckpt")
     with pytest.raises(CheckpointError, match="encoding 'mnd'"):
         train(cfg_for(scene, tmp_path, "+stage=finetune_fc", "encoding=single", f"stage.init_from={ckpt}"))
 
@@ -154,8 +189,8 @@ def test_foreign_checkpoint_is_refused(scene, tmp_path):
 
 
 def test_same_seed_same_metrics(scene, tmp_path):
-    a = cfg_for(scene, tmp_path / "a", "+stage=single", "model=posenet_rgb", "model.backbone=tiny")
-    b = cfg_for(scene, tmp_path / "b", "+stage=single", "model=posenet_rgb", "model.backbone=tiny")
+    a = cfg_for(scene, tmp_path / "a", "+stage=single", "model=posenet_rgb", "model.backbone=tiny", *FEW_STEPS)
+    b = cfg_for(scene, tmp_path / "b", "+stage=single", "model=posenet_rgb", "model.backbone=tiny", *FEW_STEPS)
     train(a)
     train(b)
     ma = json.loads((tmp_path / "a" / "smoke" / "single" / "metrics.json").read_text())
@@ -253,7 +288,7 @@ def test_tensorboard_and_offline_wandb_loggers(scene, tmp_path):
 def test_smoke_renders_a_small_benchmark(tmp_path):
     """experiment=smoke without data.root renders its small benchmark and runs the three stages."""
     pytest.importorskip("moderngl")
-    cfg = compose_train(["+stage=all"], tmp_path)
+    cfg = compose_train(["+stage=all", *FEW_STEPS], tmp_path)
     train(cfg)
     m = json.loads((tmp_path / "smoke" / "finetune_all" / "metrics.json").read_text())
     assert set(m["test"]["fused"]) == {"all", "normal", "night", "fast", "dynamic"}
@@ -312,19 +347,22 @@ def test_same_budget_posenet_baseline(scene, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("val_blocks", [None, "{size:3,period:2,gap:0}"])
-def test_stage_three_guard_is_off_where_validation_is_the_test_split(scene, tmp_path, caplog, val_blocks):
+def test_stage_three_guard_is_off_where_validation_is_the_test_split(scene, stage_two, tmp_path, caplog, val_blocks):
     """Without a validation split (val_split auto: the test frames), keep_better_start would choose by the test split:
     it stays off, says so, and final.ckpt holds what stage three trained. data.val_blocks cuts validation frames out
     of the training sequence (frames 3-5 and 9-11 of seq-01 here), and the guard is on again."""
     blocks = [] if val_blocks is None else [f"data.val_blocks={val_blocks}"]
-    train(cfg_for(scene, tmp_path, "+stage=finetune_fc", *blocks))
+    if val_blocks is None:  # stages one and two as +stage=finetune_fc trains them
+        copy_run(stage_two, tmp_path)
+    else:
+        train(cfg_for(scene, tmp_path, "+stage=finetune_fc", *blocks, *FEW_STEPS))
     exp = tmp_path / "smoke"
     m2_path = exp / "finetune_fc" / "metrics.json"
     m2 = json.loads(m2_path.read_text())
     m2["val"].update({"val/median_position_m": 0.0, "val/median_orientation_deg": 0.0})  # no training beats it
     m2_path.write_text(json.dumps(m2))
     with caplog.at_level(logging.WARNING, logger="reloc.train"):
-        train(cfg_for(scene, tmp_path, "+stage=finetune_all", *blocks))
+        train(cfg_for(scene, tmp_path, "+stage=finetune_all", *blocks, *(FEW_STEPS if val_blocks else [])))
     m3 = json.loads((exp / "finetune_all" / "metrics.json").read_text())
     s2, s3 = model_state(exp / "finetune_fc" / "final.ckpt"), model_state(exp / "finetune_all" / "final.ckpt")
     if val_blocks is not None:
