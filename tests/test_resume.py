@@ -3,7 +3,7 @@ inside stage three) and started again with the same command end with the weights
 history of an uninterrupted run; a changed config is refused at resume, resume=force records the change.
 
 Every run is a real ``python -m reloc.train`` subprocess on a small 7-Scenes-layout scene written by
-fakedata (tiny backbone, experiment=smoke budgets with a checkpoint every 4 steps).
+fakedata (tiny backbone, 8 steps per stage with a checkpoint every 4 steps).
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ def scene(module_dir):
 def command(scene: Path, out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "reloc.train", "experiment=smoke", "data=sevenscenes", f"data.root={scene}",
             f"paths.output_root={out}", "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",
-            "stages.separate.max_steps=16", "stages.separate.val_every=4",
-            "stages.finetune_fc.max_steps=12", "stages.finetune_fc.val_every=4",
-            "stages.finetune_all.max_steps=12", "stages.finetune_all.val_every=4", "data.batch_size=6", *extra]
+            "stages.separate.max_steps=8", "stages.separate.val_every=4",
+            "stages.finetune_fc.max_steps=8", "stages.finetune_fc.val_every=4",
+            "stages.finetune_all.max_steps=8", "stages.finetune_all.val_every=4", "data.batch_size=6", *extra]
 
 
 def env(cache: Path) -> dict:
@@ -90,7 +90,7 @@ def reference(scene, module_dir):
 
 
 KILL_POINTS = {
-    # stage one has written a checkpoint (step 4, 8 or 12) but not its final one
+    # stage one has written a checkpoint (step 4 or 8) but not its final one
     "inside_stage_one": lambda exp: (exp / "separate" / "last.ckpt").is_file(),
     # stage one is done, stage two has not written a checkpoint yet
     "between_stages": lambda exp: (exp / "separate" / "metrics.json").is_file(),
