@@ -20,8 +20,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from PIL import Image
 
-from conftest import train_dual_and_posenet
-from fakedata import quat_to_matrix, seven_scenes_K, truncate_file, write_seven_scenes, write_tum
+from fakedata import quat_to_matrix, seven_scenes_K, truncate_file, write_tum
 from reloc.data.io import DataError
 from reloc.common.paths import CONF_DIR
 from reloc.inference.folders import predict
@@ -34,13 +33,11 @@ FR1 = (517.3, 516.5, 318.6, 255.3)
 
 
 @pytest.fixture(scope="module")
-def run(module_dir):
+def run(module_dir, tiny_runs):
+    """conftest's shared tiny_runs (seq-01: 10 training frames, seq-02: 5 test frames, SIZE), read only, and the
+    frame folders predicted here."""
     base = module_dir
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("RELOC_CACHE", str(base / "cache"))
-        scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),
-                                   size=SIZE)
-        common = train_dual_and_posenet(scene, base / "out")
+    scene, common = tiny_runs.scene, tiny_runs.common
     # a sequence folder without pose files (what a robot records), in no scene
     frames = base / "frames" / "today"
     frames.mkdir(parents=True)
@@ -49,9 +46,9 @@ def run(module_dir):
             shutil.copy(p, frames / p.name)
     tum = write_tum(base / "tum", n=5, size=SIZE)
     (tum / "groundtruth.txt").unlink()  # not needed to predict
-    return SimpleNamespace(base=base, scene=scene, out=base / "out", common=common, frames=frames, tum=tum,
-                           dual=base / "out" / "smoke" / "finetune_all" / "final.ckpt",
-                           posenet=base / "out" / "posenet" / "single" / "final.ckpt")
+    return SimpleNamespace(base=base, scene=scene, out=tiny_runs.out, common=common, frames=frames, tum=tum,
+                           dual=tiny_runs.out / "smoke" / "finetune_all" / "final.ckpt",
+                           posenet=tiny_runs.out / "posenet" / "single" / "final.ckpt")
 
 
 def predict_cfg(run, *extra):
