@@ -7,6 +7,7 @@ rotation matrices are checked against fakedata.quat_to_matrix (not reloc.common.
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -16,8 +17,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from PIL import Image
 
-from conftest import train_dual_and_posenet
-from fakedata import quat_to_matrix, seven_scenes_K, write_seven_scenes
+from fakedata import quat_to_matrix, seven_scenes_K
 from reloc.experiment.stages.sampling import forward_samples
 from reloc.experiment.checkpoints import CheckpointError
 from reloc.scoring.run import evaluate
@@ -37,15 +37,15 @@ def eval_cfg(run, *extra):
 
 
 @pytest.fixture(scope="module")
-def run(module_dir):
-    """A dual-stream run (three stages) and a PoseNet RGB run, each evaluated by reloc.evaluate."""
+def run(module_dir, tiny_runs):
+    """A dual-stream run (three stages) and a PoseNet RGB run (a copy of conftest's shared tiny_runs: seq-01,
+    10 training frames, seq-02, 5 test frames, SIZE), each evaluated by reloc.evaluate."""
     base = module_dir
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RELOC_CACHE", str(base / "cache"))
-        scene = write_seven_scenes(base / "data", sequences={"seq-01": 10, "seq-02": 5}, train=(1,), test=(2,),
-                                   size=SIZE)
+        scene, common = tiny_runs.scene, tiny_runs.common
         out = base / "out"
-        common = train_dual_and_posenet(scene, out)
+        shutil.copytree(tiny_runs.out, out)  # reloc.evaluate writes into the run
         r = SimpleNamespace(base=base, scene=scene, out=out, common=common, exp=out / "smoke")
         evaluate(eval_cfg(r))                         # finetune_all
         evaluate(eval_cfg(r, "+stage=separate"))      # stage one: colour and depth heads
