@@ -176,12 +176,13 @@ def run(args) -> str:
     net_s = (time.perf_counter() - t) / n
     refiner_visual = build_refiner({**cfg.refine, "map": scene.meta["settings"]}).use_map(scene)
     refiner_visual.accept, refiner_visual.free_space_floor = refiner.accept, refiner.free_space_floor
+    frames = [(frame_inputs(f, True), s) for f, s in list(zip(test, starts))[:n]]  # n real frames, read first
     t = time.perf_counter()
-    for i in range(n):
-        reloc.predict(rgb, depth, K)
-        s = starts[0]
-        refiner_visual.refine(depth, K, {"fused": s, "color": s, "depth": s}, color=color)
-    both_s = (time.perf_counter() - t) / n
+    for (d, Kf, c), s in frames:
+        rgb_f = np.ascontiguousarray(np.asarray(c).transpose(1, 2, 0)) if c is not None else rgb
+        reloc.predict(rgb_f, d, Kf)
+        refiner_visual.refine(d, Kf, {"fused": s, "color": s, "depth": s}, color=c)
+    both_s = (time.perf_counter() - t) / len(frames)
     lines = [SECTION, "",
              f"`python benchmarks/refine_bench.py {'--quick' if args.quick else '--root ' + str(args.root)}` on "
              f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} threads), "
@@ -194,7 +195,8 @@ def run(args) -> str:
                      f"{r['ms']:.1f} |")
     lines += ["", "| Relocalizer.predict on one frame | ms | Hz |", "|---|---|---|",
               f"| network alone ({reloc.backend_name}) | {1000 * net_s:.1f} | {1 / net_s:.1f} |",
-              f"| network + refinement (three heads' starts, visual start; global starts where no head explains the frame) | "
+              f"| network + refinement, mean over {len(frames)} held-out frames (three heads' starts, visual start; global "
+              f"starts where no head explains the frame) | "
               f"{1000 * both_s:.1f} | {1 / both_s:.1f} |", ""]
     return "\n".join(lines)
 
