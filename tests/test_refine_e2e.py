@@ -106,6 +106,13 @@ def test_relocalizer_refines_with_the_stage_map(run):
     assert q.refined is False and "too little depth" in q.refine_status
     off = Relocalizer.from_checkpoint(run["stage"], backend="eager", refine="none")
     assert off.refiner is None and off.predict(color, depth, K).refined is None
+    # a refine config of its own keeps the map's free-space floor (measured when the stage set up its refiner)
+    saved = json.loads((run["stage"] / "refine.json").read_text())
+    stage_floor = saved["settings"]["free_space_floor"]
+    own = Relocalizer.from_checkpoint(run["stage"], backend="eager",
+                                      refine={**saved["settings"], "_target_": "reloc.refine.Refiner",
+                                              "free_space_floor": stage_floor + 0.5, "accept": "auto"})
+    assert own.refiner.free_space_floor == stage_floor
 
 
 def test_predict_writes_refined_columns(run, tmp_path):

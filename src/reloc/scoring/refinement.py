@@ -119,6 +119,8 @@ def load_stage_refiner(refine_cfg: Any, stage_dir: str | Path) -> Refiner | None
         refiner = build_refiner(refine_cfg)
         if refiner is None:
             return None
+        # the free-space floor is the map's (measured on its left-out training frames), not the config's
+        refiner.free_space_floor = float(saved.get("settings", {}).get("free_space_floor", refiner.free_space_floor))
     scene = SceneMap.load(stage_dir / MAP_FILE, dataset=saved.get("map_dataset"), settings=refiner.map_settings)
     refiner.use_map(scene)
     if refiner.auto_accept:
