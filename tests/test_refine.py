@@ -280,3 +280,12 @@ def test_the_free_space_floor_is_what_training_frames_left_out_of_the_map_violat
     d = render_depth(perturbed(views[1], 0.0, 0.0, rng))
     assert refiner.free_space_violation(d, K, views[1]) == pytest.approx(
         max(0.0, refiner.free_space_violation(d, K, views[1], floor=False) - floor))
+
+
+def test_bad_start_counts_name_the_key():
+    with pytest.raises(ValueError, match=r"global_starts=-1: expected an integer >= 0"):
+        Refiner(global_starts=-1)
+    with pytest.raises(ValueError, match=r"retries=1.5: expected an integer >= 0"):
+        Refiner(retries=1.5)
+    with pytest.raises(ValueError, match=r"max_inlier_threshold=0: expected a fraction in \(0, 1\]"):
+        Refiner(max_inlier_threshold=0)

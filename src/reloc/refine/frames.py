@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from reloc.common.geometry import pose_errors, pose_to_matrix
-from reloc.refine.refiner import AcceptRule, RefineResult, Refiner, choose_thresholds
+from reloc.common.geometry import pose_errors
+from reloc.refine.refiner import AcceptRule, RefineResult, Refiner, _as_matrix, choose_thresholds
 from reloc.refine.scene_map import SceneMap, map_for_frames
 
 log = logging.getLogger(__name__)
@@ -59,10 +59,6 @@ def map_of(dm, refiner: Refiner, cache_dir: str | Path | None = None) -> tuple[S
                           cache_dir=cache_dir)
 
 
-def pose_matrix(pose) -> np.ndarray:
-    return pose_to_matrix(torch.from_numpy(np.asarray(pose, np.float64))).numpy()
-
-
 def frame_inputs(frame, with_color: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(depth (H, W) metres, K (3, 3), colour uint8 (3, H, W) or None)`` of a frame, read from its files; the
     colour only when asked and of the depth image's size."""
@@ -95,7 +91,7 @@ def measure_free_space_floor(refiner: Refiner, frames: Sequence, n: int = 20, qu
     values = []
     for f in left_out[:: max(1, len(left_out) // n)][:n]:
         depth, K, _ = frame_inputs(f, False)
-        values.append(refiner.free_space_violation(depth, K, pose_matrix(f.pose), floor=False))
+        values.append(refiner.free_space_violation(depth, K, _as_matrix(f.pose), floor=False))
     values = [v for v in values if np.isfinite(v)]
     refiner.free_space_floor = float(np.quantile(values, quantile)) if values else 0.0
     log.info("free-space violations of %d training frames left out of the map, at their own poses: %.3f (%.0f%%)",
@@ -118,7 +114,7 @@ def refine_frames(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.nd
     out = []
     for i, f in enumerate(frames):
         st = {k: np.asarray(v[i], np.float64) for k, v in starts.items()}
-        stamp = os.stat(f.depth_path).st_mtime_ns if f.depth_path is not None and os.path.exists(f.depth_path) else None
+        stamp = os.stat(f.depth_path).st_mtime_ns if f.depth_path is not None else None  # a rewritten file: again
         key = (settings, scene, str(f.depth_path), stamp, str(f.color_path),
                tuple((k, v.tobytes()) for k, v in st.items()))
         done = _DONE.get(key)

@@ -166,6 +166,11 @@ class Refiner:
             problems.append(f"min_valid_depth={min_valid_depth!r}: expected a fraction in [0, 1)")
         if not 0 < precision <= 1:
             problems.append(f"precision={precision!r}: expected a fraction in (0, 1]")
+        if not 0 < max_inlier_threshold <= 1:
+            problems.append(f"max_inlier_threshold={max_inlier_threshold!r}: expected a fraction in (0, 1]")
+        for key, v in (("global_starts", global_starts), ("visual_from", visual_from), ("retries", retries)):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+                problems.append(f"{key}={v!r}: expected an integer >= 0")
         if problems:
             raise ValueError("refine: " + "; ".join(problems))
         self.precision = float(precision)
@@ -184,10 +189,6 @@ class Refiner:
         self.visual_from = int(visual_from)
         self.free_space_retry, self.retries = float(free_space_retry), int(retries)
         self.confident, self.confident_degeneracy = float(confident), float(confident_degeneracy)
-        if not (isinstance(retries, int) and retries >= 0):
-            raise ValueError(f"refine: retries={retries!r}: expected an integer >= 0")
-        if not 0 < max_inlier_threshold <= 1:
-            raise ValueError(f"refine: max_inlier_threshold={max_inlier_threshold!r}: expected a fraction in (0, 1]")
         self.max_inlier_threshold = float(max_inlier_threshold)
         if fine_method not in ("vgicp", "gicp"):
             raise ValueError(f"refine: fine_method={fine_method!r}: expected vgicp or gicp")
