@@ -60,14 +60,17 @@ def test_map_points_lie_on_the_room_surfaces(room):
     assert np.quantile(dist, 0.99) < 0.01
 
 
+@pytest.mark.parametrize("coarse_method", ["gicp", "vgicp"])
 @pytest.mark.parametrize("yaw", [60, 150, 240, 330])
-def test_known_motion_is_recovered_from_a_far_start(room, yaw):
-    """A camera seeing corners and furniture, started 0.3 m / 15 degrees off: recovered to < 1 mm / 0.05 degrees."""
+def test_known_motion_is_recovered_from_a_far_start(room, yaw, coarse_method):
+    """A camera seeing corners and furniture, started 0.3 m / 15 degrees off: recovered to < 1 mm / 0.05 degrees
+    through either kind of coarse level."""
     _, scene = room
     T = matrix(np.array([1.9, 1.4, 1.3]), rotation(yaw, -10))
     start = perturbed(T, 0.3, 15.0, np.random.default_rng(yaw))
     assert errors(pose_of(start), T)[1] == pytest.approx(15.0, abs=1e-6)
-    refiner = Refiner(map=SETTINGS, nearest_train=0, visual=None, accept={"inlier_fraction": 0.8}).use_map(scene)
+    refiner = Refiner(map=SETTINGS, nearest_train=0, visual=None, accept={"inlier_fraction": 0.8},
+                      coarse_method=coarse_method).use_map(scene)
     r = refiner.refine(render_depth(T), K, {"network": pose_of(start)})
     pe, oe = errors(r.pose, T)
     assert r.refined and r.status == "accepted" and r.start == "network"
@@ -172,6 +175,46 @@ def test_thresholds_keep_the_precision_asked_for():
     assert not none.accepts({"inlier_fraction": 1.0, "degeneracy": 1.0, "visual_inliers": 100.0, "margin": 1.0})
 
 
+def test_the_free_space_threshold_chosen_is_at_most_the_largest_violation_of_a_right_pose():
+    """A validation split whose frames are all right needs no violation check to reach its precision; the rule
+    still refuses a violation that no right pose showed (here 0.004 at most), rather than leaving the check off."""
+    viol = np.linspace(0.0, 0.004, 40)
+    fitness = [{"inlier_fraction": 0.9, "degeneracy": 0.05, "visual_inliers": 0.0, "margin": 0.5,
+                "free_space_violation": v} for v in viol]
+    rule = choose_thresholds(fitness, [True] * 40, precision=0.99)
+    assert rule.free_space_violation == pytest.approx(0.004)
+    assert all(rule.accepts(f) for f in fitness)
+    assert not rule.accepts({**fitness[0], "free_space_violation": 0.01})
+    # a wrong fit among them with a larger violation does not raise the cap
+    wrong = {**fitness[0], "free_space_violation": 0.3}
+    rule = choose_thresholds(fitness + [wrong], [True] * 40 + [False], precision=0.99)
+    assert rule.free_space_violation == pytest.approx(0.004) and not rule.accepts(wrong)
+
+
+def test_the_visual_start_recovers_the_camera_from_its_keypoints(monkeypatch):
+    """PnP on the keypoints of the map: 300 world points seen by a camera, each with its own descriptor, the
+    query's keypoints their projections with 0.5 px of noise and 20 % of them matched to wrong points. RANSAC keeps
+    exactly the 240 right matches and Levenberg-Marquardt on them puts the camera within 1 cm / 0.2 degrees."""
+    from reloc.refine import features
+
+    rng = np.random.default_rng(0)
+    T = matrix(np.array([1.0, 2.0, 1.2]), rotation(40, -10))
+    cam = np.c_[rng.uniform(-1.5, 1.5, (300, 2)), rng.uniform(1.5, 4.0, 300)]
+    cam[:, :2] *= cam[:, 2:3] / 2.5
+    world = cam @ T[:3, :3].T + T[:3, 3]
+    desc = rng.integers(0, 256, (300, 32), dtype=np.uint8)
+    uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]] + rng.normal(0, 0.5, (300, 2))
+    wrong = rng.choice(300, 60, replace=False)
+    query_desc = desc.copy()
+    query_desc[wrong] = desc[np.roll(wrong, 1)]  # these keypoints look like other map points
+    monkeypatch.setattr(features, "detect", lambda color, n: (uv, query_desc))
+    matcher = features.FeatureMatcher(world, desc, np.zeros(300, np.int32))
+    pose, inliers = matcher.locate(np.zeros((3, 8, 8), np.uint8), K, np.array([0]))
+    pe, oe = errors(pose, T)
+    assert inliers == 240
+    assert pe < 0.01 and oe < 0.2
+
+
 def test_accept_rule_needs_geometry_or_a_visual_agreement():
     rule = AcceptRule(inlier_fraction=0.6, degeneracy=0.01, visual_inliers=30, margin=0.1)
     good = {"inlier_fraction": 0.9, "degeneracy": 0.02, "visual_inliers": 0.0, "margin": 0.5}
@@ -187,6 +230,10 @@ def test_bad_settings_name_the_key():
         Refiner(coarse=[0.25, 0.5])
     with pytest.raises(ValueError, match="fine_method='icp': expected vgicp or gicp"):
         Refiner(fine_method="icp")
+    with pytest.raises(ValueError, match="coarse_method='icp': expected vgicp or gicp"):
+        Refiner(coarse_method="icp")
+    with pytest.raises(ValueError, match="coarse_map_voxel=0: expected metres > 0"):
+        Refiner(coarse_map_voxel=0)
     with pytest.raises(MapError, match="no map"):
         Refiner().refine(np.ones((4, 4)), K, {"n": np.r_[0, 0, 0, 1.0, 0, 0, 0]})
 

@@ -137,6 +137,7 @@ class Refiner:
                  global_voxel: float = 0.1, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
                  visual: Mapping | bool | None = None, visual_from: int = 2, visual_tolerance: float = 0.05,
                  free_ratio: float = 0.01, min_inliers: float = 0.2, fine_method: str = "vgicp",
+                 coarse_method: str = "gicp", coarse_map_voxel: float = 0.1,
                  free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_floor: float = 0.0,
                  free_space_retry: float = 0.03,
                  retries: int = 2, confident: float = 0.9, confident_degeneracy: float = 0.02,
@@ -155,7 +156,8 @@ class Refiner:
                 problems.append(f"{key}={v!r}: expected a list of sizes (m) > 0, largest first")
         if not (isinstance(iterations, int) and iterations >= 1):
             problems.append(f"iterations={iterations!r}: expected an integer >= 1")
-        for key, v in (("free_space", free_space), ("free_space_voxel", free_space_voxel)):
+        for key, v in (("free_space", free_space), ("free_space_voxel", free_space_voxel),
+                       ("coarse_map_voxel", coarse_map_voxel)):
             if not (isinstance(v, (int, float)) and v > 0):
                 problems.append(f"{key}={v!r}: expected metres > 0")
         if not inlier_distance > 0:
@@ -168,6 +170,8 @@ class Refiner:
             problems.append(f"precision={precision!r}: expected a fraction in (0, 1]")
         if not 0 < max_inlier_threshold <= 1:
             problems.append(f"max_inlier_threshold={max_inlier_threshold!r}: expected a fraction in (0, 1]")
+        if coarse_method not in ("vgicp", "gicp"):
+            problems.append(f"coarse_method={coarse_method!r}: expected vgicp or gicp")
         for key, v in (("global_starts", global_starts), ("visual_from", visual_from), ("retries", retries)):
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
                 problems.append(f"{key}={v!r}: expected an integer >= 0")
@@ -190,6 +194,7 @@ class Refiner:
         self.free_space_retry, self.retries = float(free_space_retry), int(retries)
         self.confident, self.confident_degeneracy = float(confident), float(confident_degeneracy)
         self.max_inlier_threshold = float(max_inlier_threshold)
+        self.coarse_method, self.coarse_map_voxel = coarse_method, float(coarse_map_voxel)
         if fine_method not in ("vgicp", "gicp"):
             raise ValueError(f"refine: fine_method={fine_method!r}: expected vgicp or gicp")
         self.fine_method = fine_method
@@ -203,6 +208,7 @@ class Refiner:
             self.accept = self._rule(accept, "config")
         self.scene: SceneMap | None = None
         self._voxelmaps: dict[float, Any] = {}
+        self._coarse_target: Any = None  # (cloud, k-d tree) of the map at coarse_map_voxel, for coarse_method gicp
         self._grids: dict[tuple, torch.Tensor] = {}
 
     @staticmethod
@@ -237,7 +243,13 @@ class Refiner:
 
             kp = scene.keypoints
             self.matcher = FeatureMatcher(kp["xyz"], kp["desc"], kp["frame"], **self.visual)
-        for res in self.coarse + (self.fine if self.fine_method == "vgicp" else []):  # VGICP's Gaussian voxel maps
+        self._coarse_target = None
+        if self.coarse_method == "gicp":
+            self._coarse_target = small_gicp.preprocess_points(np.asarray(scene.points, np.float64),
+                                                               downsampling_resolution=self.coarse_map_voxel,
+                                                               num_neighbors=self.neighbors, num_threads=self.threads)
+        levels = (self.coarse if self.coarse_method == "vgicp" else []) + (self.fine if self.fine_method == "vgicp" else [])
+        for res in levels:  # VGICP's Gaussian voxel maps
             vm = small_gicp.GaussianVoxelMap(res)
             vm.insert(target)
             self._voxelmaps[res] = vm
@@ -251,7 +263,8 @@ class Refiner:
                 "nearest_train": self.nearest_train, "min_valid_depth": self.min_valid_depth,
                 "visual": self.visual, "visual_tolerance": self.visual_tolerance, "free_ratio": self.free_ratio,
                 "neighbors": self.neighbors, "threads": self.threads, "precision": self.precision,
-                "min_inliers": self.min_inliers, "fine_method": self.fine_method, "free_space": self.free_space,
+                "min_inliers": self.min_inliers, "fine_method": self.fine_method, "coarse_method": self.coarse_method,
+                "coarse_map_voxel": self.coarse_map_voxel, "free_space": self.free_space,
                 "free_space_voxel": self.free_space_voxel, "free_space_floor": self.free_space_floor,
                 "global_starts": self.global_starts, "global_voxel": self.global_voxel,
                 "visual_from": self.visual_from, "free_space_retry": self.free_space_retry, "retries": self.retries,
@@ -286,10 +299,21 @@ class Refiner:
         return d.reshape(d.shape[-2:])
 
     def _coarse(self, cloud, T: np.ndarray):
-        """``cloud`` aligned from ``T`` through the coarse levels (VGICP on the map's Gaussian voxel maps)."""
+        """``cloud`` aligned from ``T`` through the coarse levels: GICP on the map's points at ``coarse_map_voxel``
+        with those correspondence distances (``coarse_method: gicp``), or VGICP on Gaussian voxel maps of those
+        sizes (``vgicp``). Voxels of 0.25-0.5 m merge the surfaces of a corner into one Gaussian and move the
+        minimum away from the true pose, which the fine levels do not always undo (docs/results.md)."""
         import small_gicp
 
         r = None
+        if self.coarse_method == "gicp":
+            target, tree = self._coarse_target
+            for dist in self.coarse:
+                r = small_gicp.align(target, cloud, tree, init_T_target_source=T, registration_type="GICP",
+                                     max_correspondence_distance=dist, num_threads=self.threads,
+                                     max_iterations=self.iterations)
+                T = r.T_target_source
+            return r
         for res in self.coarse:
             r = small_gicp.align(self._voxelmaps[res], cloud, T, max_correspondence_distance=2 * res,
                                  num_threads=self.threads, max_iterations=self.iterations)
@@ -564,7 +588,9 @@ def choose_thresholds(fitness: Sequence[Mapping[str, float]], correct: Sequence[
                       split: str = "val", max_inlier_fraction: float = 1.0) -> AcceptRule:
     """The acceptance rule that accepts the most frames of a validation split while at least ``precision`` of the
     accepted ones are ``correct`` (within 5 cm / 5° of the ground truth): a grid over the quantiles of each measure
-    of :class:`AcceptRule`, with the inlier-fraction threshold at most ``max_inlier_fraction``. With no rule
+    of :class:`AcceptRule`, with the inlier-fraction threshold at most ``max_inlier_fraction`` and the free-space
+    threshold at most the largest violation of a right pose (a validation split seldom holds the wrong-room fits
+    the check is for, and would otherwise leave it off: a violation no right pose shows is not accepted). With no rule
     reaching ``precision`` (or no frame registered), a rule that accepts nothing (inlier fraction above 1)."""
     keys = ("inlier_fraction", "degeneracy", "visual_inliers", "margin", "free_space_violation")
     F = {k: np.array([f.get(k, math.nan) for f in fitness], np.float64) for k in keys}
@@ -579,8 +605,11 @@ def choose_thresholds(fitness: Sequence[Mapping[str, float]], correct: Sequence[
              for k, v in F.items() if k not in ("inlier_fraction", "free_space_violation")}
     grids["visual_inliers"] = np.unique(np.r_[grids["visual_inliers"], math.inf])
     viol = F["free_space_violation"][finite & np.isfinite(F["free_space_violation"])]
-    grids["free_space_violation"] = np.unique(np.r_[1.0, np.quantile(viol, np.linspace(0, 1, 21))] if len(viol)
-                                              else [1.0])
+    fs_grid = np.unique(np.r_[1.0, np.quantile(viol, np.linspace(0, 1, 21))] if len(viol) else [1.0])
+    right = F["free_space_violation"][finite & ok & np.isfinite(F["free_space_violation"])]
+    if len(right):
+        fs_grid = np.unique(np.minimum(fs_grid, right.max()))
+    grids["free_space_violation"] = fs_grid
     vals = {k: np.nan_to_num(v, nan=-math.inf) for k, v in F.items()}
     vals["free_space_violation"] = np.nan_to_num(F["free_space_violation"], nan=math.inf)
     order = np.argsort(-vals["inlier_fraction"], kind="stable")  # every inlier threshold at once: a prefix

@@ -15,7 +15,10 @@ map:                    # the scene map, built from the training frames when a r
 stride: 4               # query depth: every n-th pixel (of a 640-pixel-wide image; scaled)
 coarse_voxel: 0.08      # query points for scoring the starts, voxel size (m)
 fine_voxel: 0.04        # query points for the final alignment, voxel size (m)
-coarse: [0.5, 0.25]     # VGICP voxel resolutions (m) every start is aligned through before it is scored
+coarse: [0.5, 0.25]     # correspondence distances (m; VGICP: voxel sizes) every start is aligned through before it
+                        # is scored
+coarse_method: gicp     # the coarse levels: gicp (GICP on the map's points at coarse_map_voxel) or vgicp (Gaussian
+coarse_map_voxel: 0.1   # voxel maps, whose large voxels blur corners and move the minimum off the true pose)
 fine: [0.1, 0.04]       # GICP correspondence distances (m) the best start is refined through (the robust cut-off)
 iterations: 10          # Gauss-Newton iterations per level at most
 inlier_distance: 0.03   # a query point within this (m) of the map is an inlier (the fitness and the scoring)
@@ -49,5 +52,5 @@ max_inlier_threshold: 0.6  # the inlier-fraction threshold chosen is at most thi
                         # validation split may lack lower the fraction of right poses (their points are off the map)
 # The thresholds of accept: auto where the validation frames are the test frames (a TUM time-block split), so that
 # nothing is chosen on them: what the rendered benchmark's validation split chose in the main job (docs/results.md)
-fallback_accept: {inlier_fraction: 0.6, degeneracy: 0.03, visual_inliers: 15, margin: -0.04, free_space_violation: 0.009}
+fallback_accept: {inlier_fraction: 0.6, degeneracy: 0.0, visual_inliers: null, margin: -0.048, free_space_violation: 0.0061}
 threads: 1              # small_gicp threads per alignment
