@@ -6,8 +6,9 @@ gaps); the map is built from its training frames with the default ``refine.map``
 started from its ground truth moved by 0.25 m and turned by 12 degrees in a random direction (the network's typical
 error on the rendered benchmark), then:
 
-- **small_gicp**: the project's refiner (``conf/refine/gicp.yaml``: VGICP coarse-to-fine; the visual starts from
-  ORB/PnP are counted apart), one start;
+- **small_gicp**: the project's refiner (``conf/refine/gicp.yaml``: GICP coarse levels on the map's points, VGICP
+  fine levels; the visual starts from ORB/PnP are counted apart), one start; and the same with VGICP coarse levels
+  (``coarse_method: vgicp``, the refiner's earlier default);
 - **Open3D**: ``registration_generalized_icp`` with the same correspondence distances (0.5 / 0.25 / 0.1 / 0.04 m)
   and voxel sizes, on the same map and the same starts (only when ``open3d`` imports);
 
@@ -132,20 +133,24 @@ def run(args) -> str:
     scene = build_map(train, {**refiner.map_settings.as_dict(), **({"frame_step": 1} if args.quick else {})},
                       source=source)
     build_s = time.perf_counter() - t0
-    refiner = build_refiner({**cfg.refine, "map": scene.meta["settings"]})
-    refiner.accept = AcceptRule(inlier_fraction=0.0, margin=-1.0)  # registration only: every alignment accepted
-    refiner.use_map(scene)
+    refiners = {}
+    for name, method in (("small_gicp", "gicp"), ("small_gicp, VGICP coarse levels", "vgicp")):
+        refiners[name] = build_refiner({**cfg.refine, "map": scene.meta["settings"], "coarse_method": method})
+        refiners[name].accept = AcceptRule(inlier_fraction=0.0, margin=-1.0)  # registration only: all accepted
+        refiners[name].use_map(scene)
+    refiner = refiners["small_gicp"]
     measure_free_space_floor(refiner, train)
+    refiners["small_gicp, VGICP coarse levels"].free_space_floor = refiner.free_space_floor
     rng = np.random.default_rng(0)
     starts = [perturbed(f.pose, 0.25, 12.0, rng) for f in test]
     rows = {}
-    for name in ("small_gicp", "Open3D"):
+    for name in (*refiners, "Open3D"):
         errs, times = [], []
         for f, s in zip(test, starts):
             depth, K, color = frame_inputs(f, False)
             t = time.perf_counter()
-            if name == "small_gicp":
-                r = refiner.refine(depth, K, {"start": s})
+            if name in refiners:
+                r = refiners[name].refine(depth, K, {"start": s})
                 pose = r.registered if r.registered is not None else s
             else:
                 pose = open3d_gicp(scene, depth, K, s, refiner)
