@@ -121,7 +121,7 @@ def run(args) -> str:
 
     from reloc.common.paths import CONF_DIR
     from reloc.refine.frames import build_refiner, frame_inputs, measure_free_space_floor
-    from reloc.refine.refiner import AcceptRule
+    from reloc.refine.refiner import AcceptRule, _as_matrix, _as_pose
     from reloc.refine.scene_map import build_map
 
     torch.set_num_threads(2)
@@ -160,6 +160,18 @@ def run(args) -> str:
             errs.append(errors(pose, f.pose))
         if errs:
             rows[name] = summary(errs, times)
+    # where the coarse levels themselves leave a frame: started at its ground truth, the share still within 5 cm / 5°
+    # after the coarse levels alone (a level that moves a right pose is biased, not merely slow)
+    kept = {}
+    for name, ref in refiners.items():
+        hits = []
+        for f in test:
+            depth, K, _ = frame_inputs(f, False)
+            (coarse, _), _ = ref.source(depth, K)
+            if coarse is not None:
+                T = ref._coarse(coarse, _as_matrix(f.pose)).T_target_source
+                hits.append(errors(_as_pose(T), f.pose))
+        kept[name] = float(np.mean([(pe <= 0.05) & (oe <= 5.0) for pe, oe in hits])) if hits else math.nan
     # the Relocalizer's rate on a 640x480 frame: the network alone, then with refinement from four starts
     from reloc.inference.relocalizer import Relocalizer
 
@@ -194,10 +206,12 @@ def run(args) -> str:
              f"{datetime.date.today()}: {len(test)} held-out frames ({depth.shape[1]}x{depth.shape[0]}), map of "
              f"{len(train)} training frames ({len(scene)} points, {scene.meta['keypoints']} keypoints) built in "
              f"{build_s:.1f} s; starts 0.25 m / 12 degrees off the ground truth.", "",
-             "| library | within 5 cm / 5° | median | ms per frame (1 thread) |", "|---|---|---|---|"]
+             "| library | within 5 cm / 5° | median | ms per frame (1 thread) | started at the ground truth: "
+             "within 5 cm / 5° after the coarse levels |", "|---|---|---|---|---|"]
     for name, r in rows.items():
+        stay = f"{kept[name]:.1%}" if name in kept else "–"
         lines.append(f"| {name} | {r['recall']:.1%} | {100 * r['median_m']:.2f} cm / {r['median_deg']:.2f}° | "
-                     f"{r['ms']:.1f} |")
+                     f"{r['ms']:.1f} | {stay} |")
     lines += ["", "| Relocalizer.predict on one frame | ms | Hz |", "|---|---|---|",
               f"| network alone ({reloc.backend_name}) | {1000 * net_s:.1f} | {1 / net_s:.1f} |",
               f"| network + refinement, mean over {len(frames)} held-out frames (three heads' starts, visual start; global "

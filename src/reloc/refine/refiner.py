@@ -13,7 +13,8 @@ does, for one frame:
    ``global_voxel`` of the map (found without the network: a frame whose heads are in the wrong part of the room
    still gets a start near its view), and, where the map holds ORB keypoints (colour registered to depth), a PnP
    pose from the keypoints of the training frames nearest to those starts (``visual``).
-3. **Scoring**: every start is aligned through the ``coarse`` levels (VGICP on the map's Gaussian voxel maps of
+3. **Scoring**: every start is aligned through the ``coarse`` levels (``coarse_method: gicp``: GICP on the map's
+   points at ``coarse_map_voxel`` with those correspondence distances; ``vgicp``: the map's Gaussian voxel maps of
    those sizes) and scored by its inlier fraction: the share of source points within ``inlier_distance`` of a map
    point after that alignment (one look-up in a hash of the map's dilated voxels).
 4. **Refinement**: the best start (the visual one where it scores within ``visual_tolerance`` of the best, and
@@ -31,7 +32,8 @@ does, for one frame:
 6. **Acceptance**: ``refined`` is true when ``inlier_fraction >= accept.inlier_fraction``, ``margin >=
    accept.margin``, ``free_space_violation <= accept.free_space_violation`` and ``degeneracy >= accept.degeneracy``
    or ``visual_inliers >= accept.visual_inliers``. The thresholds are chosen on the validation split by
-   :func:`choose_thresholds` (``accept: auto``; the inlier threshold at most ``max_inlier_threshold``); a frame not
+   :func:`choose_thresholds` (``accept: auto``; the inlier threshold at most ``max_inlier_threshold``, the
+   violation threshold at most the largest violation of a right validation pose); a frame not
    accepted keeps the network's pose, flagged ``refined = false``. A frame with less than ``min_valid_depth`` of
    its pixels valid is not registered at all (``status: "too little depth"``).
 """
