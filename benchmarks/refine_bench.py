@@ -7,8 +7,8 @@ started from its ground truth moved by 0.25 m and turned by 12 degrees in a rand
 error on the rendered benchmark), then:
 
 - **small_gicp**: the project's refiner (``conf/refine/gicp.yaml``: GICP coarse levels on the map's points, VGICP
-  fine levels; the visual starts from ORB/PnP are counted apart), one start; and the same with VGICP coarse levels
-  (``coarse_method: vgicp``, the refiner's earlier default);
+  fine levels; the visual starts from ORB/PnP are counted apart), one start; and the same with the earlier default's
+  coarse levels (VGICP on 0.5 / 0.25 m voxel maps);
 - **Open3D**: ``registration_generalized_icp`` with the same correspondence distances (0.5 / 0.25 / 0.1 / 0.04 m)
   and voxel sizes, on the same map and the same starts (only when ``open3d`` imports);
 
@@ -134,8 +134,9 @@ def run(args) -> str:
                       source=source)
     build_s = time.perf_counter() - t0
     refiners = {}
-    for name, method in (("small_gicp", "gicp"), ("small_gicp, VGICP coarse levels", "vgicp")):
-        refiners[name] = build_refiner({**cfg.refine, "map": scene.meta["settings"], "coarse_method": method})
+    earlier = {"coarse_method": "vgicp", "coarse": [0.5, 0.25]}  # the refiner's coarse levels before 2026-12-21 evening
+    for name, levels in (("small_gicp", {}), ("small_gicp, VGICP coarse levels", earlier)):
+        refiners[name] = build_refiner({**cfg.refine, "map": scene.meta["settings"], **levels})
         refiners[name].accept = AcceptRule(inlier_fraction=0.0, margin=-1.0)  # registration only: all accepted
         refiners[name].use_map(scene)
     refiner = refiners["small_gicp"]

@@ -15,7 +15,7 @@ map:                    # the scene map, built from the training frames when a r
 stride: 4               # query depth: every n-th pixel (of a 640-pixel-wide image; scaled)
 coarse_voxel: 0.08      # query points for scoring the starts, voxel size (m)
 fine_voxel: 0.04        # query points for the final alignment, voxel size (m)
-coarse: [0.5, 0.25]     # correspondence distances (m; VGICP: voxel sizes) every start is aligned through before it
+coarse: [0.5, 0.25, 0.1]  # correspondence distances (m; VGICP: voxel sizes) every start is aligned through before it
                         # is scored
 coarse_method: gicp     # the coarse levels: gicp (GICP on the map's points at coarse_map_voxel) or vgicp (Gaussian
 coarse_map_voxel: 0.1   # voxel maps, whose large voxels blur corners and move the minimum off the true pose)
