@@ -52,5 +52,5 @@ max_inlier_threshold: 0.6  # the inlier-fraction threshold chosen is at most thi
                         # validation split may lack lower the fraction of right poses (their points are off the map)
 # The thresholds of accept: auto where the validation frames are the test frames (a TUM time-block split), so that
 # nothing is chosen on them: what the rendered benchmark's validation split chose in the main job (docs/results.md)
-fallback_accept: {inlier_fraction: 0.6, degeneracy: 0.0, visual_inliers: null, margin: -0.048, free_space_violation: 0.0061}
+fallback_accept: {inlier_fraction: 0.6, degeneracy: 0.0, visual_inliers: null, margin: -0.045, free_space_violation: 0.0061}
 threads: 1              # small_gicp threads per alignment
