@@ -300,48 +300,38 @@ class Refiner:
         d = np.asarray(depth.detach().cpu() if isinstance(depth, torch.Tensor) else depth, np.float32)
         return d.reshape(d.shape[-2:])
 
+    def _levels(self, cloud, T: np.ndarray, method: str, sizes: Sequence[float], target=None):
+        """``cloud`` aligned from ``T`` through ``sizes``, each level starting where the last ended: ``vgicp``,
+        VGICP on the map's Gaussian voxel maps of those sizes (correspondences within twice the size); ``gicp``,
+        GICP on ``target`` (a ``(cloud, k-d tree)`` of the map) with those correspondence distances. Returns
+        small_gicp's result of the last level."""
+        import small_gicp
+
+        r = None
+        for size in sizes:
+            if method == "vgicp":
+                r = small_gicp.align(self._voxelmaps[size], cloud, T, max_correspondence_distance=2 * size,
+                                     num_threads=self.threads, max_iterations=self.iterations)
+            else:
+                r = small_gicp.align(target[0], cloud, target[1], init_T_target_source=T, registration_type="GICP",
+                                     max_correspondence_distance=size, num_threads=self.threads,
+                                     max_iterations=self.iterations)
+            T = r.T_target_source
+        return r
+
     def _coarse(self, cloud, T: np.ndarray):
         """``cloud`` aligned from ``T`` through the coarse levels: GICP on the map's points at ``coarse_map_voxel``
         with those correspondence distances (``coarse_method: gicp``), or VGICP on Gaussian voxel maps of those
         sizes (``vgicp``). Voxels of 0.25-0.5 m merge the surfaces of a corner into one Gaussian and move the
         minimum away from the true pose, which the fine levels do not always undo (docs/results.md)."""
-        import small_gicp
-
-        r = None
-        if self.coarse_method == "gicp":
-            target, tree = self._coarse_target
-            for dist in self.coarse:
-                r = small_gicp.align(target, cloud, tree, init_T_target_source=T, registration_type="GICP",
-                                     max_correspondence_distance=dist, num_threads=self.threads,
-                                     max_iterations=self.iterations)
-                T = r.T_target_source
-            return r
-        for res in self.coarse:
-            r = small_gicp.align(self._voxelmaps[res], cloud, T, max_correspondence_distance=2 * res,
-                                 num_threads=self.threads, max_iterations=self.iterations)
-            T = r.T_target_source
-        return r
+        return self._levels(cloud, T, self.coarse_method, self.coarse, self._coarse_target)
 
     def _fine(self, cloud, T: np.ndarray):
         """``cloud`` aligned from ``T`` through the fine levels: VGICP on Gaussian voxel maps of those sizes
         (``fine_method: vgicp``), or GICP on the map's points and k-d tree with those correspondence distances
         (``gicp``; a k-d tree search is slow for points far from the map)."""
-        import small_gicp
-
-        r = None
-        if self.fine_method == "vgicp":
-            for res in self.fine:
-                r = small_gicp.align(self._voxelmaps[res], cloud, T, max_correspondence_distance=2 * res,
-                                     num_threads=self.threads, max_iterations=self.iterations)
-                T = r.T_target_source
-            return r
-        target, tree = self.scene.prepare()
-        for dist in self.fine:
-            r = small_gicp.align(target, cloud, tree, init_T_target_source=T, registration_type="GICP",
-                                 max_correspondence_distance=dist, num_threads=self.threads,
-                                 max_iterations=self.iterations)
-            T = r.T_target_source
-        return r
+        target = self.scene.prepare() if self.fine_method == "gicp" else None
+        return self._levels(cloud, T, self.fine_method, self.fine, target)
 
     def _occupancy(self, points: np.ndarray, size: float | None = None) -> np.ndarray:
         """Sorted keys of the ``size``-sized voxels (default ``inlier_distance``) that hold map points or touch one
