@@ -78,6 +78,28 @@ def test_known_motion_is_recovered_from_a_far_start(room, yaw, coarse_method):
     assert r.fitness["inlier_fraction"] > 0.9 and r.fitness["rmse_m"] < 0.01
 
 
+def test_the_coarse_levels_keep_a_right_pose_where_large_voxels_move_it(room):
+    """Started at the true pose, an alignment level should stay there. Over 36 views of the furnished room, GICP on
+    the map's points (the default coarse levels, 0.5 / 0.25 / 0.1 m) keeps two thirds within 1 cm and every one
+    within 2.1 degrees; VGICP on 0.5 / 0.25 m Gaussian voxel maps, whose voxels merge a corner's surfaces, keeps
+    fewer than half within 1 cm and turns one by 74 degrees (the reason ``coarse_method`` is ``gicp``)."""
+    _, scene = room
+    kept, turned = {}, {}
+    for method, coarse in (("gicp", [0.5, 0.25, 0.1]), ("vgicp", [0.5, 0.25])):
+        refiner = Refiner(map=SETTINGS, visual=None, coarse_method=method, coarse=coarse).use_map(scene)
+        moved, angles = [], []
+        for yaw in range(0, 360, 30):
+            for position in ([1.9, 1.4, 1.3], [1.0, 2.5, 1.2], [3.0, 1.0, 1.5]):
+                T = matrix(np.array(position), rotation(yaw, -10))
+                (cloud, _), _ = refiner.source(render_depth(T), K)
+                pe, oe = errors(pose_of(refiner._coarse(cloud, T).T_target_source), T)
+                moved.append(pe)
+                angles.append(oe)
+        kept[method], turned[method] = float(np.mean(np.array(moved) < 0.01)), max(angles)
+    assert kept["gicp"] >= 0.6 and turned["gicp"] < 5.0
+    assert kept["gicp"] >= kept["vgicp"] + 0.15 and turned["vgicp"] > 30.0
+
+
 def test_a_wrong_basin_of_a_symmetric_room_is_not_accepted(tmp_path):
     """An empty box room looks the same from a camera and from its mirror image through the room's centre: both fits
     explain the frame fully, so the margin between them is nil and the pose is not accepted."""
