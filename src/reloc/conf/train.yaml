@@ -71,8 +71,8 @@ occlude:
 # Speed (trainer=gpu trains under bf16 autocast): the network's weights and inputs in channels-last memory format
 # while a stage trains (auto: on a CUDA device and on the CPU, where it makes the default's steps a quarter faster;
 # the test evaluation at a stage's end runs in the default layout, as reloc.evaluate does), and torch.compile of
-# the network (nn.Module.compile: same checkpoint keys; it pays off on long GPU runs, not on the CPU default's few
-# hundred steps)
+# the network (nn.Module.compile: same checkpoint keys; on 2 CPU cores it trains slower than channels-last eager and
+# takes minutes to compile: docs/benchmarks.md, "Training throughput")
 channels_last: auto
 compile: false
 # A stage folder holding last.ckpt but no final.ckpt (a killed run): auto continues it exactly (weights, optimiser,
