@@ -134,7 +134,8 @@ class Refiner:
     """
 
     def __init__(self, map: Mapping | MapSettings | None = None, stride: int = 4, coarse_voxel: float = 0.08,
-                 fine_voxel: float = 0.04, coarse: Sequence[float] = (0.5, 0.25, 0.1), fine: Sequence[float] = (0.1, 0.04),
+                 fine_voxel: float = 0.04, coarse: Sequence[float] = (0.5, 0.25, 0.1),
+                 fine: Sequence[float] = (0.1, 0.04),
                  iterations: int = 15, inlier_distance: float = 0.03, nearest_train: int = 0, global_starts: int = 3,
                  global_voxel: float = 0.1, min_valid_depth: float = 0.1, neighbors: int = 10, threads: int = 1,
                  visual: Mapping | bool | None = None, visual_from: int = 2, visual_tolerance: float = 0.05,
@@ -250,7 +251,8 @@ class Refiner:
             self._coarse_target = small_gicp.preprocess_points(np.asarray(scene.points, np.float64),
                                                                downsampling_resolution=self.coarse_map_voxel,
                                                                num_neighbors=self.neighbors, num_threads=self.threads)
-        levels = (self.coarse if self.coarse_method == "vgicp" else []) + (self.fine if self.fine_method == "vgicp" else [])
+        levels = ((self.coarse if self.coarse_method == "vgicp" else [])
+                  + (self.fine if self.fine_method == "vgicp" else []))
         for res in levels:  # VGICP's Gaussian voxel maps
             vm = small_gicp.GaussianVoxelMap(res)
             vm.insert(target)
