@@ -158,3 +158,17 @@ def test_seed_table_averages_the_conditions_every_run_has(tmp_path):
     assert seed_table.table(runs[:1]).splitlines()[2].endswith("| 0.100 / 2.00° |")
     with pytest.raises(SystemExit, match=r"nope/separate/metrics\.json: no such file"):
         seed_table.table([tmp_path / "nope"])
+
+
+def test_refine_bench_quick_registers_the_analytic_room_and_times_the_relocalizer():
+    """refine_bench on the tests' furnished room: both coarse-level settings bring the four held-out views from
+    0.25 m / 12 degrees to within 5 cm / 5 degrees, and the rate table has the network alone and with refinement."""
+    res = run("refine_bench.py", "--quick")
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")]
+            for ln in res.stdout.splitlines() if ln.startswith("| ")}
+    for name in ("small_gicp", "small_gicp, VGICP coarse levels"):
+        assert rows[name][1] == "100.0%" and rows[name][4] == "100.0%"  # from the starts; kept from the truth
+    (alone,) = [v for k, v in rows.items() if k.startswith("network alone")]
+    (both,) = [v for k, v in rows.items() if k.startswith("network + refinement")]
+    assert 0 < float(alone[1]) < float(both[1])  # milliseconds: refinement adds to the network's time
