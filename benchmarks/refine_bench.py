@@ -121,7 +121,8 @@ def run(args) -> str:
 
     from reloc.common.paths import CONF_DIR
     from reloc.refine.frames import build_refiner, frame_inputs, measure_free_space_floor
-    from reloc.refine.refiner import AcceptRule, _as_matrix, _as_pose
+    from reloc.common.geometry import matrix_to_pose, pose_to_matrix
+    from reloc.refine.refiner import AcceptRule
     from reloc.refine.scene_map import build_map
 
     torch.set_num_threads(2)
@@ -170,8 +171,9 @@ def run(args) -> str:
             depth, K, _ = frame_inputs(f, False)
             (coarse, _), _ = ref.source(depth, K)
             if coarse is not None:
-                T = ref._coarse(coarse, _as_matrix(f.pose)).T_target_source
-                hits.append(errors(_as_pose(T), f.pose))
+                T0 = pose_to_matrix(torch.as_tensor(np.asarray(f.pose, np.float64))).numpy()
+                T = ref._coarse(coarse, T0).T_target_source
+                hits.append(errors(matrix_to_pose(torch.from_numpy(np.ascontiguousarray(T))).numpy(), f.pose))
         kept[name] = float(np.mean([(pe <= 0.05) & (oe <= 5.0) for pe, oe in hits])) if hits else math.nan
     # the Relocalizer's rate on a 640x480 frame: the network alone, then with refinement from four starts
     from reloc.inference.relocalizer import Relocalizer
