@@ -304,6 +304,30 @@ def test_a_frame_registered_again_from_the_same_starts_reuses_its_registration(r
     assert len(calls) == 3
 
 
+def test_frames_registered_by_worker_processes_give_the_results_of_one(room, monkeypatch):
+    """refine_frames in two forked processes: every pose and fitness value bit-identical to one process's."""
+    from reloc.refine import frames as frames_mod
+
+    here = []  # registrations in this process (a forked worker counts in its own copy)
+    one = frames_mod._register_one
+    monkeypatch.setattr(frames_mod, "_register_one", lambda *a: here.append(1) or one(*a))
+    frames, scene = room
+    frames = frames[:frames_mod._MIN_PARALLEL]
+    starts = {"network": np.stack([perturbed_pose(f.pose, i) for i, f in enumerate(frames)])}
+    out = {}
+    for workers in (1, 2):
+        frames_mod._DONE.clear()
+        refiner = Refiner(map=SETTINGS, visual=None, workers=workers, accept={"inlier_fraction": 0.8}).use_map(scene)
+        out[workers] = frames_mod.refine_frames(refiner, frames, starts)
+    assert len(here) == len(frames)  # one process: all here; two: none here
+    assert [r.pose.tobytes() for r in out[2]] == [r.pose.tobytes() for r in out[1]]
+    assert [np.array(list(r.fitness.values())).tobytes() for r in out[2]] == \
+        [np.array(list(r.fitness.values())).tobytes() for r in out[1]]
+    assert sum(r.refined for r in out[2]) >= 14  # real registrations, not fallbacks
+    with pytest.raises(ValueError, match="workers=0"):
+        Refiner(map=SETTINGS, workers=0)
+
+
 def perturbed_pose(pose, seed):
     from reloc.common.geometry import pose_to_matrix
 

@@ -103,30 +103,73 @@ def refine_frames(refiner: Refiner, frames: Sequence, starts: Mapping[str, np.nd
     """Refine every frame: ``starts`` maps a head's name to its ``(N, 7)`` poses of the ``N`` frames, the first
     head's pose the one a frame keeps when its refinement is not accepted. A frame registered before in this process
     from the same starts with the same settings and map is not registered again (its result is judged by the
-    refiner's current acceptance rule)."""
+    refiner's current acceptance rule). The frames left are registered by ``refiner.workers`` processes
+    (:func:`_register`; each frame's registration is independent and deterministic, so the results are the same)."""
     n = len(frames)
     for k, v in starts.items():
         if len(v) != n:
             raise ValueError(f"refine: {len(v)} poses of head {k!r} for {n} frames")
-    with_color = refiner.matcher is not None
     settings = json.dumps({k: v for k, v in refiner.settings().items() if k != "accept"}, sort_keys=True, default=str)
     scene = (refiner.scene.meta.get("dataset"), len(refiner.scene.points)) if refiner.scene is not None else None
-    out = []
+    keys, todo, known = [], [], {}
     for i, f in enumerate(frames):
         st = {k: np.asarray(v[i], np.float64) for k, v in starts.items()}
         stamp = os.stat(f.depth_path).st_mtime_ns if f.depth_path is not None else None  # a rewritten file: again
         key = (settings, scene, str(f.depth_path), stamp, str(f.color_path),
                tuple((k, v.tobytes()) for k, v in st.items()))
-        done = _DONE.get(key)
-        if done is None:
-            depth, K, color = frame_inputs(f, with_color)
-            if len(_DONE) >= _DONE_MAX:
-                _DONE.clear()
-            result = _DONE[key] = refiner.refine(depth, K, st, color=color)
+        keys.append(key)
+        if key in known:
+            continue
+        if key in _DONE:  # registered before: no time spent on it now
+            known[key] = dataclasses.replace(_DONE[key], time_s=0.0)
         else:
-            result = dataclasses.replace(done, time_s=0.0)  # not registered again: no time spent
-        out.append(result.judged(refiner.accept))
-    return out
+            known[key] = None
+            todo.append((i, st))
+    fresh = _register(refiner, [(frames[i], st) for i, st in todo])
+    if len(_DONE) + len(fresh) > _DONE_MAX:
+        _DONE.clear()
+    for (i, _), result in zip(todo, fresh):
+        _DONE[keys[i]] = known[keys[i]] = result
+    return [known[k].judged(refiner.accept) for k in keys]
+
+
+#: the work of the registering processes, set before they are forked (they inherit it: nothing is pickled)
+_WORK: dict[str, Any] = {}
+#: fewer frames than this to register: no worker processes
+_MIN_PARALLEL = 16
+
+
+def _register(refiner: Refiner, jobs: Sequence[tuple]) -> list[RefineResult]:
+    """``refiner.refine`` of each ``(frame, starts)``, read from the frame's files; in ``refiner.workers`` forked
+    processes when there are at least ``_MIN_PARALLEL`` (a registration holds the GIL, so threads do not help), in
+    this process where forking is not available (not Linux, or a daemonic process such as a data-loader worker)."""
+    import multiprocessing as mp
+
+    workers = min(refiner.workers, len(jobs) // (_MIN_PARALLEL // 2))
+    if (workers <= 1 or "fork" not in mp.get_all_start_methods()
+            or mp.current_process().daemon):
+        return [_register_one(refiner, f, st) for f, st in jobs]
+    _WORK.update(refiner=refiner, jobs=jobs)
+    try:
+        chunks = np.array_split(np.arange(len(jobs)), 4 * workers)  # small chunks: a slow frame does not hold one up
+        with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+            return [r for chunk in pool.imap(_register_chunk, [c.tolist() for c in chunks]) for r in chunk]
+    finally:
+        _WORK.clear()
+
+
+def _register_one(refiner: Refiner, frame, starts) -> RefineResult:
+    depth, K, color = frame_inputs(frame, refiner.matcher is not None)
+    return refiner.refine(depth, K, starts, color=color)
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)  # one registration per core
+
+
+def _register_chunk(indices: list[int]) -> list[RefineResult]:
+    refiner = _WORK["refiner"]
+    return [_register_one(refiner, *_WORK["jobs"][i]) for i in indices]
 
 
 def correct(results: Sequence[RefineResult], gt: np.ndarray, within: tuple[float, float] = CORRECT) -> np.ndarray:

@@ -43,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -144,7 +145,7 @@ class Refiner:
                  free_space: float = 0.05, free_space_voxel: float = 0.08, free_space_floor: float = 0.0,
                  free_space_retry: float = 0.03,
                  retries: int = 2, confident: float = 0.9, confident_degeneracy: float = 0.02,
-                 max_inlier_threshold: float = 1.0,
+                 max_inlier_threshold: float = 1.0, workers: int | str = "auto",
                  fallback_accept: Mapping | None = None, accept: Mapping | str | None = "auto",
                  precision: float = 0.99):
         problems = []
@@ -178,8 +179,15 @@ class Refiner:
         for key, v in (("global_starts", global_starts), ("visual_from", visual_from), ("retries", retries)):
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
                 problems.append(f"{key}={v!r}: expected an integer >= 0")
+        if workers == "auto":
+            workers = min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+        elif not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
+            problems.append(f"workers={workers!r}: expected auto or an integer >= 1")
         if problems:
             raise ValueError("refine: " + "; ".join(problems))
+        #: processes that register a dataset's frames (:func:`reloc.refine.frames.refine_frames`; not a setting of
+        #: the registration: the results are the same)
+        self.workers = workers
         self.precision = float(precision)
         self.map_settings = MapSettings.coerce(map)
         self.stride, self.coarse_voxel, self.fine_voxel = stride, float(coarse_voxel), float(fine_voxel)

@@ -54,3 +54,4 @@ max_inlier_threshold: 0.6  # the inlier-fraction threshold chosen is at most thi
 # nothing is chosen on them: what the rendered benchmark's validation split chose in the main job (docs/results.md)
 fallback_accept: {inlier_fraction: 0.6, degeneracy: 0.0, visual_inliers: null, margin: -0.045, free_space_violation: 0.0061}
 threads: 1              # small_gicp threads per alignment
+workers: auto           # processes registering a dataset's frames (auto: one per core, at most 8); the same results
