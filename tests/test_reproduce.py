@@ -91,7 +91,8 @@ def table_lines(md: str, first_cell: str) -> list[list[str]]:
 
 
 def fmt(entry: dict) -> list[str]:
-    return [f"{entry['median_position_m']:.2f} m", f"{entry['median_orientation_deg']:.2f}°"]
+    m = entry["median_position_m"]  # below 0.1 m (refined poses) to the millimetre
+    return [f"{m:.3f} m" if m < 0.1 else f"{m:.2f} m", f"{entry['median_orientation_deg']:.2f}°"]
 
 
 @pytest.fixture(scope="module")
@@ -134,6 +135,11 @@ def test_table4_numbers_come_from_the_runs(table4):
     (dual_line,) = table_lines(md, "Dual-stream CNN")
     assert pose_line[1:] == ["RGB", *fmt(posenet["normal"]), *fmt(posenet["night"])]
     assert dual_line[1:] == ["RGB-MND depth (3+3)", *fmt(dual["normal"]), *fmt(dual["night"])]
+    for label, run, stage, head in (("PoseNet", "posenet_rgb", "single", "pose"),
+                                    ("Dual-stream CNN", "dual_stream", "finetune_all", "fused")):
+        refined = metrics(out, run, stage)["test"][f"{head}/refined"]  # the same stage's refined entry
+        (line,) = table_lines(md, f"{label}, refined against the map")
+        assert line[2:] == [*fmt(refined["normal"]), *fmt(refined["night"])]
 
     # the improvement in percent, recomputed from the runs' unrounded medians
     payload = json.loads((out / "tables" / "table4" / "table.json").read_text())
@@ -224,7 +230,7 @@ def test_changed_override_refuses_then_retrain_retrains_only_that_run(table4, tm
 def test_table1_reuses_posenet_rgb_and_trains_a_depth_encoding(table4, tmp_path):
     out = copy_runs(table4, tmp_path / "out")
     before = finals(out)
-    drop = [f"~table.rows.{r}" for r in ("single", "triple", "normals", "mnd")]
+    drop = [f"~table.rows.{r}{x}" for r in ("single", "triple", "normals", "mnd") for x in ("", "_refined")]
     payload = run_reproduce(["table=table1", *drop, *base_overrides(table4, out)])
     assert finals(out)[os.path.join("runs", "posenet_rgb", "single", "final.ckpt")] == before[
         os.path.join("runs", "posenet_rgb", "single", "final.ckpt")]
@@ -235,7 +241,13 @@ def test_table1_reuses_posenet_rgb_and_trains_a_depth_encoding(table4, tmp_path)
     rgb = metrics(out, "posenet_rgb", "single")["test"]["pose"]["normal"]
     jet = metrics(out, "posenet_depth_jet", "single")["test"]["pose"]["normal"]
     assert table_lines(md, "PoseNet") == [["PoseNet", "RGB", *fmt(rgb)], ["PoseNet", "Colorized depth", *fmt(jet)]]
-    assert [r["trained_now"] for r in payload["rows"]] == [False, True]
+    # each network row followed by its poses refined against the run's map, from the same metrics.json
+    rgb_r = metrics(out, "posenet_rgb", "single")["test"]["pose/refined"]["normal"]
+    jet_r = metrics(out, "posenet_depth_jet", "single")["test"]["pose/refined"]["normal"]
+    refined = "PoseNet, refined against the map"
+    assert table_lines(md, refined) == [[refined, "RGB", *fmt(rgb_r)], [refined, "Colorized depth", *fmt(jet_r)]]
+    assert [r["id"] for r in payload["rows"]] == ["rgb", "rgb_refined", "jet", "jet_refined"]
+    assert [r["trained_now"] for r in payload["rows"]] == [False, False, True, True]
 
 
 # ------------------------------------------------------------------------------ Table III
@@ -350,8 +362,9 @@ def test_tables_1_and_2_compose_the_right_models():
         "posenet_depth_mnd": {"encoding": "mnd", "in_channels": 3},
     }
     assert all(p.stages == ["single"] for p in plans)
-    assert [r.input for r in spec.rows] == ["RGB", "Single depth", "Triple-depth", "Normalized depth",
-                                            "Colorized depth", "MND"]
+    inputs = ["RGB", "Single depth", "Triple-depth", "Normalized depth", "Colorized depth", "MND"]
+    assert [r.input for r in spec.rows] == [i for i in inputs for _ in range(2)]  # network, then refined
+    assert [r.head for r in spec.rows] == ["pose", "pose/refined"] * 6
 
     spec, plans = plan(["table=table2"])
     by_key = {p.key: p for p in plans}
@@ -361,10 +374,12 @@ def test_tables_1_and_2_compose_the_right_models():
         == {"encoding": "mnd", "in_channels": 6}
     assert by_key["dual_stream"].cfg.model.name == "dual_stream" and by_key["dual_stream"].cfg.encoding.method == "mnd"
     assert by_key["dual_stream"].stages == ["separate", "finetune_fc", "finetune_all"]
-    assert [(r.run, r.stage, r.head) for r in spec.rows][-2:] == [("dual_stream", "finetune_fc", "fused"),
-                                                                  ("dual_stream", "finetune_all", "fused")]
+    assert [(r.run, r.stage, r.head) for r in spec.rows][-4:] == [
+        ("dual_stream", "finetune_fc", "fused"), ("dual_stream", "finetune_fc", "fused/refined"),
+        ("dual_stream", "finetune_all", "fused"), ("dual_stream", "finetune_all", "fused/refined")]
     # a table that needs only stage one of the dual-stream run trains only stage one
-    over = ["table=table4", "table.rows.dual_stream.stage=separate", "table.rows.dual_stream.head=depth"]
+    over = ["table=table4", "table.rows.dual_stream.stage=separate", "table.rows.dual_stream.head=depth",
+            "~table.rows.dual_stream_refined"]
     _, plans = plan(over)
     assert {p.key: p.stages for p in plans} == {"posenet_rgb": ["single"], "dual_stream": ["separate"]}
 
@@ -427,6 +442,10 @@ def test_overrides_split_and_merge():
         ("table.rows.dual_stream.stage=single", r"table\.rows\.dual_stream\.stage=single, but run dual_stream is a dual_stream"),
         ("table.improvement.model=other", r"table\.improvement\.model=other is not a row id"),
         ("table.rows.posenet.bayesian=1", r"table\.rows\.posenet\.bayesian=1: expected 0 \(deterministic\) or a number"),
+        ("table.rows.posenet.head=pose/refind", r"table\.rows\.posenet\.head=pose/refind: stage single reports the "
+                                                r"heads pose \(each also as <head>/refined"),
+        ("table.rows.posenet_refined.bayesian=30", r"table\.rows\.posenet_refined: head=pose/refined with bayesian=30: "
+                                                   r"a Bayesian evaluation is not refined"),
     ],
 )
 def test_bad_table_config_is_named(override, message, tmp_path):

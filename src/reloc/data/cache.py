@@ -67,7 +67,7 @@ def resize_frame(color: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, shor
     h, w = resized_shape(H, W, short_side)
     if (h, w) == (H, W):
         return color, depth, K
-    img = Image.fromarray(color.permute(1, 2, 0).numpy())
+    img = Image.fromarray(color.permute(1, 2, 0).contiguous().numpy())  # PIL copies a strided array slowly
     c = torch.from_numpy(np.array(img.resize((w, h), Image.BILINEAR))).permute(2, 0, 1).contiguous()
     rows = np.minimum(((np.arange(h) + 0.5) * H / h).astype(np.int64), H - 1)
     cols = np.minimum(((np.arange(w) + 0.5) * W / w).astype(np.int64), W - 1)

@@ -49,7 +49,7 @@ from reloc.report.tables import (
     scene_label,
     scene_table,
 )
-from reloc.scoring.predictions import load_predictions
+from reloc.scoring.predictions import load_predictions, refined_view
 
 log = logging.getLogger("reloc.reproduce")
 
@@ -77,9 +77,14 @@ def table_spec(cfg: DictConfig) -> TableSpec:
             raise ReproduceError(f"{key}.run={row.run} is not a key of runs: (defined: {', '.join(runs) or 'none'})")
         if row.stage not in STAGE_HEADS:
             raise ReproduceError(f"{key}.stage={row.stage}: expected one of {', '.join(STAGE_HEADS)}")
-        if row.head not in STAGE_HEADS[row.stage]:
+        head, _, refined = row.head.partition("/")
+        if head not in STAGE_HEADS[row.stage] or refined not in ("", "refined"):
             raise ReproduceError(f"{key}.head={row.head}: stage {row.stage} reports the heads "
-                                 f"{', '.join(STAGE_HEADS[row.stage])}")
+                                 f"{', '.join(STAGE_HEADS[row.stage])} (each also as <head>/refined: its poses "
+                                 "refined against the scene map)")
+        if refined and row.bayesian:
+            raise ReproduceError(f"{key}: head={row.head} with bayesian={row.bayesian}: a Bayesian evaluation is not "
+                                 "refined; show the network head or bayesian: 0")
     if not t.conditions:
         raise ReproduceError(f"{where}: table.conditions is empty")
     if t.scenes is not None:
@@ -108,16 +113,20 @@ def _evaluate(plan: RunPlan, stage: str, out: Path, samples: int = 0) -> dict:
 
     from reloc.experiment.checkpoints import load_module
     from reloc.models import pick_device
+    from reloc.scoring.refinement import stage_refiner
     from reloc.scoring.scorer import evaluate_stage
 
     ckpt = plan.layout.final(stage)
     module = load_module(ckpt, plan.cfg)
     dm = instantiate(plan.cfg.data, _recursive_=False)
+    device, precision = pick_device(plan.cfg.trainer.get("accelerator", "auto")), plan.cfg.trainer.get("precision")
+    refiner = None
     if samples:
         L.seed_everything(int(plan.cfg.get("seed", 0)), verbose=False)  # the random crops
-    return evaluate_stage(module, dm, out, checkpoint=ckpt, samples=samples,
-                          device=pick_device(plan.cfg.trainer.get("accelerator", "auto")),
-                          precision=plan.cfg.trainer.get("precision"))
+    else:  # the stage's map and thresholds, as its training made them (the <head>/refined rows)
+        refiner = stage_refiner(plan.cfg.get("refine"), module, dm, ckpt.parent, device=device, precision=precision)
+    return evaluate_stage(module, dm, out, checkpoint=ckpt, samples=samples, device=device, precision=precision,
+                          refiner=refiner)
 
 
 def _evaluate_reused(plan: RunPlan, stage: str) -> dict:
@@ -160,13 +169,15 @@ def _row_record(spec: TableSpec, row: Row, plan: RunPlan) -> dict:
     else:
         metrics_file = layout.metrics_json(row.stage)
         metrics = json.loads(metrics_file.read_text())
-        predictions = layout.eval_dir(row.stage, "test") / f"predictions-{row.head}.csv"
+        # a refined head's poses are its network head's file, in the refined_* columns (reloc.scoring.predictions)
+        predictions = layout.eval_dir(row.stage, "test") / f"predictions-{row.head.partition('/')[0]}.csv"
         if "test" not in metrics or not predictions.is_file():
             metrics = _evaluate_reused(plan, row.stage)
         test = metrics["test"]
     if row.head not in test:
+        hint = " (a refined head needs the run trained or evaluated with refine=gicp)" if "/" in row.head else ""
         raise ReproduceError(f"table={spec.name}, row {row.id}: {metrics_file} has no test results of head "
-                             f"{row.head!r} (it has {', '.join(test)})")
+                             f"{row.head!r} (it has {', '.join(test)}){hint}")
     per = test[row.head]
     results = {c: dict(per[c]) for c in spec.conditions if c in per}
     missing = [c for c in spec.conditions if c not in per]
@@ -209,6 +220,8 @@ def _curves(records: Sequence[dict], spec: TableSpec, conditions: Sequence[str] 
     runs = {}
     for rec in records:
         p = load_predictions(rec["predictions"])
+        if rec["head"].endswith("/refined"):
+            p = refined_view(p)
         keep = np.ones(len(p["condition"]), dtype=bool)
         if conditions is not None and "all" not in conditions:
             keep = np.isin(p["condition"], list(conditions))

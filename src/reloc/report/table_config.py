@@ -23,7 +23,8 @@ class RowConfig:
 
     run: str = MISSING           # a key of ``runs:`` (conf/reproduce.yaml)
     stage: str = MISSING         # the run's stage whose final checkpoint the row evaluates
-    head: str = MISSING          # the head of that stage shown (fused | color | depth | pose)
+    head: str = MISSING          # the head of that stage shown (fused | color | depth | pose; <head>/refined: its
+                                 # poses refined against the scene map)
     architecture: str = MISSING  # label: the architecture column
     input: str = MISSING         # label: the input column
     bayesian: int = 0            # 0: deterministic; N >= 2: MC dropout with N random crops per frame

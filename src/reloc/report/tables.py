@@ -85,7 +85,8 @@ def condition_label(condition: str) -> str:
 
 
 def format_position(metres: float) -> str:
-    return f"{metres:.2f} m"
+    """Metres to the centimetre as the paper writes them; below 0.1 m (refined poses) to the millimetre."""
+    return f"{metres:.3f} m" if metres < 0.1 else f"{metres:.2f} m"
 
 
 def format_orientation(degrees: float) -> str:
