@@ -12,7 +12,9 @@ error on the rendered benchmark), then:
 - **Open3D**: ``registration_generalized_icp`` with the same correspondence distances (0.5 / 0.25 / 0.1 / 0.04 m)
   and voxel sizes, on the same map and the same starts (only when ``open3d`` imports);
 
-each reporting the share within 5 cm / 5 degrees, the median errors and the time per frame on one thread. Then the
+each reporting the share within 5 cm / 5 degrees, the median errors and the time per frame on one thread. Then
+:func:`reloc.refine.frames.refine_frames` (the loop of every evaluation) over the held-out frames in one process
+against ``refine.workers: auto`` (one forked process per core), checking that the poses are bit-identical; then the
 rate of ``Relocalizer.predict`` on a 640x480 frame: the network alone (an EfficientNet-Lite0 dual-stream network at
 the default size, ONNX Runtime on the CPU) against the network plus :meth:`Refiner.refine` from the four starts a
 trained network gives (its three heads and the visual start; here the perturbed ground truth three times), in the
@@ -175,6 +177,20 @@ def run(args) -> str:
                 T = ref._coarse(coarse, T0).T_target_source
                 hits.append(errors(matrix_to_pose(torch.from_numpy(np.ascontiguousarray(T))).numpy(), f.pose))
         kept[name] = float(np.mean([(pe <= 0.05) & (oe <= 5.0) for pe, oe in hits])) if hits else math.nan
+    # a dataset's frames registered by refine_frames (an evaluation's loop) in one process, then in one per core
+    from reloc.refine import frames as frames_mod
+
+    procs, same = {}, True
+    for workers in (1, refiner.workers):
+        frames_mod._DONE.clear()  # nothing reused from an earlier call
+        refiner.workers = workers
+        t = time.perf_counter()
+        out = frames_mod.refine_frames(refiner, test, {"start": np.stack(starts)})
+        procs[workers] = time.perf_counter() - t
+        if workers == 1:
+            first = out
+        else:
+            same = all(a.pose.tobytes() == b.pose.tobytes() for a, b in zip(first, out))
     # the Relocalizer's rate on a 640x480 frame: the network alone, then with refinement from four starts
     from reloc.inference.relocalizer import Relocalizer
 
@@ -215,6 +231,11 @@ def run(args) -> str:
         stay = f"{kept[name]:.1%}" if name in kept else "–"
         lines.append(f"| {name} | {r['recall']:.1%} | {100 * r['median_m']:.2f} cm / {r['median_deg']:.2f}° | "
                      f"{r['ms']:.1f} | {stay} |")
+    lines += ["", f"| refine_frames over the {len(test)} held-out frames (one start each) | s | speed-up |",
+              "|---|---|---|"]
+    for workers, sec in procs.items():
+        lines.append(f"| {workers} process{'es' if workers > 1 else ''} | {sec:.1f} | "
+                     f"{procs[1] / sec:.2f}x{'' if workers == 1 else ', poses bit-identical' if same else ', POSES DIFFER'} |")
     lines += ["", "| Relocalizer.predict on one frame | ms | Hz |", "|---|---|---|",
               f"| network alone ({reloc.backend_name}) | {1000 * net_s:.1f} | {1 / net_s:.1f} |",
               f"| network + refinement, mean over {len(frames)} held-out frames (three heads' starts, visual start; global "

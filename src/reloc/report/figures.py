@@ -132,14 +132,17 @@ def cumulative_histogram(
         raise ValueError(f"clip_percentile must be in (0, 100], got {clip_percentile}")
 
     plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
+    # the legend below the panels (one line per run), where it cannot hide the curves' low end
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.0 + 0.17 * len(data)))
     styles = ["-", "--", "-.", ":"]
     for k, (ax, (_, xlabel, unit, panel_title)) in enumerate(zip(axes, panels)):
         curves = [cumulative_curve(arrays[k]) for arrays in data.values()]
         xmax = max(float(x[-1] if clip_percentile is None else np.percentile(x, clip_percentile)) for x, _ in curves)
         xmax = xmax * 1.02 if xmax > 0 else 1.0
         for i, (name, (x, y)) in enumerate(zip(data, curves)):
-            label = f"{name} (median {float(np.median(x)):.2f}{unit})"
+            med = float(np.median(x))
+            label = f"{name} (median {med:.3f}{unit})" if unit == " m" and med < 0.1 else \
+                f"{name} (median {med:.2f}{unit})"  # refined poses: to the millimetre
             # from (0, 0), one step per frame, then flat at 1 to the right edge
             xs = np.r_[0.0, x, max(xmax, float(x[-1]))]
             ys = np.r_[0.0, y, 1.0]
@@ -149,7 +152,7 @@ def cumulative_histogram(
         ax.set_xlabel(xlabel)
         ax.set_ylabel("Fraction of frames")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=8, frameon=False)
         ax.set_title(panel_title, fontsize=10)
     if title:
         fig.suptitle(title, fontsize=11)
