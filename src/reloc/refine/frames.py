@@ -142,7 +142,8 @@ _MIN_PARALLEL = 16
 def _register(refiner: Refiner, jobs: Sequence[tuple]) -> list[RefineResult]:
     """``refiner.refine`` of each ``(frame, starts)``, read from the frame's files; in ``refiner.workers`` forked
     processes when there are at least ``_MIN_PARALLEL`` (a registration holds the GIL, so threads do not help), in
-    this process where forking is not available (not Linux, or a daemonic process such as a data-loader worker)."""
+    this process where forking is not available (Windows) or not allowed (a daemonic process such as a data-loader
+    worker)."""
     import multiprocessing as mp
 
     workers = min(refiner.workers, len(jobs) // (_MIN_PARALLEL // 2))

@@ -21,7 +21,7 @@ import numpy as np
 
 from reloc.common.atomic import atomic_open
 
-from reloc.report.tables import condition_label, order_conditions
+from reloc.report.tables import condition_label, format_orientation, format_position, order_conditions
 
 __all__ = [
     "activation_bars",
@@ -110,9 +110,9 @@ def cumulative_histogram(
     """
     if not isinstance(runs, Mapping) or not runs:
         raise ValueError("cumulative_histogram needs a non-empty dict of runs")
-    panels = (  # key, x label, unit as it follows a number, panel title
-        ("position_error_m", "Position error (m)", " m", "(a) Position"),
-        ("orientation_error_deg", "Orientation error (°)", "°", "(b) Orientation"),
+    panels = (  # key, x label, how the tables write a value, panel title
+        ("position_error_m", "Position error (m)", format_position, "(a) Position"),
+        ("orientation_error_deg", "Orientation error (°)", format_orientation, "(b) Orientation"),
     )
     data: dict[str, list[np.ndarray]] = {}
     for name, run in runs.items():
@@ -135,14 +135,12 @@ def cumulative_histogram(
     # the legend below the panels (one line per run), where it cannot hide the curves' low end
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.0 + 0.17 * len(data)))
     styles = ["-", "--", "-.", ":"]
-    for k, (ax, (_, xlabel, unit, panel_title)) in enumerate(zip(axes, panels)):
+    for k, (ax, (_, xlabel, fmt, panel_title)) in enumerate(zip(axes, panels)):
         curves = [cumulative_curve(arrays[k]) for arrays in data.values()]
         xmax = max(float(x[-1] if clip_percentile is None else np.percentile(x, clip_percentile)) for x, _ in curves)
         xmax = xmax * 1.02 if xmax > 0 else 1.0
         for i, (name, (x, y)) in enumerate(zip(data, curves)):
-            med = float(np.median(x))
-            label = f"{name} (median {med:.3f}{unit})" if unit == " m" and med < 0.1 else \
-                f"{name} (median {med:.2f}{unit})"  # refined poses: to the millimetre
+            label = f"{name} (median {fmt(float(np.median(x)))})"
             # from (0, 0), one step per frame, then flat at 1 to the right edge
             xs = np.r_[0.0, x, max(xmax, float(x[-1]))]
             ys = np.r_[0.0, y, 1.0]
